@@ -1,0 +1,126 @@
+"""Equirectangular (ERP) geometry: pixels <-> angles <-> rays <-> points (DESIGN.md section 1).
+
+Conventions: pixel (i, j) has its centre at (i + 0.5, j + 0.5); continuous pixel coordinates
+returned here put the centre of pixel i at i (so they index arrays directly).
+  lon = 2 pi (j + 0.5) / W - pi      (column 0 at the back, lon = 0 at the image centre)
+  lat = pi / 2 - pi (i + 0.5) / H    (row 0 at the top)
+Camera frame: x right, y up, z forward; ray r = (cos lat sin lon, sin lat, cos lat cos lon).
+Depth is the Euclidean distance to the camera centre, in metres.
+"""
+
+import jax.numpy as jnp
+
+from panojax import sampling, validate
+
+
+def _float(x):
+  x = jnp.asarray(x)
+  return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.float32)
+
+
+def pixel_to_angles(i, j, height, width):
+  """Continuous pixel coordinates -> (lat, lon) radians.
+
+  Args:
+    i, j: [...] row and column, pixel centre of row i at i.
+    height, width: ERP size.
+  Returns:
+    (lat, lon), each [...].
+  """
+  lat = jnp.pi / 2 - jnp.pi * (_float(i) + 0.5) / height
+  lon = 2 * jnp.pi * (_float(j) + 0.5) / width - jnp.pi
+  return lat, lon
+
+
+def angles_to_pixel(lat, lon, height, width):
+  """(lat, lon) radians -> continuous (i, j); the inverse of `pixel_to_angles`.
+
+  Columns are not wrapped: lon in [-pi, pi) gives j in [-0.5, W - 0.5).
+  """
+  i = (jnp.pi / 2 - lat) * height / jnp.pi - 0.5
+  j = (lon + jnp.pi) * width / (2 * jnp.pi) - 0.5
+  return i, j
+
+
+def angles_to_rays(lat, lon):
+  """(lat, lon) [...] -> unit rays [..., 3]."""
+  lat, lon = _float(lat), _float(lon)
+  c = jnp.cos(lat)
+  return jnp.stack([c * jnp.sin(lon), jnp.sin(lat), c * jnp.cos(lon)], axis=-1)
+
+
+def rays_to_angles(xyz):
+  """Vectors [..., 3] (any length > 0) -> (lat, lon), lon in (-pi, pi]."""
+  x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+  return jnp.arctan2(y, jnp.hypot(x, z)), jnp.arctan2(x, z)
+
+
+def erp_grid(height, width):
+  """(lat, lon) of every pixel centre, each [H, W]."""
+  i = jnp.arange(height, dtype=jnp.float32)[:, None]
+  j = jnp.arange(width, dtype=jnp.float32)[None, :]
+  lat, lon = pixel_to_angles(i, j, height, width)
+  return jnp.broadcast_to(lat, (height, width)), jnp.broadcast_to(lon, (height, width))
+
+
+def erp_rays(height, width):
+  """Unit rays of every pixel centre, [H, W, 3]."""
+  return angles_to_rays(*erp_grid(height, width))
+
+
+def depth_to_points(depth):
+  """Depth map [H, W] (metres) -> camera-frame points [H, W, 3]; invalid depth 0 gives the origin."""
+  validate.check_depth(depth)
+  h, w = depth.shape
+  return erp_rays(h, w) * depth[..., None]
+
+
+def points_to_pixel(points, height, width):
+  """Points [..., 3] -> (i, j, radius), continuous pixel coordinates in an ERP of that size."""
+  lat, lon = rays_to_angles(points)
+  i, j = angles_to_pixel(lat, lon, height, width)
+  return i, j, jnp.linalg.norm(points, axis=-1)
+
+
+def yaw_roll(image, pixels):
+  """Rotates a panorama [H, W, ...] about the vertical axis by a whole number of columns.
+
+  Exact for ERP: a positive shift moves content to the right (increasing longitude),
+  the same as `rotate_panorama(image, yaw_matrix(2 pi pixels / W))`.
+  """
+  return jnp.roll(image, pixels, axis=1)
+
+
+def yaw_matrix(angle):
+  """Rotation about +y that maps longitude lon to lon + angle. [3, 3]."""
+  c, s = jnp.cos(angle), jnp.sin(angle)
+  z, o = jnp.zeros_like(c), jnp.ones_like(c)
+  return jnp.stack([jnp.stack([c, z, s]), jnp.stack([z, o, z]), jnp.stack([-s, z, c])])
+
+
+def rotate_panorama(image, rotation, *, interpolation="bilinear"):
+  """Resamples a panorama as seen by a rotated camera.
+
+  A point p in the old camera frame is at `rotation @ p` in the new one, so output pixel with
+  ray r shows what the old image showed along `rotation.T @ r`.
+
+  Args:
+    image: [H, W, C] float.
+    rotation: [3, 3] rotation matrix.
+    interpolation: "bilinear" (colours) or "nearest" (depth, labels: no mixing of values).
+  Returns:
+    [H, W, C].
+  """
+  validate.check_image(image)
+  if rotation.shape != (3, 3):
+    raise ValueError(f"rotation: expected [3, 3], got {tuple(rotation.shape)}")
+  h, w = image.shape[:2]
+  src = erp_rays(h, w) @ jnp.asarray(rotation, jnp.float32)  # row-vector form of R^T r
+  i, j = angles_to_pixel(*rays_to_angles(src), h, w)
+  if interpolation == "nearest":
+    i = jnp.clip(jnp.round(i), 0, h - 1).astype(jnp.int32)
+    j = jnp.round(j).astype(jnp.int32) % w
+    return image[i, j]
+  if interpolation != "bilinear":
+    raise ValueError(f"interpolation: expected 'bilinear' or 'nearest', got {interpolation!r}")
+  return sampling.sample_bilinear(image, i, j)

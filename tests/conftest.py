@@ -1,0 +1,52 @@
+"""Shared test set-up: persistent compilation cache, hypothesis profile, rendered scenes."""
+
+import os
+import pathlib
+
+import hypothesis
+import jax
+import numpy as np
+import pytest
+
+jax.config.update("jax_compilation_cache_dir",
+                  os.environ.get("PANOJAX_JAX_CACHE",
+                                 str(pathlib.Path.home() / ".cache" / "panojax-jax")))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+hypothesis.settings.register_profile("panojax", deadline=None, max_examples=25,
+                                     derandomize=True, print_blob=True)
+hypothesis.settings.load_profile("panojax")
+
+
+@pytest.fixture(scope="session")
+def stereo_scene():
+  """A synthetic scene at 128x256 seen from the reference camera and from moved cameras."""
+  from panojax.data import synthetic
+
+  translations = {"up24": (0.0, 0.24, 0.0), "down24": (0.0, -0.24, 0.0),
+                  "up40": (0.0, 0.40, 0.0), "right24": (0.24, 0.0, 0.0),
+                  "oblique": (0.15, 0.1, -0.12)}
+  scene = synthetic.make_scene(7, 3)
+  rgb, depth = synthetic.render_scene(scene, 128, 256)
+  views = {k: synthetic.render_scene(scene, 128, 256, t) for k, t in translations.items()}
+  return {"rgb": rgb, "depth": depth, "views": views,
+          "translations": {k: np.array(t, np.float32) for k, t in translations.items()}}
+
+
+def depth_edges(depth, *, rel=0.03, grow=2):
+  """Pixels within `grow` of a depth discontinuity (relative jump > rel), wrap in longitude."""
+  d = np.asarray(depth, np.float64)
+  jump = np.zeros(d.shape, bool)
+  jump[:-1] |= np.abs(d[1:] - d[:-1]) > rel * d[:-1]
+  jump[1:] |= np.abs(d[1:] - d[:-1]) > rel * d[1:]
+  right = np.roll(d, -1, axis=1)
+  jump |= np.abs(right - d) > rel * d
+  jump |= np.roll(np.abs(right - d) > rel * d, 1, axis=1)
+  out = jump.copy()
+  for _ in range(grow):
+    grown = out.copy()
+    grown[1:] |= out[:-1]
+    grown[:-1] |= out[1:]
+    grown |= np.roll(out, 1, axis=1) | np.roll(out, -1, axis=1)
+    out = grown
+  return out
