@@ -57,6 +57,7 @@ def render_view(image, depth, translation, *, tau=0.1, min_weight=0.25):
   z_w = tap_w * jnp.exp(-jnp.where(live, tap_r - nearest[target], 0.0) / tau)
   colours = jnp.broadcast_to(image.reshape(1, h * w, c), (4, h * w, c)).reshape(-1, c)
   payload = jnp.concatenate([colours * z_w[:, None], z_w[:, None], tap_w[:, None]], axis=1)
+  payload = jax.lax.optimization_barrier(payload)
   acc = jax.ops.segment_sum(payload, target, num_segments=h * w).reshape(h, w, c + 2)
   z_total, splat_mass = acc[..., c], acc[..., c + 1]
   mask = (splat_mass >= min_weight).astype(jnp.float32)
@@ -69,8 +70,10 @@ def render_views(image, depth, translations, *, tau=0.1, min_weight=0.25):
   translations = jnp.asarray(translations, jnp.float32)
   if translations.ndim != 2 or translations.shape[-1] != 3:
     raise ValueError(f"translations: expected [M, 3], got {tuple(translations.shape)}")
-  return jax.vmap(lambda t: render_view(image, depth, t, tau=tau, min_weight=min_weight))(
-      translations)
+  # An unrolled loop, not vmap or lax.map: on CPU a batched scatter, or one inside a loop, ran
+  # about twice as slow as M scatters in sequence (bin/bench.py).
+  views = [render_view(image, depth, t, tau=tau, min_weight=min_weight) for t in translations]
+  return jnp.stack([v[0] for v in views]), jnp.stack([v[1] for v in views])
 
 
 def vertical_translations(baselines):

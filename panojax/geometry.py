@@ -8,7 +8,10 @@ Camera frame: x right, y up, z forward; ray r = (cos lat sin lon, sin lat, cos l
 Depth is the Euclidean distance to the camera centre, in metres.
 """
 
+import functools
+
 import jax.numpy as jnp
+import numpy as np
 
 from panojax import sampling, validate
 
@@ -49,27 +52,63 @@ def angles_to_rays(lat, lon):
   return jnp.stack([c * jnp.sin(lon), jnp.sin(lat), c * jnp.cos(lon)], axis=-1)
 
 
+def _atan(t):
+  """Cephes' single-precision arctan: range reduction to |x| <= tan(pi/8), then a polynomial."""
+  a = jnp.abs(t)
+  big = a > 2.414213562373095
+  mid = (a > 0.41421356237309503) & ~big
+  x = jnp.where(big, -1.0 / jnp.where(big, a, 1.0), jnp.where(mid, (a - 1.0) / (a + 1.0), a))
+  base = jnp.where(big, jnp.pi / 2, jnp.where(mid, jnp.pi / 4, 0.0))
+  z = x * x
+  poly = ((((8.05374449538e-2 * z - 1.38776856032e-1) * z + 1.99777106478e-1) * z
+           - 3.33329491539e-1) * z) * x + x
+  return jnp.sign(t) * (base + poly)
+
+
+def atan2(y, x):
+  """arctan2 that vectorises on CPU (XLA's is a scalar libm call, ~20x slower here).
+
+  Same accuracy as XLA's for float32 (max error ~2.5e-7 rad); float64 inputs use jnp.arctan2.
+  """
+  y, x = jnp.asarray(y), jnp.asarray(x)
+  if jnp.result_type(y, x) == jnp.float64:
+    return jnp.arctan2(y, x)
+  base = _atan(y / jnp.where(x == 0, 1.0, x))
+  return jnp.where(x > 0, base,
+                   jnp.where(x < 0, jnp.where(y >= 0, base + jnp.pi, base - jnp.pi),
+                             jnp.sign(y) * (jnp.pi / 2)))
+
+
 def rays_to_angles(xyz):
   """Vectors [..., 3] (any length > 0) -> (lat, lon), lon in (-pi, pi]."""
   x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
-  return jnp.arctan2(y, jnp.hypot(x, z)), jnp.arctan2(x, z)
+  return atan2(y, jnp.sqrt(x * x + z * z)), atan2(x, z)
 
 
+@functools.lru_cache(maxsize=32)
+def _grid_np(height, width):
+  lat = np.pi / 2 - np.pi * (np.arange(height) + 0.5) / height
+  lon = 2 * np.pi * (np.arange(width) + 0.5) / width - np.pi
+  lat, lon = np.meshgrid(lat, lon, indexing="ij")
+  rays = np.stack([np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)], -1)
+  return lat.astype(np.float32), lon.astype(np.float32), rays.astype(np.float32)
+
+
+# The grids are constants of the (static) size, computed once in numpy: inside jit they are
+# embedded, rather than recomputed with XLA's (scalar, slow on CPU) sin and cos on every call.
 def erp_grid(height, width):
   """(lat, lon) of every pixel centre, each [H, W]."""
-  i = jnp.arange(height, dtype=jnp.float32)[:, None]
-  j = jnp.arange(width, dtype=jnp.float32)[None, :]
-  lat, lon = pixel_to_angles(i, j, height, width)
-  return jnp.broadcast_to(lat, (height, width)), jnp.broadcast_to(lon, (height, width))
+  lat, lon, _ = _grid_np(int(height), int(width))
+  return jnp.asarray(lat), jnp.asarray(lon)
 
 
 def erp_rays(height, width):
   """Unit rays of every pixel centre, [H, W, 3]."""
-  return angles_to_rays(*erp_grid(height, width))
+  return jnp.asarray(_grid_np(int(height), int(width))[2])
 
 
 def depth_to_points(depth):
-  """Depth map [H, W] (metres) -> camera-frame points [H, W, 3]; invalid depth 0 gives the origin."""
+  """Depth map [H, W] (metres) -> camera-frame points [H, W, 3]; invalid depth 0 -> origin."""
   validate.check_depth(depth)
   h, w = depth.shape
   return erp_rays(h, w) * depth[..., None]
@@ -79,7 +118,7 @@ def points_to_pixel(points, height, width):
   """Points [..., 3] -> (i, j, radius), continuous pixel coordinates in an ERP of that size."""
   lat, lon = rays_to_angles(points)
   i, j = angles_to_pixel(lat, lon, height, width)
-  return i, j, jnp.linalg.norm(points, axis=-1)
+  return i, j, jnp.sqrt(jnp.sum(points * points, axis=-1))
 
 
 def yaw_roll(image, pixels):

@@ -77,3 +77,24 @@ def sample_rows(image, rows, *, poles="clamp"):
   a = jnp.take(flat, r0 * w + col, axis=0, mode="clip")
   b = jnp.take(flat, r1 * w + col, axis=0, mode="clip")
   return a * wr0[..., None] + b * wr1[..., None]
+
+
+def sample_whole_rows(image, rows, *, poles="clamp"):
+  """Samples whole image rows at continuous positions shared by every column.
+
+  The vertical warp at depth planes shared by all pixels: the source row depends on the
+  reference row and the plane only, so each output row is a blend of two whole input rows (a
+  gather of contiguous rows, whose gradient is a scatter of whole rows: both fast on CPU).
+
+  Args:
+    image: [H, W, C].
+    rows: [..., H] source row for each (stack entry, reference row).
+  Returns:
+    [..., H, W, C].
+  """
+  h = image.shape[0]
+  rows = _as_float(rows)
+  r0, r1, wr0, wr1 = _row_taps(rows, h, poles)
+  a = jnp.take(image, r0, axis=0, mode="clip")
+  b = jnp.take(image, r1, axis=0, mode="clip")
+  return a * wr0[..., None, None] + b * wr1[..., None, None]

@@ -80,13 +80,14 @@ def _inverse(depth):
   return jnp.where(depth > 0, 1.0 / safe, 0.0)
 
 
-def _vertical_source_rows(depth, baseline, mode):
-  """Source rows [..., H, W] for a vertical baseline (scalar metres)."""
-  h, w = depth.shape[-2:]
-  lat, _ = geometry.erp_grid(h, w)
-  rows = jnp.arange(h, dtype=jnp.float32)[:, None]
+def _vertical_source_rows(depth, baseline, mode, lat, rows, h):
+  """Source rows for a vertical baseline (scalar metres).
+
+  `depth`, the latitudes `lat` and the reference `rows` broadcast against each other; `h` is
+  the map height.
+  """
   if mode == "exact":
-    lat_src = jnp.arctan2(depth * jnp.sin(lat) - baseline, depth * jnp.cos(lat))
+    lat_src = geometry.atan2(depth * jnp.sin(lat) - baseline, depth * jnp.cos(lat))
     exact = (jnp.pi / 2 - lat_src) * h / jnp.pi - 0.5
     return jnp.where(depth > 0, exact, rows)
   inv = _inverse(depth)
@@ -115,7 +116,11 @@ def spherical_warp(source, depth, baseline, *, mode="linear", poles="clamp"):
     raise ValueError(f"mode: expected one of {WARP_MODES}, got {mode!r}")
   baseline = jnp.asarray(baseline, jnp.float32)
   if baseline.ndim == 0:
-    return sampling.sample_rows(source, _vertical_source_rows(depth, baseline, mode), poles=poles)
+    h = depth.shape[-2]
+    lat = geometry.erp_grid(h, depth.shape[-1])[0]
+    rows = _vertical_source_rows(depth, baseline, mode, lat,
+                                 jnp.arange(h, dtype=jnp.float32)[:, None], h)
+    return sampling.sample_rows(source, rows, poles=poles)
   if baseline.shape != (3,):
     raise ValueError(f"baseline: expected a scalar or a 3-vector, got shape {baseline.shape}")
   if mode != "exact":
@@ -158,14 +163,25 @@ def variance_cost_volume(ref, sources, baselines, planes, *, mode="linear"):
                      f"got {tuple(baselines.shape)}")
   h, w = ref.shape[:2]
   planes = jnp.asarray(planes, jnp.float32)
-  if planes.ndim == 1:
-    planes = jnp.broadcast_to(planes[:, None, None], (planes.shape[0], h, w))
-  elif planes.ndim != 3 or planes.shape[1:] != (h, w):
+  if planes.ndim not in (1, 3) or (planes.ndim == 3 and planes.shape[1:] != (h, w)):
     raise ValueError(f"planes: expected [D] or [D, {h}, {w}], got {tuple(planes.shape)}")
-  total = jnp.broadcast_to(ref, planes.shape + ref.shape[-1:])
+  if mode not in WARP_MODES:
+    raise ValueError(f"mode: expected one of {WARP_MODES}, got {mode!r}")
+  shared = planes.ndim == 1 and baselines.ndim == 1
+  if not shared and planes.ndim == 1:
+    planes = jnp.broadcast_to(planes[:, None, None], (planes.shape[0], h, w))
+  total = jnp.broadcast_to(ref, (planes.shape[0],) + ref.shape)
   total_sq = total * total
+  lat_rows = geometry.erp_grid(h, w)[0][:, 0][None]                # [1, H]
+  row_index = jnp.arange(h, dtype=jnp.float32)[None]
   for m in range(sources.shape[0]):
-    warped = spherical_warp(sources[m], planes, baselines[m], mode=mode)
+    if shared:
+      # Planes shared by every pixel and a vertical baseline: the shift depends on (plane, row)
+      # only, so whole rows are blended (same values as the per-pixel warp, much faster).
+      rows = _vertical_source_rows(planes[:, None], baselines[m], mode, lat_rows, row_index, h)
+      warped = sampling.sample_whole_rows(sources[m], rows)
+    else:
+      warped = spherical_warp(sources[m], planes, baselines[m], mode=mode)
     total = total + warped
     total_sq = total_sq + warped * warped
   n = sources.shape[0] + 1

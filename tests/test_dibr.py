@@ -98,16 +98,15 @@ def test_small_tau_does_not_underflow():
 def test_render_views_is_vmapped_render_view():
   rng = np.random.default_rng(2)
   image = rng.uniform(size=(16, 32, 3)).astype(np.float32)
-  depth = rng.uniform(1.0, 4.0, (16, 32)).astype(np.float32)
+  lon = np.linspace(-np.pi, np.pi, 32, endpoint=False)
+  depth = np.broadcast_to(2.0 + 0.5 * np.sin(lon), (16, 32)).astype(np.float32)
   ts = dibr.vertical_translations([-0.24, 0.24, 0.4])
-  views, masks = dibr.render_views(image, depth, ts)
+  views, masks = jax.jit(dibr.render_views)(image, depth, ts)
   assert views.shape == (3, 16, 32, 3) and masks.shape == (3, 16, 32)
-  # Rows next to the poles are left out: there longitude is ill-conditioned, and float
-  # rounding that differs between the two compiled forms moves splats visibly.
   for m in range(3):
     v, k = render(image, depth, ts[m])
-    np.testing.assert_allclose(views[m][2:-2], v[2:-2], atol=1e-3)
-    np.testing.assert_allclose(masks[m][2:-2], k[2:-2])
+    np.testing.assert_allclose(views[m], v, atol=1e-4)
+    np.testing.assert_allclose(masks[m], k)
 
 
 def test_gradients_reach_colour_and_depth():

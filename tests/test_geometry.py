@@ -77,7 +77,8 @@ def test_jit_equals_eager_and_vmap_equals_loop():
   rng = np.random.default_rng(1)
   depths = rng.uniform(0.5, 5, (3, H, W)).astype(np.float32)
   eager = np.stack([geometry.depth_to_points(d) for d in depths])
-  np.testing.assert_allclose(jax.vmap(geometry.depth_to_points)(depths), eager, rtol=1e-6, atol=1e-5)
+  batched = jax.vmap(geometry.depth_to_points)(depths)
+  np.testing.assert_allclose(batched, eager, rtol=1e-6, atol=1e-5)
   np.testing.assert_allclose(depth_to_points(depths[0]), eager[0], rtol=1e-6, atol=1e-5)
 
 
@@ -119,3 +120,20 @@ def test_bad_input_names_the_argument():
     geometry.rotate_panorama(np.ones((4, 8, 3), np.float32), jnp.eye(2))
   with pytest.raises(ValueError, match="image.*W == 2H"):
     geometry.rotate_panorama(np.ones((4, 4, 3), np.float32), jnp.eye(3))
+
+
+def test_fast_atan2_matches_numpy_everywhere():
+  rng = np.random.default_rng(5)
+  y = rng.normal(size=4000) * np.exp(rng.uniform(-8, 8, 4000))
+  x = rng.normal(size=4000) * np.exp(rng.uniform(-8, 8, 4000))
+  x[:50], y[50:100] = 0.0, 0.0
+  x[100], y[100] = 0.0, 0.0
+  y32, x32 = np.float32(y), np.float32(x)
+  out = np.asarray(jax.jit(geometry.atan2)(y32, x32), np.float64)
+  np.testing.assert_allclose(out, np.arctan2(y32.astype(np.float64), x32.astype(np.float64)),
+                             atol=4e-7)
+  g = jax.grad(lambda a, b: geometry.atan2(a, b).sum(), argnums=(0, 1))(y32[200:300], x32[200:300])
+  xs, ys = x32[200:300].astype(np.float64), y32[200:300].astype(np.float64)
+  r2 = xs**2 + ys**2
+  np.testing.assert_allclose(g[0], xs / r2, rtol=1e-4, atol=1e-6 * np.abs(xs / r2).max())
+  np.testing.assert_allclose(g[1], -ys / r2, rtol=1e-4, atol=1e-6 * np.abs(ys / r2).max())

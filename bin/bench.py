@@ -1,0 +1,38 @@
+#!/usr/bin/env python
+"""Benchmarks: writes bench.json and bench.md (a Markdown table) and prints the table.
+
+  python bin/bench.py                      # every suite
+  python bin/bench.py --suite foundation   # one suite (repeatable flag)
+"""
+
+import argparse
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from panojax import benchmark  # noqa: E402
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--suite", action="append", choices=sorted(benchmark.SUITES),
+                      help="suite to run (default: all)")
+  parser.add_argument("--out", default=".", help="folder for bench.json and bench.md")
+  args = parser.parse_args()
+  results = [benchmark.matmul_peak()]
+  for name in args.suite or list(benchmark.SUITES):
+    print(f"running suite {name} ...", flush=True)
+    results += benchmark.SUITES[name]()
+  env = benchmark.environment()
+  out = pathlib.Path(args.out)
+  out.mkdir(parents=True, exist_ok=True)
+  (out / "bench.json").write_text(benchmark.to_json(results, env))
+  table = benchmark.to_markdown(results, env)
+  (out / "bench.md").write_text(table)
+  print(table)
+
+
+if __name__ == "__main__":
+  main()

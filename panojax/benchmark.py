@@ -1,0 +1,127 @@
+"""Benchmark helpers and suites behind `bin/bench.py` (wall time after warm-up, compile time,
+XLA's FLOP count and memory estimate). Times are medians; compare ratios within one run."""
+
+import dataclasses
+import json
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@dataclasses.dataclass
+class Result:
+  name: str
+  ms: float                       # median wall time of one call after warm-up
+  compile_s: float | None = None
+  gflop: float | None = None      # XLA cost analysis
+  peak_mb: float | None = None    # XLA memory analysis: arguments + outputs + temporaries
+  extra: dict = dataclasses.field(default_factory=dict)
+
+  @property
+  def gflops(self):
+    return None if self.gflop is None else self.gflop / (self.ms / 1e3)
+
+
+def _block(x):
+  return jax.tree.map(lambda a: a.block_until_ready() if hasattr(a, "block_until_ready") else a, x)
+
+
+def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, **extra):
+  """Compiles `jax.jit(fn)` for `args`, then times it; returns a `Result`."""
+  jitted = jax.jit(fn)
+  t0 = time.perf_counter()
+  compiled = jitted.lower(*args).compile()
+  compile_s = time.perf_counter() - t0
+  gflop = peak = None
+  try:
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    gflop = float(cost.get("flops", 0.0)) / 1e9 or None
+  except Exception:  # noqa: BLE001 - cost analysis is best effort on some backends
+    pass
+  try:
+    mem = compiled.memory_analysis()
+    peak = (mem.argument_size_in_bytes + mem.output_size_in_bytes
+            + mem.temp_size_in_bytes) / 2**20
+  except Exception:  # noqa: BLE001
+    pass
+  for _ in range(warmup):
+    _block(compiled(*args))
+  times = []
+  start = time.perf_counter()
+  while len(times) < repeat or (time.perf_counter() - start < min_time and len(times) < 100):
+    t = time.perf_counter()
+    _block(compiled(*args))
+    times.append(time.perf_counter() - t)
+  return Result(name, 1e3 * float(np.median(times)), compile_s, gflop, peak, extra)
+
+
+def matmul_peak(n=2048):
+  """The practical float32 peak: a large matmul, GFLOP/s."""
+  a = jnp.ones((n, n), jnp.float32)
+  r = time_jitted(f"matmul {n}x{n} f32", lambda x, y: x @ y, a, a)
+  r.gflop = 2 * n**3 / 1e9
+  return r
+
+
+def foundation_suite():
+  """DIBR (3 views) and the variance cost volume (issue 2 targets)."""
+  from panojax import dibr, swl
+
+  out = []
+  ts = dibr.vertical_translations([-0.24, 0.24, 0.4])
+  rng = np.random.default_rng(0)
+  for h in (256, 512):
+    image = jnp.asarray(rng.uniform(size=(h, 2 * h, 3)), jnp.float32)
+    depth = jnp.asarray(rng.uniform(0.5, 8.0, (h, 2 * h)), jnp.float32)
+    fwd = lambda im, d: dibr.render_views(im, d, ts)
+    out.append(time_jitted(f"render_views 3 views {h}x{2 * h} fwd", fwd, image, depth))
+    loss = lambda im, d: jnp.sum(dibr.render_views(im, d, ts)[0] ** 2)
+    out.append(time_jitted(f"render_views 3 views {h}x{2 * h} fwd+bwd",
+                           jax.grad(loss, argnums=(0, 1)), image, depth))
+  h, w, d, c = 64, 128, 48, 32
+  ref = jnp.asarray(rng.normal(size=(h, w, c)), jnp.float32)
+  src = jnp.asarray(rng.normal(size=(3, h, w, c)), jnp.float32)
+  baselines = jnp.asarray([-0.24, 0.24, 0.4], jnp.float32)
+  planes = swl.hypothesis_planes(0.2, 8.0, d)
+  for mode in ("linear", "exact"):
+    vol = lambda r, s, m=mode: swl.variance_cost_volume(r, s, baselines, planes, mode=m)
+    out.append(time_jitted(f"variance_cost_volume {h}x{w}x{d}x{c} M=3 {mode} fwd", vol, ref, src))
+    vloss = lambda r, s, m=mode: jnp.sum(swl.variance_cost_volume(r, s, baselines, planes,
+                                                                   mode=m) ** 2)
+    out.append(time_jitted(f"variance_cost_volume {h}x{w}x{d}x{c} M=3 {mode} fwd+bwd",
+                           jax.grad(vloss, argnums=(0, 1)), ref, src))
+  return out
+
+
+SUITES = {"foundation": foundation_suite}
+
+
+def environment():
+  dev = jax.devices()[0]
+  return {"jax": jax.__version__, "backend": jax.default_backend(),
+          "device": getattr(dev, "device_kind", str(dev)), "devices": jax.device_count(),
+          "machine": platform.machine(), "python": platform.python_version()}
+
+
+def _fmt(x, spec):
+  return "" if x is None else format(x, spec)
+
+
+def to_markdown(results, env):
+  lines = [f"Environment: {json.dumps(env)}", "",
+           "| benchmark | ms | compile s | GFLOP | GFLOP/s | peak MB | notes |",
+           "|---|---:|---:|---:|---:|---:|---|"]
+  for r in results:
+    notes = ", ".join(f"{k}={v}" for k, v in r.extra.items())
+    lines.append(f"| {r.name} | {r.ms:.1f} | {_fmt(r.compile_s, '.2f')} | {_fmt(r.gflop, '.2f')} "
+                 f"| {_fmt(r.gflops, '.1f')} | {_fmt(r.peak_mb, '.0f')} | {notes} |")
+  return "\n".join(lines) + "\n"
+
+
+def to_json(results, env):
+  rows = [{**dataclasses.asdict(r), "gflops": r.gflops} for r in results]
+  return json.dumps({"environment": env, "results": rows}, indent=2)

@@ -1,0 +1,71 @@
+"""Pictures: colour-mapped depth, error maps and labelled panels (RGB uint8 arrays)."""
+
+import numpy as np
+
+from panojax import io
+
+
+def colorize_depth(depth, *, vmin=None, vmax=None, cmap="turbo", mask=None):
+  """Depth [H, W] metres -> RGB uint8 [H, W, 3]; near is warm for turbo. Invalid = black."""
+  d = np.asarray(depth, np.float32)
+  valid = np.isfinite(d) & (d > 0) if mask is None else np.asarray(mask, bool)
+  if vmin is None or vmax is None:
+    vals = d[valid]
+    lo, hi = (np.percentile(vals, [1, 99]) if vals.size else (0.0, 1.0))
+    vmin = lo if vmin is None else vmin
+    vmax = hi if vmax is None else vmax
+  t = np.clip((d - vmin) / max(vmax - vmin, 1e-6), 0, 1)
+  rgb = io.apply_colormap(np.round((1 - t) * 255).astype(np.uint8), cmap)
+  rgb[~valid] = 0
+  return rgb
+
+
+def colorize_error(error, *, vmax=None, mask=None):
+  """Absolute error [H, W] -> RGB uint8 (inferno, bright = large); masked-out pixels black."""
+  e = np.abs(np.asarray(error, np.float32))
+  valid = np.isfinite(e) if mask is None else np.asarray(mask, bool)
+  if vmax is None:
+    vmax = float(np.percentile(e[valid], 99)) if valid.any() else 1.0
+  rgb = io.apply_colormap(np.round(np.clip(e / max(vmax, 1e-6), 0, 1) * 255).astype(np.uint8),
+                          "inferno")
+  rgb[~valid] = 0
+  return rgb
+
+
+def to_u8(rgb):
+  rgb = np.asarray(rgb)
+  if rgb.dtype == np.uint8:
+    return rgb.copy()
+  return np.clip(np.round(np.nan_to_num(rgb) * 255), 0, 255).astype(np.uint8)
+
+
+def colour_bar(height, width, vmin, vmax, cmap="turbo"):
+  """A vertical colour bar [height, width, 3] labelled with its range in metres."""
+  ramp = np.linspace(255, 0, height, dtype=np.float32)[:, None].repeat(width // 2, 1)
+  bar = np.zeros((height, width, 3), np.uint8)
+  bar[:, : width // 2] = io.apply_colormap(np.round(255 - ramp).astype(np.uint8), cmap)
+  io.put_text(bar, f"{vmin:.2f}m", (width // 2 + 2, 14), 0.4)
+  io.put_text(bar, f"{vmax:.2f}m", (width // 2 + 2, height - 6), 0.4)
+  return bar
+
+
+def panel(tiles, *, columns=None, label=True):
+  """Labelled grid of (title, RGB image) tiles, all resized to the first tile's size."""
+  if not tiles:
+    raise ValueError("tiles: need at least one (title, image)")
+  h, w = np.shape(tiles[0][1])[:2]
+  cells = []
+  for title, image in tiles:
+    im = to_u8(image)
+    if im.ndim == 2:
+      im = np.repeat(im[..., None], 3, -1)
+    if im.shape[:2] != (h, w):
+      im = io.resize(im, h, w, nearest=True)
+    if label and title:
+      io.put_text(im, title, (6, 18))
+    cells.append(im)
+  columns = columns or len(cells)
+  while len(cells) % columns:
+    cells.append(np.zeros_like(cells[0]))
+  rows = [np.concatenate(cells[i:i + columns], axis=1) for i in range(0, len(cells), columns)]
+  return np.concatenate(rows, axis=0)
