@@ -133,3 +133,16 @@ def test_bad_input():
     dibr.render_view(np.zeros((8, 8, 3)), np.ones((8, 8), np.float32), np.zeros(3))
   with pytest.raises(ValueError, match="translations"):
     dibr.render_views(image, np.ones((8, 16), np.float32), np.zeros(3))
+
+
+def test_yaw_roll_equivariance_on_smooth_depth():
+  rng = np.random.default_rng(4)
+  image = rng.uniform(size=(32, 64, 3)).astype(np.float32)
+  lat = np.linspace(1.5, -1.5, 32)[:, None]
+  lon = np.linspace(-np.pi, np.pi, 64, endpoint=False)[None]
+  depth = (2.0 + 0.5 * np.sin(2 * lon) * np.cos(lat) + 0 * lat).astype(np.float32)
+  t = np.float32([0.0, 0.24, 0.0])
+  a, ma = render(image, depth, t)
+  b, mb = render(np.roll(image, 16, 1), np.roll(depth, 16, 1), t)
+  np.testing.assert_allclose(np.roll(a, 16, 1), b, atol=1e-4)
+  np.testing.assert_allclose(np.roll(ma, 16, 1), mb)

@@ -1,0 +1,53 @@
+"""berHu with validity masks, and the two-stage total loss (paper section 4.3)."""
+
+import jax
+import jax.numpy as jnp
+
+
+def valid_mask(gt, d_min, d_max, mask=None):
+  """Pixels that supervise: d_min < gt <= d_max (and the reader's mask)."""
+  valid = (gt > d_min) & (gt <= d_max)
+  return valid if mask is None else valid & mask.astype(bool)
+
+
+def berhu(pred, gt, valid):
+  """Reverse Huber over the valid pixels of the batch (Laina et al. 2016).
+
+  c = 0.2 max |e| over the valid pixels, without gradient through c:
+  |e| for |e| <= c, (e^2 + c^2) / (2c) beyond. Mean over valid pixels (0 if there are none).
+  """
+  valid = valid.astype(pred.dtype)
+  err = jnp.abs(pred - gt) * valid
+  c = jax.lax.stop_gradient(0.2 * jnp.max(err))
+  c = jnp.maximum(c, 1e-6)
+  per_pixel = jnp.where(err <= c, err, (err * err + c * c) / (2 * c)) * valid
+  return jnp.sum(per_pixel) / jnp.maximum(jnp.sum(valid), 1.0)
+
+
+def total_loss(outputs, gt, valid, *, coarse_weight=1.0, stereo_weight=0.02,
+               level_weights=(1.0, 1.0, 1.0), intermediate_weights=(0.5, 0.7, 1.0),
+               refine_weight=1.0):
+  """omega1 L_coarse + omega2 sum_l lambda_l sum_k mu_k L_berHu(level l, hourglass k).
+
+  The hourglass weights mu are applied to the last len(mu) intermediate outputs of a level
+  (PSMNet's 0.5 / 0.7 / 1.0); a level with one hourglass uses the last weight only.
+  Returns (loss, dict of the terms).
+  """
+  terms = {}
+  loss = 0.0
+  if "coarse" in outputs:
+    terms["coarse"] = berhu(outputs["coarse"], gt, valid)
+    loss = loss + coarse_weight * terms["coarse"]
+  if "levels" in outputs:
+    stereo = 0.0
+    for l, inter in enumerate(outputs["intermediates"]):
+      mus = intermediate_weights[-len(inter):]
+      level = sum(mu * berhu(d, gt, valid) for mu, d in zip(mus, inter, strict=True))
+      terms[f"level{l + 1}"] = berhu(inter[-1], gt, valid)
+      stereo = stereo + level_weights[l] * level
+    terms["stereo"] = stereo
+    loss = loss + stereo_weight * stereo
+  elif "coarse" in outputs and outputs["depth"] is not outputs["coarse"]:
+    terms["refined"] = berhu(outputs["depth"], gt, valid)
+    loss = loss + refine_weight * terms["refined"]
+  return loss, terms

@@ -1,0 +1,1 @@
+"""Flax NNX networks: the coarse CoordNet, the spherical cascade stereo net, PanoDepth."""

@@ -1,0 +1,250 @@
+"""Building blocks shared by the networks (Flax NNX, channels-last).
+
+Padding follows the sphere: horizontally the panorama wraps around the seam (circular
+padding), vertically it does not (zeros). 3D convolutions on cost volumes [B, D, H, W, C] wrap
+in W too, and zero-pad D and H.
+
+3D convolutions dispatch to the fastest exact formulation for the backend (DESIGN.md section 6):
+on CPU, XLA's native conv3d runs far below its 2D-conv throughput and its strided transposed
+conv3d is slower still, so there a 3D convolution is a sum of 2D convolutions over the depth
+taps, and the x2 transposed convolution is its sub-pixel (phase) decomposition. Both equal the
+plain `lax.conv_general_dilated` form (tests check values and gradients); on GPU/TPU the plain
+form is used.
+"""
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+_HE = jax.nn.initializers.he_normal()
+_DN2 = ("NHWC", "HWIO", "NHWC")
+_DN3 = ("NDHWC", "DHWIO", "NDHWC")
+
+
+def default_impl():
+  """"taps" (sums of 2D convolutions) on CPU, "xla" (native 3D ops) elsewhere."""
+  return "taps" if jax.default_backend() == "cpu" else "xla"
+
+
+def pad_erp(x, pad_h, pad_w):
+  """Pads [..., H, W, C]: zeros above/below, wrap-around left/right (pad_w <= W)."""
+  if pad_w:
+    x = jnp.concatenate([x[..., -pad_w:, :], x, x[..., :pad_w, :]], axis=-2)
+  if pad_h:
+    cfg = [(0, 0)] * x.ndim
+    cfg[-3] = (pad_h, pad_h)
+    x = jnp.pad(x, cfg)
+  return x
+
+
+def pad_depth(x, before, after):
+  """Zero-pads the D axis of [B, D, H, W, C]."""
+  return jnp.pad(x, ((0, 0), (before, after), (0, 0), (0, 0), (0, 0)))
+
+
+def conv2d(x, kernel, *, stride=1, dilation=1):
+  """VALID 2D convolution of [B, H, W, Cin] with [kh, kw, Cin, Cout]."""
+  return jax.lax.conv_general_dilated(x, kernel, (stride, stride), "VALID",
+                                      rhs_dilation=(dilation, dilation),
+                                      dimension_numbers=_DN2)
+
+
+def conv3d_valid(x, kernel, *, stride=(1, 1, 1), impl=None):
+  """VALID 3D convolution of [B, D, H, W, Cin] with [kd, kh, kw, Cin, Cout].
+
+  impl="xla" is `lax.conv_general_dilated`; impl="taps" sums one 2D convolution per depth tap
+  over the depth-strided slices (exact, several times faster on CPU).
+  """
+  impl = impl or default_impl()
+  if impl == "xla":
+    return jax.lax.conv_general_dilated(x, kernel, stride, "VALID", dimension_numbers=_DN3)
+  if impl != "taps":
+    raise ValueError(f"impl: expected 'taps' or 'xla', got {impl!r}")
+  b, d, h, w, c = x.shape
+  kd = kernel.shape[0]
+  sd = stride[0]
+  out_d = (d - kd) // sd + 1
+  total = None
+  for k in range(kd):
+    sl = x[:, k: k + sd * (out_d - 1) + 1: sd]                     # [B, out_d, H, W, C]
+    y = jax.lax.conv_general_dilated(sl.reshape(b * out_d, h, w, c), kernel[k], stride[1:],
+                                     "VALID", dimension_numbers=_DN2)
+    total = y if total is None else total + y
+  return total.reshape((b, out_d) + total.shape[1:])
+
+
+# Transposed x2 convolution (kernel 3, padding 1, output padding 1, as PSMNet's decoder):
+# per axis, y[2i] = x[i] w[1] and y[2i + 1] = x[i] w[2] + x[i + 1] w[0] (x[L] = the padding).
+# (phase, tap offset) -> kernel index; (0, 1) uses no tap.
+_PHASE_TAP = {(0, 0): 1, (1, 0): 2, (1, 1): 0}
+
+
+def _pad_end(x):
+  """One element of padding after the end of D (zeros), H (zeros) and W (wrap-around)."""
+  x = jnp.concatenate([x, x[:, :, :, :1]], axis=3)
+  return jnp.pad(x, ((0, 0), (0, 1), (0, 1), (0, 0), (0, 0)))
+
+
+def conv_transpose3d_x2(x, kernel, *, impl=None):
+  """Stride-2 transposed 3D convolution doubling D, H and W of [B, D, H, W, Cin].
+
+  Args:
+    x: [B, D, H, W, Cin].
+    kernel: [3, 3, 3, Cin, Cout] in the forward-convolution orientation of the transpose.
+    impl: "xla" (input-dilated convolution) or "taps" (sub-pixel phases: the H/W phases are one
+      2x2 convolution with 4 Cout outputs, the D phases one or two depth taps of it).
+  Returns:
+    [B, 2D, 2H, 2W, Cout].
+  """
+  impl = impl or default_impl()
+  b, d, h, w, cin = x.shape
+  cout = kernel.shape[-1]
+  xp = _pad_end(x)
+  if impl == "xla":
+    flipped = kernel[::-1, ::-1, ::-1]
+    y = jax.lax.conv_general_dilated(xp, flipped, (1, 1, 1), [(1, 1)] * 3,
+                                     lhs_dilation=(2, 2, 2), dimension_numbers=_DN3)
+    return y[:, : 2 * d, : 2 * h, : 2 * w]
+  if impl != "taps":
+    raise ValueError(f"impl: expected 'taps' or 'xla', got {impl!r}")
+
+  def subpixel_kernel(kd):
+    """[2, 2, Cin, 4 Cout]: the four (ph, pw) phases of depth tap kd as 2x2 kernels."""
+    k = jnp.zeros((2, 2, cin, 2, 2, cout), kernel.dtype)
+    for (ph, oh), ih in _PHASE_TAP.items():
+      for (pw, ow), iw in _PHASE_TAP.items():
+        k = k.at[oh, ow, :, ph, pw, :].set(kernel[kd, ih, iw])
+    return k.reshape(2, 2, cin, 4 * cout)
+
+  phases = []
+  for pd in (0, 1):
+    total = None
+    for (p, od), kd in _PHASE_TAP.items():
+      if p != pd:
+        continue
+      sl = xp[:, od: od + d].reshape(b * d, h + 1, w + 1, cin)
+      y = conv2d(sl, subpixel_kernel(kd))
+      total = y if total is None else total + y
+    phases.append(total.reshape(b, d, h, w, 2, 2, cout))
+  y = jnp.stack(phases, axis=2)                                    # [B, D, 2, H, W, 2, 2, C]
+  y = jnp.transpose(y, (0, 1, 2, 3, 5, 4, 6, 7))                   # [B, D, 2, H, 2, W, 2, C]
+  return y.reshape(b, 2 * d, 2 * h, 2 * w, cout)
+
+
+class Conv2d(nnx.Module):
+  """2D convolution with ERP padding ("same" output size, divided by the stride)."""
+
+  def __init__(self, cin, cout, kernel=3, *, stride=1, dilation=1, use_bias=False,
+               kernel_init=_HE, rngs: nnx.Rngs):
+    self.kernel = nnx.Param(kernel_init(rngs.params(), (kernel, kernel, cin, cout)))
+    self.bias = nnx.Param(jnp.zeros((cout,))) if use_bias else None
+    self.stride, self.dilation = stride, dilation
+    self.pad = dilation * (kernel - 1) // 2
+
+  def __call__(self, x):
+    y = conv2d(pad_erp(x, self.pad, self.pad), self.kernel[...], stride=self.stride,
+               dilation=self.dilation)
+    return y if self.bias is None else y + self.bias[...]
+
+
+class ConvBN(nnx.Module):
+  """Conv2d + BatchNorm (+ ReLU)."""
+
+  def __init__(self, cin, cout, kernel=3, *, stride=1, dilation=1, relu=True, rngs: nnx.Rngs):
+    self.conv = Conv2d(cin, cout, kernel, stride=stride, dilation=dilation, rngs=rngs)
+    self.bn = nnx.BatchNorm(cout, momentum=0.9, rngs=rngs)
+    self.relu = relu
+
+  def __call__(self, x):
+    y = self.bn(self.conv(x))
+    return jax.nn.relu(y) if self.relu else y
+
+
+class Conv3d(nnx.Module):
+  """3x3x3 convolution of cost volumes [B, D, H, W, C], stride 1 or 2, ERP padding."""
+
+  def __init__(self, cin, cout, *, stride=1, use_bias=False, impl=None, rngs: nnx.Rngs):
+    self.kernel = nnx.Param(_HE(rngs.params(), (3, 3, 3, cin, cout)))
+    self.bias = nnx.Param(jnp.zeros((cout,))) if use_bias else None
+    self.stride, self.impl = stride, impl
+
+  def __call__(self, x):
+    x = pad_depth(pad_erp(x, 1, 1), 1, 1)
+    y = conv3d_valid(x, self.kernel[...], stride=(self.stride,) * 3, impl=self.impl)
+    return y if self.bias is None else y + self.bias[...]
+
+
+class ConvTranspose3d(nnx.Module):
+  """x2 transposed 3x3x3 convolution of cost volumes (PSMNet's hourglass decoder)."""
+
+  def __init__(self, cin, cout, *, impl=None, rngs: nnx.Rngs):
+    self.kernel = nnx.Param(_HE(rngs.params(), (3, 3, 3, cin, cout)))
+    self.impl = impl
+
+  def __call__(self, x):
+    return conv_transpose3d_x2(x, self.kernel[...], impl=self.impl)
+
+
+class Conv3dBN(nnx.Module):
+  def __init__(self, cin, cout, *, stride=1, relu=True, impl=None, rngs: nnx.Rngs):
+    self.conv = Conv3d(cin, cout, stride=stride, impl=impl, rngs=rngs)
+    self.bn = nnx.BatchNorm(cout, momentum=0.9, rngs=rngs)
+    self.relu = relu
+
+  def __call__(self, x):
+    y = self.bn(self.conv(x))
+    return jax.nn.relu(y) if self.relu else y
+
+
+def upsample_bilinear(x, height, width):
+  """Upsamples [B, H, W, C] by an integer factor with half-pixel centres, wrapping in longitude
+  (so the seam columns interpolate with their true neighbours)."""
+  b, h, w, c = x.shape
+  if (h, w) == (height, width):
+    return x
+  if width % w or height % h or width // w != height // h:
+    raise ValueError(f"upsample_bilinear: {h}x{w} -> {height}x{width} is not an integer x-factor")
+  xp = pad_erp(x, 0, 1)
+  scale_w = width / w
+  pad_out = int(round(scale_w))
+  y = jax.image.resize(xp, (b, height, width + 2 * pad_out, c), "linear")
+  return y[:, :, pad_out: pad_out + width]
+
+
+class ASPP(nnx.Module):
+  """Atrous spatial pyramid pooling: 1x1, three dilated 3x3 (6/12/18), image pooling, fuse."""
+
+  def __init__(self, cin, width, cout, dilations=(6, 12, 18), *, rngs: nnx.Rngs):
+    self.branches = nnx.List([ConvBN(cin, width, 1, relu=False, rngs=rngs)] + [
+        ConvBN(cin, width, 3, dilation=d, relu=False, rngs=rngs) for d in dilations])
+    self.pool = ConvBN(cin, width, 1, relu=False, rngs=rngs)
+    self.fuse = ConvBN(width * (len(dilations) + 2), cout, 1, relu=False, rngs=rngs)
+
+  def __call__(self, x):
+    feats = [branch(x) for branch in self.branches]
+    pooled = self.pool(jnp.mean(x, axis=(1, 2), keepdims=True))
+    feats.append(jnp.broadcast_to(pooled, feats[0].shape))
+    return self.fuse(jnp.concatenate(feats, axis=-1))
+
+
+class SPP(nnx.Module):
+  """PSMNet's spatial pyramid pooling: average pools at several scales, conv, upsample."""
+
+  def __init__(self, cin, width, scales=(64, 32, 16, 8), *, rngs: nnx.Rngs):
+    self.scales = scales
+    self.convs = nnx.List([ConvBN(cin, width, 1, rngs=rngs) for _ in scales])
+
+  def __call__(self, x):
+    b, h, w, c = x.shape
+    out = []
+    for s, conv in zip(self.scales, self.convs, strict=True):
+      # PSMNet pools 64..8-pixel windows of a 1/4-resolution map: clamp to the map's size.
+      kh, kw = max(1, min(s, h)), max(1, min(s, w))
+      pooled = jax.lax.reduce_window(x, 0.0, jax.lax.add, (1, kh, kw, 1), (1, kh, kw, 1),
+                                     "VALID") / (kh * kw)
+      y = conv(pooled)
+      if h % y.shape[1] == 0 and w % y.shape[2] == 0 and h // y.shape[1] == w // y.shape[2]:
+        out.append(upsample_bilinear(y, h, w))      # wraps at the seam
+      else:
+        out.append(jax.image.resize(y, (b, h, w, y.shape[-1]), "linear"))
+    return out

@@ -1,0 +1,237 @@
+"""The multi-view spherical stereo network (paper section 4.2 and appendix): PSMNet features
+with SPP, shared over the M + 1 views; per cascade level an SWL cost volume (variance over the
+views), PSMNet's stacked 3D hourglass and softmax regression in inverse depth.
+
+Levels run coarse to fine at 1/4, 1/2 and full resolution (an FPN-style upsampling path gives
+the finer features). Level 1 sweeps `planes[0]` hypothesis planes over [d_min, d_max]; level
+l > 1 re-centres `planes[l-1]` per-pixel planes on the previous level's (upsampled,
+stop-gradient) depth with `swl.cascade_planes`, at an inverse-depth interval of
+`interval_ratio[l-2]` times level 1's plane spacing.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+from flax import nnx
+
+from panojax import swl
+from panojax.models import layers
+
+
+def paper_config():
+  """PSMNet's layer settings, two levels with D1 = 48, D2 = 24 (paper section 5.2)."""
+  c = ml_collections.ConfigDict()
+  c.width = 32                    # PSMNet's firstconv width; layers use 1x, 2x, 4x
+  c.blocks = (3, 16, 3, 3)        # BasicBlocks in layer1..layer4
+  c.feature_channels = (32, 16, 8)  # cost-volume features at levels 1, 2, 3
+  c.spp_scales = (64, 32, 16, 8)
+  c.volume_channels = (32, 16, 8)   # 3D aggregation width per level
+  c.hourglasses = (3, 3, 3)       # stacked hourglasses per level (PSMNet: 3)
+  c.planes = (48, 24)             # D_l; len = number of levels (1 to 3)
+  c.interval_ratio = (0.5, 0.25)  # level l > 1 interval / level-1 spacing (inverse depth)
+  c.plane_mode = "inverse"        # inverse | uniform | random (level 1)
+  c.plane_seed = 0                # for plane_mode = random
+  c.warp = "linear"               # linear | exact | disparity
+  c.d_min = 0.2
+  c.d_max = 8.0
+  return c
+
+
+class BasicBlock(nnx.Module):
+  """PSMNet's residual block: convbn-relu, convbn, + (projected) input; no ReLU after the sum."""
+
+  def __init__(self, cin, cout, *, stride=1, dilation=1, rngs: nnx.Rngs):
+    self.a = layers.ConvBN(cin, cout, 3, stride=stride, dilation=dilation, rngs=rngs)
+    self.b = layers.ConvBN(cout, cout, 3, dilation=dilation, relu=False, rngs=rngs)
+    self.proj = (layers.ConvBN(cin, cout, 1, stride=stride, relu=False, rngs=rngs)
+                 if stride != 1 or cin != cout else None)
+
+  def __call__(self, x):
+    skip = x if self.proj is None else self.proj(x)
+    return self.b(self.a(x)) + skip
+
+
+class FeatureExtractor(nnx.Module):
+  """PSMNet feature extraction with SPP, and an FPN path to 1/2 and full resolution.
+
+  [B, H, W, 3] -> list of per-level features, level 1 at 1/4 resolution, level 2 at 1/2,
+  level 3 at full resolution.
+  """
+
+  def __init__(self, c, num_levels, *, rngs: nnx.Rngs):
+    w = c.width
+    self.num_levels = num_levels
+    self.first = nnx.List([layers.ConvBN(3, w, 3, stride=2, rngs=rngs),
+                           layers.ConvBN(w, w, 3, rngs=rngs), layers.ConvBN(w, w, 3, rngs=rngs)])
+
+    def stage(cin, cout, n, stride=1, dilation=1):
+      return nnx.List([BasicBlock(cin if i == 0 else cout, cout, stride=stride if i == 0 else 1,
+                                  dilation=dilation, rngs=rngs) for i in range(n)])
+
+    self.layer1 = stage(w, w, c.blocks[0])
+    self.layer2 = stage(w, 2 * w, c.blocks[1], stride=2)
+    self.layer3 = stage(2 * w, 4 * w, c.blocks[2])
+    self.layer4 = stage(4 * w, 4 * w, c.blocks[3], dilation=2)
+    spp_width = w
+    self.spp = layers.SPP(4 * w, spp_width, tuple(c.spp_scales), rngs=rngs)
+    cat = 2 * w + 4 * w + spp_width * len(c.spp_scales)
+    self.last = layers.ConvBN(cat, 4 * w, 3, rngs=rngs)
+    self.out1 = layers.Conv2d(4 * w, c.feature_channels[0], 1, rngs=rngs)
+    if num_levels >= 2:
+      self.lateral2 = layers.Conv2d(w, c.feature_channels[0], 1, rngs=rngs)
+      self.out2 = layers.ConvBN(c.feature_channels[0], c.feature_channels[1], 3, rngs=rngs)
+    if num_levels >= 3:
+      self.stem3 = layers.ConvBN(3, c.feature_channels[1], 3, rngs=rngs)
+      self.out3 = layers.ConvBN(c.feature_channels[1], c.feature_channels[2], 3, rngs=rngs)
+
+  def __call__(self, x):
+    image = (x - 0.5) / 0.25
+    y = image
+    for conv in self.first:
+      y = conv(y)
+    for block in self.layer1:
+      y = block(y)
+    half = y
+    for block in self.layer2:
+      y = block(y)
+    raw = y
+    for block in self.layer3:
+      y = block(y)
+    for block in self.layer4:
+      y = block(y)
+    y = jnp.concatenate([raw, y, *self.spp(y)], axis=-1)
+    f1 = self.out1(self.last(y))
+    feats = [f1]
+    if self.num_levels >= 2:
+      b, h, w, _ = half.shape
+      up = layers.upsample_bilinear(f1, h, w) + self.lateral2(half)
+      feats.append(self.out2(up))
+    if self.num_levels >= 3:
+      b, h, w, _ = image.shape
+      up = layers.upsample_bilinear(feats[1], h, w) + self.stem3(image)
+      feats.append(self.out3(up))
+    return feats
+
+
+class Hourglass(nnx.Module):
+  """PSMNet's 3D hourglass (with its pre/post connections between stacked hourglasses)."""
+
+  def __init__(self, c, *, impl=None, rngs: nnx.Rngs):
+    self.conv1 = layers.Conv3dBN(c, 2 * c, stride=2, impl=impl, rngs=rngs)
+    self.conv2 = layers.Conv3dBN(2 * c, 2 * c, relu=False, impl=impl, rngs=rngs)
+    self.conv3 = layers.Conv3dBN(2 * c, 2 * c, stride=2, impl=impl, rngs=rngs)
+    self.conv4 = layers.Conv3dBN(2 * c, 2 * c, impl=impl, rngs=rngs)
+    self.conv5 = layers.ConvTranspose3d(2 * c, 2 * c, impl=impl, rngs=rngs)
+    self.bn5 = nnx.BatchNorm(2 * c, momentum=0.9, rngs=rngs)
+    self.conv6 = layers.ConvTranspose3d(2 * c, c, impl=impl, rngs=rngs)
+    self.bn6 = nnx.BatchNorm(c, momentum=0.9, rngs=rngs)
+
+  def __call__(self, x, presqu=None, postsqu=None):
+    out = self.conv2(self.conv1(x))
+    pre = jax.nn.relu(out + postsqu) if postsqu is not None else jax.nn.relu(out)
+    out = self.conv4(self.conv3(pre))
+    up = self.bn5(self.conv5(out))
+    post = jax.nn.relu(up + (presqu if presqu is not None else pre))
+    return self.bn6(self.conv6(post)), pre, post
+
+
+class Aggregation(nnx.Module):
+  """PSMNet stacked hourglass: cost volume [B, D, h, w, C] -> list of logits [B, D, h, w]."""
+
+  def __init__(self, cin, c, num_hourglasses, *, impl=None, rngs: nnx.Rngs):
+    self.dres0 = nnx.List([layers.Conv3dBN(cin, c, impl=impl, rngs=rngs),
+                           layers.Conv3dBN(c, c, impl=impl, rngs=rngs)])
+    self.dres1 = nnx.List([layers.Conv3dBN(c, c, impl=impl, rngs=rngs),
+                           layers.Conv3dBN(c, c, relu=False, impl=impl, rngs=rngs)])
+    self.hourglasses = nnx.List([Hourglass(c, impl=impl, rngs=rngs)
+                                 for _ in range(num_hourglasses)])
+    self.heads = nnx.List([nnx.List([layers.Conv3dBN(c, c, impl=impl, rngs=rngs),
+                                     layers.Conv3d(c, 1, use_bias=True, impl=impl, rngs=rngs)])
+                           for _ in range(num_hourglasses)])
+
+  def __call__(self, volume):
+    cost0 = self.dres0[1](self.dres0[0](volume))
+    cost0 = self.dres1[1](self.dres1[0](cost0)) + cost0
+    logits, out, pre, post, total = [], cost0, None, None, None
+    for i, (hg, head) in enumerate(zip(self.hourglasses, self.heads, strict=True)):
+      out, pre_i, post_i = hg(out, post if i else None, pre if i else None)
+      out = out + cost0
+      if i == 0:
+        pre, post = pre_i, post_i
+      else:
+        post = post_i
+      cost = head[1](head[0](out))[..., 0]
+      total = cost if total is None else cost + total
+      logits.append(total)
+    return logits
+
+
+class SphericalStereo(nnx.Module):
+  """Reference + M source views -> per-level depths at full resolution.
+
+  Call with images [B, H, W, 3], sources [B, M, H, W, 3] and the sources' baselines: [M]
+  vertical (metres, + = up) or [M, 3] translations (needs warp="exact").
+  """
+
+  def __init__(self, config=None, *, impl=None, rngs: nnx.Rngs):
+    c = config or paper_config()
+    self.config = c
+    self.num_levels = len(c.planes)
+    if not 1 <= self.num_levels <= 3:
+      raise ValueError(f"planes: 1 to 3 cascade levels, got {tuple(c.planes)}")
+    if c.warp not in swl.WARP_MODES:
+      raise ValueError(f"warp: expected one of {swl.WARP_MODES}, got {c.warp!r}")
+    for d in c.planes:
+      if d % 4:
+        raise ValueError(f"planes: each D_l must be divisible by 4 (hourglass), got {d}")
+    self.features = FeatureExtractor(c, self.num_levels, rngs=rngs)
+    self.aggregations = nnx.List([
+        Aggregation(c.feature_channels[l], c.volume_channels[l], c.hourglasses[l], impl=impl,
+                    rngs=rngs) for l in range(self.num_levels)])
+    key = jax.random.key(c.plane_seed)
+    self.level1_planes = nnx.Variable(swl.hypothesis_planes(c.d_min, c.d_max, c.planes[0],
+                                                            c.plane_mode, key=key))
+
+  def __call__(self, images, sources, baselines):
+    c = self.config
+    b, h, w, _ = images.shape
+    m = sources.shape[1]
+    if h % 16 or w != 2 * h:
+      raise ValueError(f"images: stereo needs W == 2H with H divisible by 16, got {h}x{w}")
+    if sources.shape != (b, m, h, w, 3):
+      raise ValueError(f"sources: expected [{b}, M, {h}, {w}, 3], got {sources.shape}")
+    baselines = jnp.asarray(baselines, jnp.float32)
+    if baselines.shape not in ((m,), (m, 3)):
+      raise ValueError(f"baselines: expected [{m}] or [{m}, 3], got {baselines.shape}")
+    if baselines.ndim == 2 and c.warp != "exact":
+      raise ValueError(f"baselines: 3-vector translations need warp='exact', got {c.warp!r}")
+    feats = self.features(jnp.concatenate([images[:, None], sources], 1).reshape(-1, h, w, 3))
+    spacing = (1 / c.d_min - 1 / c.d_max) / (c.planes[0] - 1)
+    volume = functools.partial(swl.variance_cost_volume, mode=c.warp)
+    regress = jax.vmap(swl.regress_depth, in_axes=(0, None))
+    levels, intermediates, prev, probs = [], [], None, None
+    for l in range(self.num_levels):
+      f = feats[l].reshape((b, m + 1) + feats[l].shape[1:])
+      fh, fw = f.shape[2:4]
+      if l == 0:
+        planes = self.level1_planes[...]
+        cost = jax.vmap(volume, in_axes=(0, 0, None, None))(f[:, 0], f[:, 1:], baselines, planes)
+        logits = self.aggregations[l](cost)
+        depths = [regress(lg, planes) for lg in logits]
+      else:
+        prev_up = layers.upsample_bilinear(jax.lax.stop_gradient(prev)[..., None], fh, fw)[..., 0]
+        interval = spacing * c.interval_ratio[l - 1]
+        planes = jax.vmap(lambda p, n=c.planes[l], iv=interval: swl.cascade_planes(
+            p, n, iv, c.d_min, c.d_max))(prev_up)                   # [B, D, fh, fw]
+        cost = jax.vmap(volume, in_axes=(0, 0, None, 0))(f[:, 0], f[:, 1:], baselines, planes)
+        logits = self.aggregations[l](cost)
+        depths = [jax.vmap(swl.regress_depth)(lg, planes) for lg in logits]
+      prev = depths[-1]
+      probs = jax.nn.softmax(logits[-1], axis=1)
+      full = [layers.upsample_bilinear(d[..., None], h, w)[..., 0] for d in depths]
+      levels.append(full[-1])
+      intermediates.append(full)
+    confidence = layers.upsample_bilinear(jnp.max(probs, axis=1)[..., None], h, w)[..., 0]
+    return {"levels": levels, "intermediates": intermediates, "confidence": confidence}

@@ -1,0 +1,80 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from panojax.models import layers
+
+RNG = np.random.default_rng(0)
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_conv3d_taps_equal_xla(stride):
+  x = jnp.asarray(RNG.normal(size=(2, 8, 8, 16, 3)), jnp.float32)
+  k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, 5)), jnp.float32)
+  xp = layers.pad_depth(layers.pad_erp(x, 1, 1), 1, 1)
+  s = (stride,) * 3
+  f = lambda impl: lambda a, b: layers.conv3d_valid(a, b, stride=s, impl=impl)
+  np.testing.assert_allclose(f("taps")(xp, k), f("xla")(xp, k), rtol=1e-4, atol=1e-4)
+  loss = lambda impl: lambda a, b: jnp.sum(jnp.sin(f(impl)(a, b)))
+  ga = jax.grad(loss("taps"), argnums=(0, 1))(xp, k)
+  gb = jax.grad(loss("xla"), argnums=(0, 1))(xp, k)
+  for a, b in zip(ga, gb, strict=True):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_conv_transpose_phases_equal_xla():
+  x = jnp.asarray(RNG.normal(size=(2, 4, 4, 8, 3)), jnp.float32)
+  k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, 5)), jnp.float32)
+  a = layers.conv_transpose3d_x2(x, k, impl="taps")
+  b = layers.conv_transpose3d_x2(x, k, impl="xla")
+  assert a.shape == (2, 8, 8, 16, 5)
+  np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+  loss = lambda impl: lambda xx, kk: jnp.sum(jnp.sin(layers.conv_transpose3d_x2(xx, kk,
+                                                                                impl=impl)))
+  ga = jax.grad(loss("taps"), argnums=(0, 1))(x, k)
+  gb = jax.grad(loss("xla"), argnums=(0, 1))(x, k)
+  for u, v in zip(ga, gb, strict=True):
+    np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-4)
+
+
+def test_conv_transpose_is_the_transpose_of_a_strided_conv():
+  # <conv_s2(y), x> == <y, convT(x)> with the same kernel (zero padding in D and H, wrap in W).
+  y = jnp.asarray(RNG.normal(size=(1, 8, 8, 16, 3)), jnp.float32)
+  x = jnp.asarray(RNG.normal(size=(1, 4, 4, 8, 5)), jnp.float32)
+  k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, 5)), jnp.float32)
+  fwd = lambda t: layers.conv3d_valid(layers.pad_depth(layers.pad_erp(t, 1, 1), 1, 1), k,
+                                      stride=(2, 2, 2), impl="xla")
+  _, vjp = jax.vjp(fwd, y)
+  kt = jnp.transpose(k, (0, 1, 2, 4, 3))
+  np.testing.assert_allclose(vjp(x)[0], layers.conv_transpose3d_x2(x, kt, impl="taps"),
+                             rtol=1e-4, atol=1e-3)
+
+
+def test_erp_padding_wraps_horizontally_only():
+  x = jnp.arange(2 * 4 * 1, dtype=jnp.float32).reshape(1, 2, 4, 1)
+  p = layers.pad_erp(x, 1, 1)[0, ..., 0]
+  np.testing.assert_array_equal(p[0], 0)
+  np.testing.assert_array_equal(p[1], [3, 0, 1, 2, 3, 0])
+
+
+def test_upsample_wraps_at_the_seam():
+  x = jnp.zeros((1, 2, 4, 1)).at[0, :, 0, 0].set(1.0)
+  y = layers.upsample_bilinear(x, 4, 8)[0, :, :, 0]
+  # Column 0 (the left of the seam) is interpolated with column 3's value, not edge-clamped.
+  np.testing.assert_allclose(y[:, 0], 0.75)
+  np.testing.assert_allclose(y[:, -1], 0.25)
+  with pytest.raises(ValueError, match="integer"):
+    layers.upsample_bilinear(x, 3, 6)
+
+
+def test_modules_run_and_keep_shapes():
+  rngs = nnx.Rngs(0)
+  x = jnp.ones((2, 16, 32, 4))
+  assert layers.ConvBN(4, 8, 3, stride=2, rngs=rngs)(x).shape == (2, 8, 16, 8)
+  assert layers.ASPP(4, 8, 6, (1, 2, 3), rngs=rngs)(x).shape == (2, 16, 32, 6)
+  assert [t.shape for t in layers.SPP(4, 3, (8, 4), rngs=rngs)(x)] == [(2, 16, 32, 3)] * 2
+  v = jnp.ones((1, 8, 8, 16, 4))
+  assert layers.Conv3dBN(4, 6, stride=2, rngs=rngs)(v).shape == (1, 4, 4, 8, 6)
+  assert layers.ConvTranspose3d(4, 6, rngs=rngs)(v).shape == (1, 16, 16, 32, 6)

@@ -1,0 +1,140 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from panojax import dibr, losses
+from panojax.models import coordnet, panodepth, stereo
+
+H, W = 64, 128
+
+
+@pytest.fixture(scope="module")
+def batch():
+  rng = np.random.default_rng(0)
+  images = jnp.asarray(rng.uniform(size=(2, H, W, 3)), jnp.float32)
+  gt = jnp.asarray(rng.uniform(0.5, 6.0, (2, H, W)), jnp.float32)
+  return images, gt
+
+
+def test_paper_parameter_counts():
+  model = nnx.eval_shape(lambda: panodepth.PanoDepth(rngs=nnx.Rngs(0)))
+  coarse = panodepth.num_params(model.coarse)
+  st = panodepth.num_params(model.stereo)
+  print(f"\nparameters: coarse {coarse / 1e6:.2f}M (paper 6.1M), stereo {st / 1e6:.2f}M, "
+        f"total {(coarse + st) / 1e6:.2f}M (paper 16.6M)")
+  assert coarse == 1_680_419
+  assert st == 5_668_470
+  assert panodepth.num_params(model) == coarse + st
+
+
+@pytest.mark.parametrize("mode", panodepth.MODES)
+def test_output_shapes_and_dtypes(batch, mode):
+  images, _ = batch
+  model = panodepth.PanoDepth(panodepth.tiny_config(mode), rngs=nnx.Rngs(0))
+  views = jnp.repeat(images[:, None], 3, axis=1) if mode == "stereo" else None
+  out = model(images, views)
+  assert out["depth"].shape == (2, H, W) and out["depth"].dtype == jnp.float32
+  assert np.all(np.isfinite(np.asarray(out["depth"]))) and np.all(np.asarray(out["depth"]) > 0)
+  if mode != "stereo":
+    assert out["coarse"].shape == (2, H, W)
+  if mode in ("two_stage", "stereo"):
+    assert [d.shape for d in out["levels"]] == [(2, H, W)] * 2
+    assert [len(i) for i in out["intermediates"]] == [1, 1]
+    assert out["confidence"].shape == (2, H, W)
+  if mode == "two_stage":
+    assert out["synth"].shape == (2, 3, H, W, 3) and out["synth_masks"].shape == (2, 3, H, W)
+
+
+def test_coarse_accepts_any_erp_size_and_rejects_others():
+  net = coordnet.CoordNet(panodepth.tiny_config().coarse, rngs=nnx.Rngs(0))
+  for h in (32, 48, 64):
+    assert net(jnp.zeros((1, h, 2 * h, 3))).shape == (1, h, 2 * h)
+  for shape in [(1, 30, 60, 3), (1, 32, 48, 3)]:
+    with pytest.raises(ValueError, match="image.*W == 2H"):
+      net(jnp.zeros(shape))
+  with pytest.raises(ValueError, match="channels"):
+    net(jnp.zeros((1, 32, 64, 4)))
+
+
+def test_stereo_rejects_bad_shapes():
+  net = stereo.SphericalStereo(panodepth.tiny_config().stereo, rngs=nnx.Rngs(0))
+  with pytest.raises(ValueError, match="divisible by 16"):
+    net(jnp.zeros((1, 40, 80, 3)), jnp.zeros((1, 1, 40, 80, 3)), jnp.zeros(1))
+  with pytest.raises(ValueError, match="baselines"):
+    net(jnp.zeros((1, 32, 64, 3)), jnp.zeros((1, 2, 32, 64, 3)), jnp.zeros(3))
+  with pytest.raises(ValueError, match="exact"):
+    net(jnp.zeros((1, 32, 64, 3)), jnp.zeros((1, 1, 32, 64, 3)), jnp.zeros((1, 3)))
+  bad = panodepth.tiny_config()
+  bad.views = ((0.2, 0.0, 0.0),)
+  with pytest.raises(ValueError, match="exact"):
+    panodepth.PanoDepth(bad, rngs=nnx.Rngs(0))
+
+
+def test_yaw_roll_of_input_rolls_output(batch):
+  """Seam padding makes both stages yaw-equivariant, for rolls by multiples of the total
+  stride (32 columns here: the SPP's coarsest pooling window at 1/4 resolution).
+
+  The coordinate channels of CoordNet encode longitude and so (by design) break the symmetry:
+  they are switched off here to test the padding alone. DIBR's own equivariance is tested on
+  smooth depth in test_dibr (with random per-pixel depth, float rounding near the poles can
+  flip which of many near-equal splats wins).
+  """
+  images, _ = batch
+  c = panodepth.tiny_config()
+  c.coarse.coords = False
+  net = coordnet.CoordNet(c.coarse, rngs=nnx.Rngs(1))
+  net.head.kernel[...] = net.head.kernel[...] * 300.0          # a non-flat output
+  net = nnx.view(net, use_running_average=True)
+  a, b = np.asarray(net(images)), np.asarray(net(jnp.roll(images, 32, axis=2)))
+  assert np.std(a) > 1e-2
+  np.testing.assert_allclose(np.roll(a, 32, axis=2), b, rtol=1e-4, atol=1e-4 * np.abs(a).max())
+
+  st = nnx.view(stereo.SphericalStereo(c.stereo, rngs=nnx.Rngs(2)), use_running_average=True)
+  src = jnp.stack([images * 0.9, jnp.flip(images, 1)], axis=1)
+  base = jnp.array([-0.24, 0.24])
+  out = st(images, src, base)
+  rolled = st(jnp.roll(images, 32, axis=2), jnp.roll(src, 32, axis=3), base)
+  for lvl, lvl_rolled in zip(out["levels"], rolled["levels"], strict=True):
+    assert np.std(np.asarray(lvl)) > 1e-4
+    np.testing.assert_allclose(np.roll(lvl, 32, axis=2), lvl_rolled, rtol=1e-4, atol=1e-5)
+
+
+def test_stereo_loss_gradient_reaches_coarse_through_dibr(batch):
+  images, gt = batch
+  model = panodepth.PanoDepth(panodepth.tiny_config(), rngs=nnx.Rngs(0))
+
+  def stereo_only(m):
+    out = m(images)
+    loss, _ = losses.total_loss(out, gt, gt > 0, coarse_weight=0.0, stereo_weight=1.0)
+    return loss
+
+  grads = nnx.jit(nnx.grad(stereo_only))(model)
+  g = jax.tree.leaves(nnx.state(grads.coarse, nnx.Param))
+  total = sum(float(jnp.sum(jnp.abs(x))) for x in g)
+  assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
+  assert total > 0
+
+
+def test_dibr_of_coarse_depth_is_differentiable_in_depth():
+  rng = np.random.default_rng(0)
+  im = jnp.asarray(rng.uniform(size=(16, 32, 3)), jnp.float32)
+  d = jnp.asarray(rng.uniform(1, 3, (16, 32)), jnp.float32)
+  g = jax.grad(lambda dd: jnp.sum(dibr.render_view(im, dd, jnp.array([0, 0.2, 0.]))[0]))(d)
+  assert float(jnp.abs(g).sum()) > 0
+
+
+def test_loss_is_finite_with_holes_and_invalid_depth(batch):
+  images, gt = batch
+  gt = gt.at[:, :10].set(0.0).at[:, -5:].set(20.0)       # invalid (0) and out-of-range depth
+  images = images.at[:, 20:30, 40:60].set(0.0)           # and black holes in the image
+  model = panodepth.PanoDepth(panodepth.tiny_config(), rngs=nnx.Rngs(0))
+  valid = losses.valid_mask(gt, 0.2, 8.0)
+
+  def loss_fn(m):
+    return losses.total_loss(m(images), gt, valid)[0]
+
+  loss, grads = nnx.jit(nnx.value_and_grad(loss_fn))(model)
+  assert np.isfinite(float(loss))
+  assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(grads))
