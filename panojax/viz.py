@@ -69,3 +69,21 @@ def panel(tiles, *, columns=None, label=True):
     cells.append(np.zeros_like(cells[0]))
   rows = [np.concatenate(cells[i:i + columns], axis=1) for i in range(0, len(cells), columns)]
   return np.concatenate(rows, axis=0)
+
+
+def training_panel(inputs, outputs, *, d_max=8.0, index=0):
+  """Input, GT, coarse, final, |error| and synthesised views of one example (RGB uint8)."""
+  gt = np.asarray(inputs["depth"][index])
+  mask = gt > 0
+  vmax = float(np.percentile(gt[mask], 99)) if mask.any() else d_max
+  tiles = [("input", inputs["rgb"][index]),
+           ("GT depth", colorize_depth(gt, vmin=0.0, vmax=vmax, mask=mask))]
+  if "coarse" in outputs:
+    tiles.append(("coarse", colorize_depth(outputs["coarse"][index], vmin=0.0, vmax=vmax)))
+  final = np.asarray(outputs["depth"][index])
+  tiles.append(("final", colorize_depth(final, vmin=0.0, vmax=vmax)))
+  tiles.append(("|error| final", colorize_error(final - gt, mask=mask)))
+  for m, view in enumerate(np.asarray(outputs.get("synth", np.zeros((1, 0)))[index])
+                           if "synth" in outputs else []):
+    tiles.append((f"synth view {m}", view))
+  return panel(tiles, columns=2)

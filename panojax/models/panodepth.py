@@ -66,8 +66,10 @@ class PanoDepth(nnx.Module):
       s.d_min, s.d_max = c.d_min, c.d_max
       self.stereo = stereo.SphericalStereo(s, impl=impl, rngs=rngs)
 
-  def __call__(self, images, views=None):
+  def __call__(self, images, views=None, *, coarse_only=False):
     """images [B, H, W, 3] in [0, 1]; views [B, M, H, W, 3] (stereo mode only).
+
+    `coarse_only` runs the first stage alone (the paper's first training stage).
 
     Returns a dict: "depth" [B, H, W] (final), and where the mode has them "coarse",
     "levels" (list per cascade level), "intermediates" (per level, per hourglass), "synth"
@@ -80,6 +82,8 @@ class PanoDepth(nnx.Module):
       coarse = self.coarse(images)
       out["coarse"] = coarse
       out["depth"] = coarse
+      if coarse_only:
+        return out
     if self.mode == "refine":
       rel = coordnet.clamped_depth(coarse, self.d_min, self.d_max) / self.d_max
       out["depth"] = self.refine(jnp.concatenate([images, rel[..., None]], axis=-1))

@@ -1,0 +1,26 @@
+"""A tiny, seconds-per-step configuration for tests and smoke runs (64x128, ~10k params).
+
+  python bin/train.py --config configs/tiny.py --workdir /tmp/tiny
+"""
+
+from configs.base import base_config
+from panojax.models import panodepth
+
+
+def get_config(arg=None):
+  c = base_config()
+  mode = arg or "two_stage"
+  c.model = panodepth.tiny_config(mode)
+  c.data.views = c.model.get_ref("views")
+  c.data.height = 64
+  c.data.num_train = 16
+  c.data.num_val = 4
+  c.data.num_test = 4
+  c.data.with_views = mode == "stereo"
+  c.train.batch_size = 2
+  c.train.num_steps = 6
+  c.train.log_every = 2
+  c.train.checkpoint_every = 2
+  c.eval.every = 3
+  c.eval.batch_size = 2
+  return c

@@ -1,0 +1,105 @@
+"""grain input pipelines: seeded shuffle, repeat, consistent augmentation, batching.
+
+Examples are dicts of numpy arrays: rgb [H, W, 3] float32, depth [H, W] float32 metres,
+mask [H, W] bool, and optionally views [M, H, W, 3], view_depths [M, H, W],
+translations [M, 3] (the extra cameras, metres).
+
+Augmentations apply to the reference and every extra view alike:
+  yaw roll by any whole number of columns (exact for ERP: a rotation of the whole rig),
+  left-right flip (a mirror x -> -x: extra views flip too and their translations mirror),
+  colour jitter (brightness, contrast, saturation, gamma; the same for all views, so stereo
+  photometry stays consistent).
+A roll or flip rotates or mirrors a horizontal baseline. The model's baselines are fixed by its
+config, so for rigs with non-vertical views both are turned off (vertical baselines are
+unchanged by either).
+"""
+
+import dataclasses
+
+import grain
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class Augment:
+  roll: bool = True
+  flip: bool = True
+  brightness: float = 0.1      # multiplicative, +-
+  contrast: float = 0.1
+  saturation: float = 0.1
+  gamma: float = 0.1           # exponent 1 +- gamma
+
+  def __call__(self, ex, rng: np.random.Generator):
+    ex = dict(ex)
+    rigid = "translations" in ex and np.any(np.abs(ex["translations"][:, [0, 2]]) > 0)
+    w = ex["rgb"].shape[1]
+    spatial = [k for k in ("rgb", "depth", "mask") if k in ex]
+    multi = [k for k in ("views", "view_depths") if k in ex]
+    if self.roll and not rigid:
+      k = int(rng.integers(w))
+      for key in spatial:
+        ex[key] = np.roll(ex[key], k, axis=1)
+      for key in multi:
+        ex[key] = np.roll(ex[key], k, axis=2)
+    if self.flip and not rigid and rng.uniform() < 0.5:
+      for key in spatial:
+        ex[key] = np.ascontiguousarray(ex[key][:, ::-1])
+      for key in multi:
+        ex[key] = np.ascontiguousarray(ex[key][:, :, ::-1])
+    if self.brightness or self.contrast or self.saturation or self.gamma:
+      b = 1 + rng.uniform(-self.brightness, self.brightness)
+      c = 1 + rng.uniform(-self.contrast, self.contrast)
+      s = 1 + rng.uniform(-self.saturation, self.saturation)
+      g = 1 + rng.uniform(-self.gamma, self.gamma)
+      mean = float(ex["rgb"].mean())
+
+      def jitter(im):
+        grey = im.mean(-1, keepdims=True)
+        im = grey + (im - grey) * s
+        im = (im - mean) * c + mean
+        return np.clip(np.clip(im * b, 0, 1) ** g, 0, 1).astype(np.float32)
+
+      ex["rgb"] = jitter(ex["rgb"])
+      if "views" in ex:
+        ex["views"] = jitter(ex["views"])
+    return ex
+
+
+def augment_from_config(cfg):
+  if cfg is None or not cfg.get("enabled", True):
+    return None
+  return Augment(roll=cfg.get("roll", True), flip=cfg.get("flip", True),
+                 brightness=cfg.get("brightness", 0.1), contrast=cfg.get("contrast", 0.1),
+                 saturation=cfg.get("saturation", 0.1), gamma=cfg.get("gamma", 0.1))
+
+
+def train_dataset(source, *, batch_size, seed, augment=None, shard_index=0, shard_count=1):
+  """Infinite, shuffled, augmented, batched MapDataset of this host's shard of `source`."""
+  if batch_size < 1:
+    raise ValueError(f"batch_size: need >= 1, got {batch_size}")
+  ds = grain.MapDataset.source(source)
+  if shard_count > 1:
+    ds = ds[shard_index::shard_count]
+  if len(ds) < batch_size:
+    raise ValueError(f"source: {len(ds)} examples on this host, fewer than batch_size "
+                     f"{batch_size}")
+  ds = ds.seed(seed).shuffle().repeat()
+  if augment is not None:
+    ds = ds.random_map(augment)
+  return ds.batch(batch_size, drop_remainder=True)
+
+
+def eval_dataset(source, *, batch_size, shard_index=0, shard_count=1):
+  """One ordered pass (the last batch may be smaller)."""
+  ds = grain.MapDataset.source(source)
+  if shard_count > 1:
+    ds = ds[shard_index::shard_count]
+  return ds.batch(batch_size, drop_remainder=False)
+
+
+def to_iterator(ds, *, num_workers=0):
+  """An iterator with get_state()/set_state(); worker processes when num_workers > 0."""
+  it = ds.to_iter_dataset()
+  if num_workers > 0:
+    it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
+  return iter(it)

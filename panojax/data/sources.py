@@ -1,0 +1,38 @@
+"""Builds the data source named by a config (`config.data`), for every supported dataset."""
+
+import numpy as np
+
+from panojax.data import synthetic
+
+
+def synthetic_split(cfg, split):
+  """Train / val / test index ranges that never overlap: [0, n_train), then val, then test."""
+  n = {"train": cfg.num_train, "val": cfg.num_val, "test": cfg.num_test}
+  if split not in n:
+    raise ValueError(f"split: expected train, val or test, got {split!r}")
+  start = {"train": 0, "val": cfg.num_train, "test": cfg.num_train + cfg.num_val}[split]
+  views = np.asarray(cfg.get("views", ()), np.float32).reshape(-1, 3)
+  return synthetic.SyntheticScenes(seed=cfg.seed, height=cfg.height, width=2 * cfg.height,
+                                   start=start, length=n[split],
+                                   translations=views if cfg.get("with_views", False) else ())
+
+
+def make_source(cfg, split):
+  """The random-access source for `split` of `cfg.name` (synthetic | 3d60 | stanford2d3d |
+  matterport3d)."""
+  name = cfg.name
+  if name == "synthetic":
+    return synthetic_split(cfg, split)
+  if name == "3d60":
+    from panojax.data import threed60
+    return threed60.ThreeD60(cfg.root, cfg[f"{split}_list"], height=cfg.height,
+                             views=tuple(cfg.get("extra_views", ())), on_error=cfg.on_error)
+  if name == "stanford2d3d":
+    from panojax.data import stanford2d3d
+    return stanford2d3d.Stanford2D3D(cfg.root, split, height=cfg.height, on_error=cfg.on_error)
+  if name == "matterport3d":
+    from panojax.data import matterport3d
+    return matterport3d.Matterport3D(cfg.root, cfg[f"{split}_list"], height=cfg.height,
+                                     on_error=cfg.on_error)
+  raise ValueError(f"data.name: unknown dataset {name!r} "
+                   "(synthetic, 3d60, stanford2d3d, matterport3d)")

@@ -1,0 +1,345 @@
+"""Training: the train state, pure jitted train/eval steps, and the loop.
+
+The state is one pytree, `nnx.state((model, optimizer))`: it is what orbax saves and what the
+mesh replicates. `train_step(state, batch) -> (state, metrics)` is pure and jitted with the state
+donated. A step whose loss or gradient is not finite leaves the state unchanged and reports
+`skipped = 1`; the loop then stops with a clear message (the last checkpoint on disk is the last
+good one), or counts and continues if `config.train.on_nonfinite == "skip"`.
+
+Data parallelism: a `jax.sharding.Mesh` with a `data` axis over all devices; the batch is
+sharded on it, the state replicated, so jit inserts the gradient all-reduce and BatchNorm sees
+the global batch. With several processes (`jax.distributed.initialize()` is called when the
+environment names a cluster), each host reads its own shard of the data and the global batch is
+assembled from the local ones.
+"""
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+
+from panojax import checkpoint, losses, metrics
+from panojax.models import panodepth
+
+
+class NonFiniteLossError(FloatingPointError):
+  pass
+
+
+# --- distributed set-up ----------------------------------------------------------------------
+
+def maybe_initialize_distributed():
+  """Calls jax.distributed.initialize() when the environment describes several processes.
+
+  Recognised: JAX_COORDINATOR_ADDRESS + JAX_NUM_PROCESSES + JAX_PROCESS_ID (explicit), or a
+  SLURM / Open MPI / Cloud TPU environment, which jax detects on its own.
+  """
+  env = os.environ
+  explicit = "JAX_COORDINATOR_ADDRESS" in env and int(env.get("JAX_NUM_PROCESSES", "1")) > 1
+  cluster = int(env.get("SLURM_NTASKS", "1")) > 1 or int(env.get("OMPI_COMM_WORLD_SIZE", "1")) > 1
+  if explicit:
+    jax.distributed.initialize(env["JAX_COORDINATOR_ADDRESS"], int(env["JAX_NUM_PROCESSES"]),
+                               int(env["JAX_PROCESS_ID"]))
+  elif cluster:
+    jax.distributed.initialize()
+
+
+def make_mesh():
+  """All devices on one `data` axis; Auto axis type: jit propagates shardings (no explicit
+  sharding annotations are needed inside the model)."""
+  return jax.make_mesh((jax.device_count(),), ("data",),
+                       axis_types=(jax.sharding.AxisType.Auto,))
+
+
+def shard_batch(batch, mesh):
+  """Host-local numpy batch -> global jax arrays sharded over the `data` axis."""
+  sharding = jax.NamedSharding(mesh, jax.P("data"))
+  return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)),
+                      batch)
+
+
+def replicate(tree, mesh):
+  return jax.device_put(tree, jax.NamedSharding(mesh, jax.P()))
+
+
+# --- state and steps -------------------------------------------------------------------------
+
+def param_labels(params):
+  """'coarse' for the first-stage network's parameters, 'stereo' for everything else."""
+  def label(path, _):
+    head = path[0]
+    return "coarse" if getattr(head, "key", None) == "coarse" else "stereo"
+  return jax.tree_util.tree_map_with_path(label, params)
+
+
+def make_optimizer(optim):
+  """Adam (beta 0.9/0.999) with two parameter groups, each halved every `decay_every` steps."""
+  def adam(lr):
+    schedule = optax.exponential_decay(lr, transition_steps=optim.decay_every, decay_rate=0.5,
+                                       staircase=True)
+    return optax.adam(schedule, b1=0.9, b2=0.999)
+
+  tx = optax.partition({"coarse": adam(optim.lr_coarse), "stereo": adam(optim.lr_stereo)},
+                       param_labels)
+  if optim.get("clip_norm"):
+    tx = optax.chain(optax.clip_by_global_norm(optim.clip_norm), tx)
+  return tx
+
+
+def create_state(config):
+  """(graphdef, state) of the model and its optimizer."""
+  model = panodepth.PanoDepth(config.model, rngs=nnx.Rngs(config.seed))
+  optimizer = nnx.Optimizer(model, make_optimizer(config.optim), wrt=nnx.Param)
+  return nnx.split((model, optimizer))
+
+
+def abstract_state(config):
+  return nnx.eval_shape(lambda: create_state(config)[1])
+
+
+def loss_kwargs(config):
+  lc = config.loss
+  return dict(coarse_weight=lc.coarse_weight, stereo_weight=lc.stereo_weight,
+              level_weights=tuple(lc.level_weights),
+              intermediate_weights=tuple(lc.intermediate_weights))
+
+
+def _finite(tree):
+  return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
+def make_train_step(graphdef, config, *, coarse_only=False):
+  """The pure step `(state, batch) -> (state, metrics)`, jitted with the state donated."""
+  d_min, d_max = config.model.d_min, config.model.d_max
+  kwargs = loss_kwargs(config)
+
+  def train_step(state, batch):
+    model, optimizer = nnx.merge(graphdef, state)
+
+    def loss_fn(model):
+      out = model(batch["rgb"], batch.get("views"), coarse_only=coarse_only)
+      valid = losses.valid_mask(batch["depth"], d_min, d_max, batch.get("mask"))
+      return losses.total_loss(out, batch["depth"], valid, **kwargs)
+
+    (loss, terms), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
+    grad_norm = optax.global_norm(grads)
+    optimizer.update(model, grads)
+    new_state = nnx.state((model, optimizer))
+    ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & _finite(new_state)
+    new_state = jax.tree.map(lambda n, o: jnp.where(ok, n, o), new_state, state)
+    return new_state, {"loss": loss, "grad_norm": grad_norm,
+                       "skipped": (~ok).astype(jnp.int32), **terms}
+
+  return jax.jit(train_step, donate_argnums=0)
+
+
+def make_eval_step(graphdef, config):
+  """`(state, batch) -> (outputs, per-image metrics)` in inference mode (BN running stats)."""
+  ev = config.eval
+
+  def eval_step(state, batch):
+    model, _ = nnx.merge(graphdef, state)
+    model = nnx.view(model, use_running_average=True)
+    out = model(batch["rgb"], batch.get("views"))
+    per_image = {}
+    keys = ["depth"] + (["coarse"] if "coarse" in out and out["coarse"] is not out["depth"]
+                        else [])
+    for key in keys:
+      for protocol in metrics.PROTOCOLS:
+        m = metrics.batch_metrics(out[key], batch["depth"], batch.get("mask"), d_min=ev.d_min,
+                                  d_max=ev.d_max, protocol=protocol)
+        prefix = "" if key == "depth" else "coarse/"
+        per_image.update({f"{prefix}{protocol}/{k}": v for k, v in m.items()})
+    keep = {k: out[k] for k in ("depth", "coarse", "synth", "synth_masks") if k in out}
+    return keep, per_image
+
+  return jax.jit(eval_step)
+
+
+def pad_batch(batch, size):
+  """Pads every array of a (last, short) batch to `size` along axis 0; returns (batch, n)."""
+  n = len(next(iter(batch.values())))
+  if n == size:
+    return batch, n
+  pad = lambda x: np.concatenate([x, np.zeros((size - n,) + x.shape[1:], x.dtype)])
+  return {k: pad(np.asarray(v)) for k, v in batch.items()}, n
+
+
+def evaluate(eval_step, state, source_ds, mesh, batch_size, *, max_batches=None,
+             keep_first=False):
+  """Runs one pass; returns (averaged metrics, first batch's outputs and inputs or None)."""
+  acc = metrics.Accumulator()
+  first = None
+  for i, batch in enumerate(source_ds):
+    if max_batches is not None and i >= max_batches:
+      break
+    batch = {k: v for k, v in batch.items() if k in ("rgb", "depth", "mask", "views")}
+    padded, n = pad_batch(batch, batch_size)
+    out, per_image = eval_step(state, shard_batch(padded, mesh))
+    acc.add({k: np.asarray(v)[:n] for k, v in per_image.items()})
+    if keep_first and first is None:
+      first = ({k: np.asarray(v)[:n] for k, v in out.items()}, {k: v[:n] for k, v in batch.items()})
+  return acc.result(), first
+
+
+# --- the loop --------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class RunResult:
+  step: int
+  final_eval: dict
+  history: list
+  workdir: pathlib.Path
+  skipped_steps: int
+
+
+def _jsonable(d):
+  return {k: (float(v) if isinstance(v, (np.floating, np.integer, float, int, jnp.ndarray,
+                                         np.ndarray)) else v) for k, v in d.items()}
+
+
+def train(config, workdir, *, resume=None, max_steps=None, progress=True):
+  """Trains `config` in `workdir` (created); resumes from its latest checkpoint by default.
+
+  Writes config.json, metrics.jsonl (one object per log step and per evaluation), checkpoints/,
+  samples/ (a panel per evaluation) and summary.md. Returns a `RunResult`.
+  """
+  from panojax import viz
+  from panojax.data import pipeline, sources
+
+  workdir = pathlib.Path(workdir)
+  workdir.mkdir(parents=True, exist_ok=True)
+  (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
+  mesh = make_mesh()
+  n_dev = jax.device_count()
+  tc = config.train
+  if tc.batch_size % n_dev:
+    raise ValueError(f"train.batch_size {tc.batch_size} must be divisible by the "
+                     f"{n_dev} devices")
+  proc, nproc = jax.process_index(), jax.process_count()
+  local_batch = tc.batch_size // nproc
+  train_src = sources.make_source(config.data, "train")
+  val_src = sources.make_source(config.data, "val")
+  train_ds = pipeline.train_dataset(train_src, batch_size=local_batch, seed=config.seed,
+                                    augment=pipeline.augment_from_config(config.data.augment),
+                                    shard_index=proc, shard_count=nproc)
+  it = pipeline.to_iterator(train_ds, num_workers=config.data.get("num_workers", 0))
+
+  graphdef, state = create_state(config)
+  ckpt = checkpoint.Checkpoints(workdir / "checkpoints", save_every=tc.checkpoint_every,
+                                keep_latest=tc.get("keep_latest", 2),
+                                keep_best=tc.get("keep_best", 3))
+  start = 0
+  latest = ckpt.latest_step()
+  if resume is None:
+    resume = latest is not None
+  if resume and latest is not None:
+    state, data_state = ckpt.restore(latest, abstract_state(config))
+    it.set_state(data_state)
+    start = latest
+  state = replicate(state, mesh)
+  steps = {False: make_train_step(graphdef, config, coarse_only=False)}
+  coarse_steps = tc.get("coarse_only_steps", 0) if config.model.mode in ("two_stage",
+                                                                         "refine") else 0
+  if coarse_steps:
+    steps[True] = make_train_step(graphdef, config, coarse_only=True)
+  eval_step = make_eval_step(graphdef, config)
+  total = tc.num_steps if max_steps is None else min(tc.num_steps, max_steps)
+  history, skipped, last_eval = [], 0, {}
+  log = (workdir / "metrics.jsonl").open("a")
+
+  def run_eval(step):
+    ds = pipeline.eval_dataset(val_src, batch_size=config.eval.batch_size)
+    t0 = time.perf_counter()
+    res, first = evaluate(eval_step, state, ds, mesh, config.eval.batch_size,
+                          max_batches=config.eval.get("max_batches"), keep_first=True)
+    res = {"kind": "eval", "step": step, "seconds": time.perf_counter() - t0, **res}
+    log.write(json.dumps(_jsonable(res)) + "\n")
+    log.flush()
+    if first is not None and proc == 0:
+      out, inp = first
+      viz_panel = viz.training_panel(inp, out, d_max=config.model.d_max)
+      from panojax import io
+      io.write_image(workdir / "samples" / f"step_{step:07d}.png", viz_panel)
+    return res
+
+  bar = None
+  if progress and proc == 0:
+    from tqdm import tqdm
+    bar = tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True)
+  t_last, n_last = time.perf_counter(), start
+  try:
+    for step in range(start, total):
+      batch = next(it)
+      batch = {k: v for k, v in batch.items() if k in ("rgb", "depth", "mask", "views")}
+      fn = steps[step < coarse_steps]
+      state, m = fn(state, shard_batch(batch, mesh))
+      if int(m["skipped"]):
+        skipped += 1
+        if tc.get("on_nonfinite", "stop") == "stop":
+          raise NonFiniteLossError(
+              f"non-finite loss or gradient at step {step + 1} (loss={float(m['loss'])}); "
+              f"the state was not updated and the run stops. Last good checkpoint: step "
+              f"{ckpt.latest_step()} in {ckpt.directory}. Set train.on_nonfinite='skip' to "
+              "skip such steps instead.")
+      done = step + 1
+      if done % tc.log_every == 0 or done == total:
+        now = time.perf_counter()
+        rate = (done - n_last) / max(now - t_last, 1e-9)
+        t_last, n_last = now, done
+        rec = {"kind": "train", "step": done, "steps_per_s": rate, "skipped_total": skipped,
+               "stage": "coarse" if step < coarse_steps else "full",
+               **{k: float(v) for k, v in m.items()}}
+        history.append(rec)
+        log.write(json.dumps(rec) + "\n")
+        log.flush()
+        if bar is not None:
+          bar.set_postfix(loss=f"{rec['loss']:.4f}", sps=f"{rate:.2f}")
+      metrics_for_ckpt = None
+      if done % config.eval.every == 0 or done == total:
+        last_eval = run_eval(done)
+        metrics_for_ckpt = {"abs_rel": float(last_eval.get("metric/abs_rel", math.inf))}
+      ckpt.save(done, state, it.get_state(), metrics=metrics_for_ckpt, force=done == total)
+      if bar is not None:
+        bar.update(1)
+  finally:
+    if bar is not None:
+      bar.close()
+    ckpt.close()
+    log.close()
+  if not last_eval and start >= total:
+    last_eval = run_eval(total)
+  write_summary(workdir, config, last_eval, history, skipped)
+  return RunResult(total, last_eval, history, workdir, skipped)
+
+
+def write_summary(workdir, config, final_eval, history, skipped):
+  lines = [f"# Run summary: {workdir}", "",
+           f"mode `{config.model.mode}`, data `{config.data.name}`, "
+           f"{config.train.num_steps} steps, batch {config.train.batch_size}, "
+           f"skipped steps {skipped}", ""]
+  if final_eval:
+    lines += [f"Validation at step {final_eval.get('step')} "
+              f"({final_eval.get('num_images')} images):", "",
+              "Final depth:", "", metrics.table(final_eval), ""]
+    if "coarse/metric/abs_rel" in final_eval:
+      lines += ["Coarse depth:", "", metrics.table(final_eval, prefix="coarse/"), ""]
+  if history:
+    lines += [f"Last training loss: {history[-1]['loss']:.4f} "
+              f"({history[-1]['steps_per_s']:.2f} steps/s)"]
+  (pathlib.Path(workdir) / "summary.md").write_text("\n".join(lines) + "\n")
+
+
+# Re-exported for users composing their own loops.
+__all__ = ["create_state", "make_train_step", "make_eval_step", "train", "evaluate",
+           "make_mesh", "shard_batch", "NonFiniteLossError"]
+del functools
