@@ -1,0 +1,27 @@
+"""Matterport3D panoramas in the UniFuse layout: a split list of "rgb depth" path pairs
+(relative to the root), depth as 16-bit PNG with metres = value / 4000 (0 = invalid)."""
+
+from panojax import io
+from panojax.data import readers
+
+DEPTH_SCALE = 4000.0
+
+
+class Matterport3D(readers.FileDataset):
+  name = "Matterport3D"
+
+  def __init__(self, root, split_list, *, height=256, max_depth=None, on_error="raise"):
+    super().__init__(height=height, on_error=on_error)
+    rows = readers.read_split_list(split_list, root)
+    if len(rows[0]) < 2:
+      raise readers.DataError(f"{split_list}: expected two columns (rgb depth), got "
+                              f"{len(rows[0])}: {rows[0]}")
+    self.entries = [(r[0], r[1]) for r in rows]
+    self.max_depth = max_depth
+    readers.check_exist([p for e in self.entries for p in e], f"Matterport3D ({split_list})")
+    self.validate()
+
+  def load(self, entry):
+    rgb = io.read_image(entry[0])
+    depth = io.read_depth_png(entry[1], scale=DEPTH_SCALE)
+    return readers.finish(rgb, depth, self.height, self.max_depth)

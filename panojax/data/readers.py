@@ -1,0 +1,129 @@
+"""The common machinery of the real-dataset readers (random-access grain data sources).
+
+A reader resolves its entries (file paths) up front and checks that every file exists and that
+the first example decodes at the expected size; problems are reported with the first few
+offending paths. A file that fails later (corrupt, unreadable) raises `DataError` naming it, or,
+with on_error="skip", is counted (`skipped`) and the next entry is served instead: never a
+silent zero image.
+
+Every example: rgb [H, W, 3] float32 in [0, 1], depth [H, W] float32 metres (0 = invalid),
+mask [H, W] bool; with extra views also views [M, H, W, 3], view_depths [M, H, W],
+translations [M, 3].
+"""
+
+import pathlib
+
+import numpy as np
+
+from panojax import io
+
+
+class DataError(ValueError):
+  """A dataset whose layout, split list or files are not what the reader expects."""
+
+
+def _first(items, n=5):
+  items = list(items)
+  more = f" (and {len(items) - n} more)" if len(items) > n else ""
+  return ", ".join(str(p) for p in items[:n]) + more
+
+
+def check_exist(paths, what):
+  missing = [p for p in paths if not pathlib.Path(p).is_file()]
+  if missing:
+    raise DataError(f"{what}: {len(missing)} of {len(paths)} files are missing, e.g. "
+                    f"{_first(missing)}")
+
+
+def read_split_list(path, root):
+  """Rows of whitespace-separated paths (relative to root, or absolute); '#' comments."""
+  path = pathlib.Path(path)
+  if not path.is_file():
+    raise DataError(f"split list not found: {path}")
+  rows = []
+  for n, line in enumerate(path.read_text().splitlines(), 1):
+    line = line.split("#")[0].strip()
+    if not line:
+      continue
+    cols = line.split()
+    if rows and len(cols) != len(rows[0]):
+      raise DataError(f"{path}:{n}: {len(cols)} columns, the first row has {len(rows[0])}")
+    rows.append([c if pathlib.Path(c).is_absolute()
+                 else str(pathlib.Path(root) / (c[2:] if c.startswith("./") else c))
+                 for c in cols])
+  if not rows:
+    raise DataError(f"split list is empty: {path}")
+  return rows
+
+
+def resize_example(rgb, depth, height):
+  """Resizes to (height, 2 height): area/linear for RGB, nearest for depth (never mixes the
+  invalid value into valid pixels)."""
+  if rgb.shape[0] == height:
+    return rgb, depth
+  w = 2 * height
+  return io.resize(rgb, height, w), io.resize(depth, height, w, nearest=True)
+
+
+class FileDataset:
+  """Base class: subclasses set `self.entries` and implement `load(entry) -> example`."""
+
+  name = "dataset"
+
+  def __init__(self, *, height, on_error="raise"):
+    if on_error not in ("raise", "skip"):
+      raise ValueError(f"on_error: expected 'raise' or 'skip', got {on_error!r}")
+    self.height = height
+    self.on_error = on_error
+    self.skipped = 0
+    self.entries = []
+
+  def validate(self):
+    """Checks the first example decodes to an ERP image; called by subclasses' __init__."""
+    if not self.entries:
+      raise DataError(f"{self.name}: no examples found")
+    ex = self._load_checked(0)
+    h, w = ex["rgb"].shape[:2]
+    if (h, w) != (self.height, 2 * self.height):
+      raise DataError(f"{self.name}: first example is {h}x{w}, expected "
+                      f"{self.height}x{2 * self.height}")
+
+  def __len__(self):
+    return len(self.entries)
+
+  def _load_checked(self, index):
+    entry = self.entries[index]
+    try:
+      ex = self.load(entry)
+    except (OSError, ValueError) as e:
+      raise DataError(f"{self.name}: cannot read example {index} ({entry}): {e}") from e
+    rh, rw = ex["rgb"].shape[:2]
+    if rw != 2 * rh:
+      raise DataError(f"{self.name}: example {index} ({entry}) is {rh}x{rw}, not 2:1")
+    if ex["depth"].shape != (rh, rw):
+      raise DataError(f"{self.name}: example {index} ({entry}): depth {ex['depth'].shape} "
+                      f"does not match rgb {(rh, rw)}")
+    return ex
+
+  def __getitem__(self, index):
+    index = int(index)
+    if not 0 <= index < len(self):
+      raise IndexError(f"index {index} out of range for {len(self)} examples")
+    for attempt in range(len(self)):
+      try:
+        return self._load_checked((index + attempt) % len(self))
+      except DataError:
+        if self.on_error == "raise":
+          raise
+        self.skipped += 1
+    raise DataError(f"{self.name}: every example failed to load")
+
+
+def finish(rgb, depth, height, max_depth=None):
+  """Resize, clean (non-finite -> 0, beyond max_depth -> 0) and mask one example."""
+  depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+  depth[depth < 0] = 0.0
+  if max_depth is not None:
+    depth[depth > max_depth] = 0.0
+  rgb, depth = resize_example(rgb, depth, height)
+  return {"rgb": rgb.astype(np.float32), "depth": depth, "mask": depth > 0}

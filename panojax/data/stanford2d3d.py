@@ -1,0 +1,46 @@
+"""Stanford2D3D panoramas: `area_N/pano/rgb/*_rgb.png` + `area_N/pano/depth/*_depth.png`.
+
+Depth is uint16, metres = value / 512, 65535 = invalid. The official fold 1: areas 1, 2, 3, 4
+and 6 train, 5a + 5b test (373 panoramas); "val" is the test areas too (the usual practice).
+Images are resized to (height, 2 height): RGB by area averaging, depth by nearest neighbour (an
+area or linear resize would mix the invalid 65535 into valid pixels). The blank top and bottom
+rows of the panoramas have invalid depth, so they stay masked.
+"""
+
+import pathlib
+
+from panojax import io
+from panojax.data import readers
+
+FOLD1 = {"train": ("area_1", "area_2", "area_3", "area_4", "area_6"),
+         "val": ("area_5a", "area_5b"), "test": ("area_5a", "area_5b")}
+DEPTH_SCALE = 512.0
+INVALID = 65535
+
+
+class Stanford2D3D(readers.FileDataset):
+  name = "Stanford2D3D"
+
+  def __init__(self, root, split, *, height=256, areas=None, on_error="raise"):
+    super().__init__(height=height, on_error=on_error)
+    root = pathlib.Path(root)
+    if split not in FOLD1 and areas is None:
+      raise ValueError(f"split: expected one of {sorted(FOLD1)}, got {split!r}")
+    areas = areas or FOLD1[split]
+    missing = [a for a in areas if not (root / a / "pano" / "rgb").is_dir()]
+    if missing:
+      raise readers.DataError(f"Stanford2D3D at {root}: missing folders "
+                              f"{readers._first(str(root / a / 'pano' / 'rgb') for a in missing)}"
+                              " (expected area_N/pano/rgb and area_N/pano/depth)")
+    for a in areas:
+      for rgb in sorted((root / a / "pano" / "rgb").glob("*_rgb.png")):
+        depth = root / a / "pano" / "depth" / rgb.name.replace("_rgb.png", "_depth.png")
+        self.entries.append((str(rgb), str(depth)))
+    readers.check_exist([d for _, d in self.entries], f"Stanford2D3D depth ({split})")
+    self.validate()
+
+  def load(self, entry):
+    rgb_path, depth_path = entry
+    rgb = io.read_image(rgb_path)
+    depth = io.read_depth_png(depth_path, scale=DEPTH_SCALE, invalid=INVALID)
+    return readers.finish(rgb, depth, self.height)

@@ -1,0 +1,155 @@
+"""Readers on tiny fake trees written in each dataset's real layout."""
+
+import numpy as np
+import pytest
+
+from panojax import io
+from panojax.data import matterport3d, readers, sources, stanford2d3d, threed60
+
+RNG = np.random.default_rng(0)
+
+
+def _rgb(h, w):
+  return np.round(RNG.uniform(size=(h, w, 3)) * 255) / 255
+
+
+def make_3d60(root, n=2, views=("Left_Down", "Up", "Right"), size=(16, 32)):
+  h, w = size
+  truth = {}
+  for i in range(n):
+    prefix = root / "Matterport3D" / f"scene{i}"
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    for v in views:
+      rgb = _rgb(h, w).astype(np.float32)
+      depth = RNG.uniform(0.5, 8, (h, w)).astype(np.float32)
+      depth[0, :3] = np.inf                                    # invalid values in the file
+      io.write_image(f"{prefix}_color_0_{v}_0.0.png", rgb)
+      io.write_exr_depth(f"{prefix}_depth_0_{v}_0.0.exr", depth)
+      truth[(i, v)] = (rgb, depth)
+  return truth
+
+
+def test_exr_round_trip(tmp_path):
+  d = RNG.uniform(0.1, 9, (8, 16)).astype(np.float32)
+  io.write_exr_depth(tmp_path / "d.exr", d)
+  np.testing.assert_array_equal(io.read_exr_depth(tmp_path / "d.exr"), d)
+
+
+def test_3d60_reads_views_rotations_and_masks(tmp_path):
+  truth = make_3d60(tmp_path)
+  split = tmp_path / "train.txt"
+  # Two columns (rgb depth), a './' prefix, and a rotated entry.
+  split.write_text(
+      "./Matterport3D/scene0_color_0_Left_Down_0.0.png ./Matterport3D/scene0_depth_0_Left_Down_0.0.exr\n"
+      "Matterport3D/scene1_color_0_Left_Down_90.0.png Matterport3D/scene1_depth_0_Left_Down_90.0.exr\n")
+  ds = threed60.ThreeD60(tmp_path, split, height=16, views=("Up",))
+  assert len(ds) == 2
+  ex = ds[0]
+  rgb, depth = truth[(0, "Left_Down")]
+  np.testing.assert_allclose(ex["rgb"], rgb, atol=1e-6)
+  expect = np.where(np.isfinite(depth), depth, 0)
+  np.testing.assert_array_equal(ex["depth"], expect)
+  assert not ex["mask"][0, :3].any() and ex["mask"][1:].all()
+  np.testing.assert_allclose(ex["views"][0], truth[(0, "Up")][0], atol=1e-6)
+  np.testing.assert_allclose(ex["translations"], [[0, 0.26, 0]], rtol=1e-6)
+  rolled = ds[1]
+  np.testing.assert_allclose(rolled["rgb"], np.roll(truth[(1, "Left_Down")][0], 8, axis=1),
+                             atol=1e-6)
+
+
+def test_3d60_errors_name_the_problem(tmp_path):
+  make_3d60(tmp_path, n=1, views=("Left_Down",))
+  split = tmp_path / "s.txt"
+  split.write_text("Matterport3D/scene0_color_0_Left_Down_0.0.png\n"
+                   "Matterport3D/missing_color_0_Left_Down_0.0.png\n")
+  with pytest.raises(readers.DataError, match="missing.*missing_color_0_Left_Down"):
+    threed60.ThreeD60(tmp_path, split, height=16)
+  split.write_text("Matterport3D/scene0_rgb.png\n")
+  with pytest.raises(readers.DataError, match="not a 3D60 file name"):
+    threed60.ThreeD60(tmp_path, split, height=16)
+  split.write_text("Matterport3D/scene0_color_0_Left_Down_0.0.png\n")
+  with pytest.raises(readers.DataError, match="Up"):
+    threed60.ThreeD60(tmp_path, split, height=16, views=("Up",))
+  with pytest.raises(readers.DataError, match="split list not found"):
+    threed60.ThreeD60(tmp_path, tmp_path / "nope.txt", height=16)
+
+
+def test_corrupt_file_raises_with_its_path_or_is_skipped_and_counted(tmp_path):
+  make_3d60(tmp_path, n=3, views=("Left_Down",))
+  split = tmp_path / "s.txt"
+  split.write_text("".join(f"Matterport3D/scene{i}_color_0_Left_Down_0.0.png\n" for i in range(3)))
+  (tmp_path / "Matterport3D" / "scene1_color_0_Left_Down_0.0.png").write_bytes(b"not a png")
+  ds = threed60.ThreeD60(tmp_path, split, height=16)
+  with pytest.raises(readers.DataError, match="scene1"):
+    ds[1]
+  ds = threed60.ThreeD60(tmp_path, split, height=16, on_error="skip")
+  ex = ds[1]
+  assert ds.skipped == 1 and ex["rgb"].shape == (16, 32, 3)
+
+
+def make_stanford(root, areas=("area_1", "area_5a"), size=(16, 32)):
+  h, w = size
+  truth = {}
+  for a in areas:
+    (root / a / "pano" / "rgb").mkdir(parents=True)
+    (root / a / "pano" / "depth").mkdir(parents=True)
+    name = f"camera_{a}_office_1_frame_equirectangular_domain"
+    rgb = _rgb(h, w)
+    raw = RNG.integers(100, 4000, (h, w)).astype(np.uint16)
+    raw[:2] = 65535                                  # blank top rows: invalid
+    io.write_image(root / a / "pano" / "rgb" / f"{name}_rgb.png", rgb)
+    io.write_depth_png(root / a / "pano" / "depth" / f"{name}_depth.png", raw, scale=1.0)
+    truth[a] = (rgb, raw)
+  return truth
+
+
+def test_stanford_units_invalid_and_nearest_resize(tmp_path):
+  truth = make_stanford(tmp_path, areas=("area_1", "area_2", "area_3", "area_4", "area_6",
+                                          "area_5a", "area_5b"))
+  ds = stanford2d3d.Stanford2D3D(tmp_path, "test", height=16)
+  assert len(ds) == 2
+  ex = ds[0]
+  rgb, raw = truth["area_5a"]
+  np.testing.assert_allclose(ex["depth"][2:], raw[2:] / 512.0, rtol=1e-6)
+  assert not ex["mask"][:2].any() and ex["mask"][2:].all()
+  small = stanford2d3d.Stanford2D3D(tmp_path, "train", height=8)
+  assert len(small) == 5
+  d = small[0]["depth"]
+  # Nearest neighbour: every output value is one of the input values (no 65535 mixing).
+  src = truth["area_1"][1]
+  valid_vals = set((src[src != 65535] / 512.0).astype(np.float32).tolist()) | {0.0}
+  assert set(d.ravel().tolist()) <= valid_vals
+
+
+def test_stanford_missing_areas(tmp_path):
+  make_stanford(tmp_path, areas=("area_1",))
+  with pytest.raises(readers.DataError, match="area_2/pano/rgb"):
+    stanford2d3d.Stanford2D3D(tmp_path, "train", height=16)
+
+
+def test_matterport_unifuse_layout(tmp_path):
+  (tmp_path / "scanA").mkdir()
+  rgb = _rgb(16, 32)
+  raw = RNG.integers(0, 40000, (16, 32)).astype(np.uint16)
+  io.write_image(tmp_path / "scanA" / "0_rgb.png", rgb)
+  io.write_depth_png(tmp_path / "scanA" / "0_depth.png", raw, scale=1.0)
+  split = tmp_path / "mp3d_train.txt"
+  split.write_text("scanA/0_rgb.png scanA/0_depth.png\n")
+  ex = matterport3d.Matterport3D(tmp_path, split, height=16)[0]
+  np.testing.assert_allclose(ex["depth"], raw / 4000.0, rtol=1e-6)
+  np.testing.assert_array_equal(ex["mask"], raw > 0)
+  split.write_text("scanA/0_rgb.png\n")
+  with pytest.raises(readers.DataError, match="two columns"):
+    matterport3d.Matterport3D(tmp_path, split, height=16)
+
+
+def test_synthetic_splits_never_overlap():
+  import ml_collections
+  cfg = ml_collections.ConfigDict(dict(name="synthetic", seed=0, height=16, num_train=5,
+                                       num_val=3, num_test=2, views=(), with_views=False))
+  spans = {s: sources.make_source(cfg, s) for s in ("train", "val", "test")}
+  ranges = [set(range(d.start, d.start + len(d))) for d in spans.values()]
+  assert not (ranges[0] & ranges[1]) and not (ranges[0] & ranges[2]) and not (ranges[1] & ranges[2])
+  cfg.name = "nope"
+  with pytest.raises(ValueError, match="unknown dataset"):
+    sources.make_source(cfg, "train")

@@ -1,0 +1,61 @@
+"""A real training check: the SWL matters.
+
+The stereo net, in stereo-only mode on exact synthetic views (as the paper's stereo ablations
+use GT views), trained briefly on a handful of scenes, generalises to held-out scenes much
+better with the spherical warp than with the "sample on disparity" baseline, whose
+latitude-independent shift is wrong away from the equator. (Overfitting a single scene does
+not separate them: the net memorises the scene whatever the warp — seen here, AbsRel 0.040 vs
+0.042 after 60 steps — so the check is on held-out scenes.) A few minutes on 2 cores: `slow`.
+"""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs.tiny import get_config
+from panojax import train
+from panojax.data import synthetic
+
+STEPS = 240
+
+
+def small_stereo_config(warp):
+  c = get_config("stereo")
+  s = c.model.stereo
+  s.width, s.blocks = 8, (1, 2, 1, 1)
+  s.feature_channels, s.volume_channels = (16, 8, 4), (8, 8, 4)
+  s.spp_scales, s.planes = (16, 8, 4), (24, 12)
+  s.warp = warp
+  c.optim.lr_stereo = 2e-3
+  c.loss.stereo_weight = 1.0
+  return c
+
+
+@pytest.fixture(scope="module")
+def scenes():
+  c = get_config("stereo")
+  ds = synthetic.SyntheticScenes(seed=11, height=64, width=128, length=12,
+                                 translations=np.asarray(c.model.views))
+  exs = [ds[i] for i in range(12)]
+  stack = lambda idx: {k: jnp.asarray(np.stack([exs[i][k] for i in idx]))
+                       for k in ("rgb", "depth", "mask", "views")}
+  return [stack([i, i + 1]) for i in range(0, 8, 2)], stack(range(8, 12))
+
+
+def train_and_eval(scenes, warp):
+  batches, held_out = scenes
+  c = small_stereo_config(warp)
+  graphdef, state = train.create_state(c)
+  step = train.make_train_step(graphdef, c)
+  for i in range(STEPS):
+    state, _ = step(state, batches[i % len(batches)])
+  _, per_image = train.make_eval_step(graphdef, c)(state, held_out)
+  return float(np.mean(per_image["metric/abs_rel"]))
+
+
+@pytest.mark.slow
+def test_spherical_warp_beats_disparity_sampling(scenes):
+  results = {w: train_and_eval(scenes, w) for w in ("exact", "linear", "disparity")}
+  print(f"\nheld-out AbsRel after {STEPS} steps:", {k: round(v, 4) for k, v in results.items()})
+  for w in ("exact", "linear"):
+    assert results[w] < 0.85 * results["disparity"], results
