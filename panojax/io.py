@@ -116,3 +116,65 @@ def apply_colormap(gray_u8, name):
   if name not in maps:
     raise ValueError(f"cmap: expected one of {sorted(maps)}, got {name!r}")
   return cv2.applyColorMap(gray_u8, maps[name])[..., ::-1]
+
+
+def write_ply(path, points, colours=None):
+  """Binary little-endian PLY of points [N, 3] float (metres) and colours [N, 3] in [0, 1] or
+  uint8. Opens in MeshLab / Open3D / CloudCompare."""
+  points = np.asarray(points, np.float32).reshape(-1, 3)
+  n = len(points)
+  fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+  if colours is not None:
+    fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+  data = np.empty(n, dtype=fields)
+  data["x"], data["y"], data["z"] = points.T
+  header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}",
+            "property float x", "property float y", "property float z"]
+  if colours is not None:
+    c = np.asarray(colours).reshape(-1, 3)
+    if c.dtype != np.uint8:
+      c = np.clip(np.round(c * 255), 0, 255).astype(np.uint8)
+    data["red"], data["green"], data["blue"] = c.T
+    header += ["property uchar red", "property uchar green", "property uchar blue"]
+  header.append("end_header")
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  with path.open("wb") as f:
+    f.write(("\n".join(header) + "\n").encode("ascii"))
+    f.write(data.tobytes())
+
+
+def read_ply(path):
+  """(points [N, 3] float32, colours [N, 3] uint8 or None) of a PLY written by `write_ply`."""
+  raw = _check_exists(path).read_bytes()
+  end = raw.index(b"end_header\n") + len(b"end_header\n")
+  header = raw[:end].decode("ascii").splitlines()
+  if "format binary_little_endian 1.0" not in header:
+    raise ImageReadError(f"{path}: only binary little-endian PLY is supported")
+  n = int(next(h for h in header if h.startswith("element vertex")).split()[-1])
+  has_colour = "property uchar red" in header
+  fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+  if has_colour:
+    fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+  data = np.frombuffer(raw[end:], dtype=fields, count=n)
+  pts = np.stack([data["x"], data["y"], data["z"]], -1)
+  cols = np.stack([data["red"], data["green"], data["blue"]], -1) if has_colour else None
+  return pts, cols
+
+
+def read_depth(path):
+  """Depth in metres from .npy (float metres), .exr (metres) or 16-bit .png (millimetres)."""
+  path = _check_exists(path)
+  suffix = path.suffix.lower()
+  if suffix == ".npy":
+    d = np.load(path).astype(np.float32)
+  elif suffix == ".exr":
+    d = read_exr_depth(path)
+  elif suffix == ".png":
+    d = read_depth_png(path)
+  else:
+    raise ValueError(f"depth file: unsupported format {suffix!r} (npy, exr, 16-bit png): {path}")
+  if d.ndim != 2:
+    raise ValueError(f"depth file: expected [H, W], got shape {d.shape}: {path}")
+  d[~np.isfinite(d)] = 0.0
+  return d

@@ -123,6 +123,9 @@ def make_train_step(graphdef, config, *, coarse_only=False):
   kwargs = loss_kwargs(config)
 
   def train_step(state, batch):
+    # The arrays before the update, to fall back on when the step is not finite (the merged
+    # modules share their Variables with `state`, so it is updated in place below).
+    old = jax.tree.leaves(state)
     model, optimizer = nnx.merge(graphdef, state)
 
     def loss_fn(model):
@@ -131,11 +134,15 @@ def make_train_step(graphdef, config, *, coarse_only=False):
       return losses.total_loss(out, batch["depth"], valid, **kwargs)
 
     (loss, terms), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
-    grad_norm = optax.global_norm(grads)
+    grad_norm = optax.tree.norm(grads)
     optimizer.update(model, grads)
     new_state = nnx.state((model, optimizer))
     ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & _finite(new_state)
-    new_state = jax.tree.map(lambda n, o: jnp.where(ok, n, o), new_state, state)
+    leaves, treedef = jax.tree.flatten(new_state)
+    # A conditional, not a per-leaf select: XLA fused selects into their producers and the
+    # compile time exploded (minutes) on CPU.
+    leaves = jax.lax.cond(ok, lambda: leaves, lambda: old)
+    new_state = jax.tree.unflatten(treedef, leaves)
     return new_state, {"loss": loss, "grad_norm": grad_norm,
                        "skipped": (~ok).astype(jnp.int32), **terms}
 

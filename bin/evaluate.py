@@ -1,0 +1,51 @@
+#!/usr/bin/env python
+"""Evaluates a checkpoint on a split of any supported dataset (both protocols).
+
+  python bin/evaluate.py runs/quickstart                       # its val split, latest ckpt
+  python bin/evaluate.py runs/quickstart --split test --step best --save-predictions
+  python bin/evaluate.py runs/x --data '{"name": "stanford2d3d", "root": "/data/s2d3d"}'
+  python bin/evaluate.py runs/quickstart --baseline constant  # the constant-depth predictor
+
+Prints the paper-style table and writes eval.json (and predictions/) into --out (default: the
+workdir).
+"""
+
+import argparse
+import json
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+
+def main():
+  p = argparse.ArgumentParser(description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("workdir")
+  p.add_argument("--split", default="val", choices=["train", "val", "test"])
+  p.add_argument("--step", default=None, help="latest (default), best, or a step number")
+  p.add_argument("--data", default=None, help="JSON overrides of config.data (another dataset)")
+  p.add_argument("--batch-size", type=int, default=None)
+  p.add_argument("--max-images", type=int, default=None)
+  p.add_argument("--save-predictions", action="store_true")
+  p.add_argument("--baseline", choices=["constant"], default=None,
+                 help="also evaluate a constant predictor (mean GT depth of 64 train images)")
+  p.add_argument("--out", default=None)
+  args = p.parse_args()
+
+  from absl import logging
+  logging.set_verbosity(logging.WARNING)
+  from panojax import evaluation
+
+  step = args.step if args.step in (None, "best") else int(args.step)
+  data = json.loads(args.data) if args.data else None
+  result = evaluation.evaluate_workdir(
+      args.workdir, split=args.split, step=step, data_overrides=data,
+      batch_size=args.batch_size, max_images=args.max_images,
+      save_predictions=args.save_predictions, baseline=args.baseline, out=args.out)
+  print(result["table"])
+  print(f"wrote {result['path']}")
+
+
+if __name__ == "__main__":
+  main()

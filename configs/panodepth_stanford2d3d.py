@@ -1,0 +1,29 @@
+"""PanoDepth on Stanford2D3D (official fold 1), the paper's setting, for GPUs.
+
+  python bin/train.py --config configs/panodepth_stanford2d3d.py --workdir runs/s2d3d \
+      --config.data.root=/data/stanford2d3d
+
+Areas 1-4 and 6 train (1,040 panoramas), 5a + 5b test (373); 256x512 (resized, nearest for
+depth); the settings of configs/panodepth_3d60.py otherwise. The paper reports (Table 1,
+Stanford2D3D): Abs Rel 0.0972, RMSE 0.3747, delta1 0.9001, delta2 0.9701, delta3 0.9900; its
+appendix table "one-stage vs two-stage" gives Abs Rel 0.1030 for PanoDepth (D1 = 48, D2 = 24)
+and 0.1264 for CoordNet alone.
+"""
+
+from configs.base import base_config
+
+STEPS_PER_EPOCH = 1040 // 8
+
+
+def get_config(arg=None):
+  c = base_config()
+  c.data.name = "stanford2d3d"
+  c.data.height = 256
+  c.train.batch_size = 8
+  c.train.coarse_only_steps = 10 * STEPS_PER_EPOCH
+  c.train.num_steps = 210 * STEPS_PER_EPOCH
+  c.optim.decay_every = 30 * STEPS_PER_EPOCH
+  c.train.checkpoint_every = 5 * STEPS_PER_EPOCH
+  c.eval.every = 5 * STEPS_PER_EPOCH
+  c.eval.d_min, c.eval.d_max = 0.3, 8.0
+  return c

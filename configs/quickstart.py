@@ -1,0 +1,53 @@
+"""The default run: full two-stage PanoDepth on the embedded synthetic scenes, CPU-sized.
+
+  python bin/train.py                                   # = --config configs/quickstart.py
+  python bin/train.py --config configs/quickstart.py:coarse_only --workdir runs/qs_coarse
+
+64x128 panoramas, a narrow CoordNet (width 8) and stereo net (width 8, D = 24 / 12 planes,
+one hourglass per level), batch 4, the paper's two training stages (coarse alone for the first
+200 steps, then end to end), 1000 steps: about 10 minutes on 2 CPU cores. The `coarse_only`
+variant trains the one-stage baseline (same CoordNet) for the same wall-clock time (it runs
+more, cheaper steps). What it reached here is in README.md.
+"""
+
+from configs.base import base_config
+
+
+def get_config(arg=None):
+  c = base_config()
+  m = c.model
+  m.coarse.width = 8
+  m.coarse.pairs = (1, 2, 3)
+  m.coarse.aspp_width = 32
+  m.coarse.aspp_dilations = (3, 6, 9)
+  s = m.stereo
+  s.width = 8
+  s.blocks = (1, 2, 1, 1)
+  s.feature_channels = (16, 8, 4)
+  s.spp_scales = (16, 8, 4)
+  s.volume_channels = (8, 8, 4)
+  s.hourglasses = (1, 1, 1)
+  s.planes = (24, 12)
+  c.data.height = 64
+  c.data.num_train = 4000
+  c.data.num_val = 32
+  c.data.num_test = 64
+  c.optim.lr_coarse = 1e-3
+  c.optim.lr_stereo = 1e-3
+  c.optim.decay_every = 400
+  c.train.batch_size = 4
+  c.train.num_steps = 1000
+  c.train.coarse_only_steps = 200
+  c.train.log_every = 25
+  c.train.checkpoint_every = 250
+  c.eval.every = 250
+  c.eval.batch_size = 8
+  if arg == "coarse_only":
+    m.mode = "coarse"
+    c.train.coarse_only_steps = 0
+    c.train.num_steps = 3000          # about the wall time of the two-stage run (README)
+    c.train.checkpoint_every = 750
+    c.eval.every = 750
+  elif arg not in (None, ""):
+    raise ValueError(f"configs/quickstart.py: unknown variant {arg!r} (none or coarse_only)")
+  return c

@@ -1,0 +1,81 @@
+"""Evaluation of a trained workdir on any split / dataset, and simple baselines."""
+
+import itertools
+import json
+import pathlib
+
+import jax
+import numpy as np
+
+from panojax import io, metrics, run, train, viz
+from panojax.data import pipeline, sources
+
+
+def constant_prediction(train_source, num=64):
+  """The constant-depth baseline: the mean valid GT depth of the first `num` train images."""
+  vals = [train_source[i]["depth"] for i in range(min(num, len(train_source)))]
+  return float(np.mean([d[d > 0].mean() for d in vals]))
+
+
+def constant_metrics(source, value, ev, max_images=None):
+  acc = metrics.Accumulator()
+  n = len(source) if max_images is None else min(max_images, len(source))
+  for i in range(n):
+    ex = source[i]
+    pred = np.full_like(ex["depth"], value)
+    for protocol in metrics.PROTOCOLS:
+      m = metrics.image_metrics(pred, ex["depth"], d_min=ev.d_min, d_max=ev.d_max,
+                                mask=ex["mask"], protocol=protocol)
+      acc.add({f"{protocol}/{k}": v for k, v in m.items()})
+  return acc.result()
+
+
+def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, batch_size=None,
+                     max_images=None, save_predictions=False, baseline=None, out=None):
+  config, graphdef, state, step = run.load_state(workdir, step)
+  if data_overrides:
+    config.data.update(data_overrides)
+  workdir = run.find_workdir(workdir)
+  out = pathlib.Path(out) if out else workdir
+  out.mkdir(parents=True, exist_ok=True)
+  bs = batch_size or config.eval.batch_size
+  mesh = train.make_mesh()
+  state = train.replicate(state, mesh)
+  source = sources.make_source(config.data, split)
+  eval_step = train.make_eval_step(graphdef, config)
+  ds = pipeline.eval_dataset(source, batch_size=bs)
+  acc = metrics.Accumulator()
+  max_batches = None if max_images is None else -(-max_images // bs)
+  pred_dir = out / "predictions"
+  if save_predictions:
+    pred_dir.mkdir(parents=True, exist_ok=True)
+  count = 0
+  for batch in itertools.islice(ds, max_batches):
+    batch = {k: v for k, v in batch.items() if k in ("rgb", "depth", "mask", "views")}
+    padded, n = train.pad_batch(batch, bs)
+    outputs, per_image = eval_step(state, train.shard_batch(padded, mesh))
+    acc.add({k: np.asarray(v)[:n] for k, v in per_image.items()})
+    if save_predictions:
+      outputs = jax.tree.map(np.asarray, outputs)
+      for i in range(n):
+        np.save(pred_dir / f"{count + i:05d}_depth.npy", outputs["depth"][i])
+        single_in = {k: v[i:i + 1] for k, v in batch.items()}
+        single_out = {k: v[i:i + 1] for k, v in outputs.items()}
+        io.write_image(pred_dir / f"{count + i:05d}_panel.png",
+                       viz.training_panel(single_in, single_out, d_max=config.model.d_max))
+    count += n
+  res = {"step": step, "split": split, "dataset": config.data.name, **acc.result()}
+  tables = [f"{config.data.name} {split}, step {step}, {res['num_images']} images", "",
+            "final depth:", metrics.table(res)]
+  if "coarse/metric/abs_rel" in res:
+    tables += ["", "coarse depth:", metrics.table(res, prefix="coarse/")]
+  if baseline == "constant":
+    value = constant_prediction(sources.make_source(config.data, "train"))
+    base = constant_metrics(source, value, config.eval, max_images)
+    res["constant"] = {"value_m": value, **base}
+    tables += ["", f"constant {value:.3f} m:", metrics.table(base)]
+  res["table"] = "\n".join(tables)
+  path = out / f"eval_{split}.json"
+  path.write_text(json.dumps(res, indent=2))
+  res["path"] = str(path)
+  return res

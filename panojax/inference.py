@@ -1,0 +1,147 @@
+"""Depth for users: a jitted predictor from a training workdir, and a serialized export.
+
+  predictor = load_predictor("runs/quickstart")        # latest checkpoint; step="best" or int
+  depth = predictor(image)                             # [H, W, 3] or [B, H, W, 3], uint8/float
+  out = predictor(image, outputs=("depth", "coarse", "levels", "synth", "confidence"))
+  depth = predictor.fn(predictor.params, images)       # the pure jitted function (model size)
+  predictor.export("model.jaxexport"); f = load_exported("model.jaxexport"); f(images)
+
+Images of any ERP size are resized to the model's resolution (area), predicted in one jitted
+call (compiled once per input shape), and the depth maps are resized back (linear, in metres).
+"""
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from panojax import io, run
+
+OUTPUTS = ("depth", "coarse", "levels", "synth", "confidence")
+
+
+def _as_float_images(images):
+  a = np.asarray(images)
+  if a.dtype == np.uint8:
+    a = a.astype(np.float32) / 255.0
+  elif a.dtype == np.uint16:
+    a = a.astype(np.float32) / 65535.0
+  else:
+    a = a.astype(np.float32)
+  if a.ndim not in (3, 4) or a.shape[-1] != 3:
+    raise ValueError(f"images: expected [H, W, 3] or [B, H, W, 3], got shape {a.shape}")
+  if a.shape[-2] != 2 * a.shape[-3]:
+    raise ValueError(f"images: equirectangular input needs W == 2H, got "
+                     f"{a.shape[-3]}x{a.shape[-2]}")
+  if not np.all(np.isfinite(a)):
+    raise ValueError("images: contains non-finite values")
+  return a
+
+
+class Predictor:
+  """Callable depth predictor bound to trained parameters (see the module docstring)."""
+
+  def __init__(self, config, graphdef, state, step, *, resolution=None):
+    self.config, self.step = config, step
+    self.graphdef = graphdef
+    self.params = state
+    self.height = int(resolution or config.data.height)
+    if self.height % 16:
+      raise ValueError(f"resolution: need a height divisible by 16, got {self.height}")
+    self.d_min, self.d_max = float(config.model.d_min), float(config.model.d_max)
+    self.translations = np.asarray(config.model.views, np.float32).reshape(-1, 3)
+    self.mode = config.model.mode
+    if self.mode == "stereo":
+      raise ValueError("load_predictor: a stereo-only checkpoint needs real extra views; "
+                       "monocular prediction needs a two_stage, coarse or refine model")
+    self._fns = {}
+    self.fn = self._make_fn(("depth",))
+    self.trace_count = 0
+
+  def _make_fn(self, outputs):
+    graphdef = self.graphdef
+
+    def predict(params, images):
+      self.trace_count += 1                          # runs at trace time only
+      model, _ = nnx.merge(graphdef, params)
+      model = nnx.view(model, use_running_average=True)
+      out = model(images)
+      res = {}
+      for k in outputs:
+        if k == "depth":
+          res[k] = jnp.clip(out["depth"], self.d_min, self.d_max)
+        elif k in out:
+          res[k] = out[k]
+      return res["depth"] if outputs == ("depth",) else res
+
+    return jax.jit(predict)
+
+  def __call__(self, images, *, outputs=("depth",)):
+    """Depth in metres at the input size ([H, W] or [B, H, W]); a dict if several outputs."""
+    outputs = tuple(outputs)
+    bad = set(outputs) - set(OUTPUTS)
+    if bad:
+      raise ValueError(f"outputs: unknown {sorted(bad)}; choose from {OUTPUTS}")
+    a = _as_float_images(images)
+    single = a.ndim == 3
+    if single:
+      a = a[None]
+    h, w = a.shape[1:3]
+    model_in = a if h == self.height else np.stack(
+        [io.resize(x, self.height, 2 * self.height) for x in a])
+    key = outputs
+    if key not in self._fns:
+      self._fns[key] = self.fn if outputs == ("depth",) else self._make_fn(outputs)
+    res = self._fns[key](self.params, jnp.asarray(model_in))
+    res = {"depth": res} if outputs == ("depth",) else res
+    res = jax.tree.map(np.asarray, res)
+    back = {}
+    for k, v in res.items():
+      back[k] = self._resize_back(k, v, h, w)
+      if single:
+        back[k] = back[k][0] if not isinstance(back[k], list) else [x[0] for x in back[k]]
+    return back["depth"] if outputs == ("depth",) else back
+
+  def _resize_back(self, key, v, h, w):
+    if isinstance(v, list):
+      return [self._resize_back(key, x, h, w) for x in v]
+    if v.shape[1] == h:
+      return v
+    if key == "synth":
+      return np.stack([[io.resize(x, h, w) for x in views] for views in v])
+    return np.stack([io.resize(x, h, w) for x in v])
+
+  def export(self, path, *, batch_size=1):
+    """Serializes the depth function with its weights (jax.export) for `load_exported`."""
+    from jax import export
+
+    params = self.params
+    fn = jax.jit(lambda images: self.fn(params, images))
+    spec = jax.ShapeDtypeStruct((batch_size, self.height, 2 * self.height, 3), jnp.float32)
+    exported = export.export(fn)(spec)
+    path = pathlib.Path(path)
+    path.write_bytes(exported.serialize())
+    return path
+
+
+def load_exported(path):
+  """A callable images [B, H, W, 3] float32 (the exported size) -> depth [B, H, W]."""
+  from jax import export
+
+  path = pathlib.Path(path)
+  if not path.is_file():
+    raise FileNotFoundError(f"no exported model at {path}")
+  exported = export.deserialize(bytearray(path.read_bytes()))
+  return exported.call
+
+
+def load_predictor(checkpoint_dir, *, step=None, resolution=None):
+  """A `Predictor` from a bin/train.py workdir (or its checkpoints/ folder).
+
+  step: None (latest), "best" (best validation AbsRel) or a step number.
+  resolution: the model's input height (default: the training height).
+  """
+  config, graphdef, state, step = run.load_state(checkpoint_dir, step)
+  return Predictor(config, graphdef, state, step, resolution=resolution)

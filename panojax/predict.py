@@ -1,0 +1,138 @@
+"""Batch prediction on image files: what bin/predict.py runs (usable from Python too)."""
+
+import dataclasses
+import glob
+import pathlib
+
+import numpy as np
+
+from panojax import geometry, io, viz
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+FORMATS = ("npy", "png16", "exr", "color", "ply", "views", "panel")
+
+
+def collect_inputs(inputs):
+  """Files, globs and folders (their images, sorted) -> a de-duplicated list of paths."""
+  paths = []
+  for item in inputs:
+    p = pathlib.Path(item)
+    if p.is_dir():
+      paths += sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
+    elif any(ch in item for ch in "*?["):
+      paths += sorted(pathlib.Path(q) for q in glob.glob(item))
+    else:
+      paths.append(p)
+  seen, out = set(), []
+  for p in paths:
+    if p not in seen:
+      seen.add(p)
+      out.append(p)
+  return out
+
+
+def fit_to_erp(image, allow_resize):
+  """Returns a 2:1 image; non-2:1 inputs raise unless `allow_resize` (then they are padded
+  with black rows/columns to 2:1, which keeps the pixels' angles where they were)."""
+  h, w = image.shape[:2]
+  if w == 2 * h:
+    return image
+  if not allow_resize:
+    raise ValueError(f"not a 2:1 equirectangular image: {w}x{h} (use --allow-resize to pad)")
+  if w > 2 * h:
+    pad = (w // 2 + w % 2) - h
+    return np.pad(image, ((pad // 2, pad - pad // 2), (0, 0), (0, 0)))
+  pad = 2 * h - w
+  return np.pad(image, ((0, 0), (pad // 2, pad - pad // 2), (0, 0)))
+
+
+@dataclasses.dataclass
+class Options:
+  formats: tuple = ("npy", "color")
+  overwrite: bool = False
+  allow_resize: bool = False
+  ply_stride: int = 2
+  ply_max_depth: float | None = None
+  cmap: str = "turbo"
+
+
+def outputs_for(stem, out_dir, formats):
+  names = {"npy": f"{stem}_depth.npy", "png16": f"{stem}_depth.png", "exr": f"{stem}_depth.exr",
+           "color": f"{stem}_depth_color.png", "ply": f"{stem}.ply",
+           "views": f"{stem}_view0.png", "panel": f"{stem}_panel.png"}
+  return {f: out_dir / names[f] for f in formats}
+
+
+def write_prediction(stem, image, result, out_dir, opts):
+  """Writes the selected formats for one image; returns the paths written."""
+  depth = result["depth"]
+  written = []
+  paths = outputs_for(stem, out_dir, opts.formats)
+  if "npy" in paths:
+    np.save(paths["npy"], depth.astype(np.float32))
+  if "png16" in paths:
+    io.write_depth_png(paths["png16"], depth)
+  if "exr" in paths:
+    io.write_exr_depth(paths["exr"], depth)
+  if "color" in paths:
+    lo, hi = float(np.percentile(depth, 1)), float(np.percentile(depth, 99))
+    coloured = viz.colorize_depth(depth, vmin=lo, vmax=hi, cmap=opts.cmap)
+    bar = viz.colour_bar(depth.shape[0], 64, lo, hi, cmap=opts.cmap)
+    io.write_image(paths["color"], np.concatenate([coloured, bar], axis=1))
+  if "ply" in paths:
+    s = max(1, int(opts.ply_stride))
+    pts = np.asarray(geometry.depth_to_points(depth.astype(np.float32)))[::s, ::s].reshape(-1, 3)
+    cols = image[::s, ::s].reshape(-1, 3)
+    keep = np.isfinite(pts).all(-1) & (np.linalg.norm(pts, axis=-1) > 0)
+    if opts.ply_max_depth:
+      keep &= depth[::s, ::s].reshape(-1) <= opts.ply_max_depth
+    io.write_ply(paths["ply"], pts[keep], cols[keep])
+  if "views" in paths and "synth" in result:
+    for m, view in enumerate(result["synth"]):
+      p = out_dir / f"{stem}_view{m}.png"
+      io.write_image(p, view)
+      written.append(p)
+  if "panel" in paths:
+    tiles = [("input", image), ("depth", viz.colorize_depth(depth, cmap=opts.cmap))]
+    if "coarse" in result:
+      tiles.append(("coarse", viz.colorize_depth(result["coarse"], cmap=opts.cmap)))
+    if "confidence" in result:
+      tiles.append(("confidence", viz.colorize_error(result["confidence"], vmax=1.0)))
+    io.write_image(paths["panel"], viz.panel(tiles, columns=2))
+  written += [p for f, p in paths.items() if f != "views"]
+  return written
+
+
+def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
+  """Predicts every input; returns {"written": [...], "failed": [(path, reason)]}."""
+  out_dir = pathlib.Path(out_dir)
+  out_dir.mkdir(parents=True, exist_ok=True)
+  bad = set(opts.formats) - set(FORMATS)
+  if bad:
+    raise ValueError(f"formats: unknown {sorted(bad)}; choose from {FORMATS}")
+  paths = collect_inputs(inputs)
+  want = ["depth"]
+  if "views" in opts.formats:
+    want.append("synth")
+  if "panel" in opts.formats:
+    want += ["coarse", "confidence"]
+  report = {"written": [], "failed": [], "skipped_existing": []}
+  it = paths
+  if progress:
+    from tqdm import tqdm
+    it = tqdm(paths, desc="predict", unit="image")
+  for path in it:
+    try:
+      if not path.is_file():
+        raise FileNotFoundError("no such file")
+      targets = outputs_for(path.stem, out_dir, opts.formats)
+      if not opts.overwrite and any(p.exists() for p in targets.values()):
+        report["skipped_existing"].append(str(path))
+        continue
+      image = fit_to_erp(io.read_image(path), opts.allow_resize)
+      result = predictor(image, outputs=tuple(dict.fromkeys(want)))
+      report["written"] += [str(p) for p in write_prediction(path.stem, image, result, out_dir,
+                                                              opts)]
+    except (OSError, ValueError) as e:
+      report["failed"].append((str(path), str(e)))
+  return report

@@ -1,0 +1,130 @@
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from configs.tiny import get_config
+from panojax import inference, io, train
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+  wd = tmp_path_factory.mktemp("infer") / "run"
+  c = get_config()
+  c.train.num_steps = 2
+  train.train(c, wd, progress=False)
+  return wd
+
+
+@pytest.fixture(scope="module")
+def predictor(workdir):
+  return inference.load_predictor(workdir)
+
+
+def _images(n=2, h=64):
+  rng = np.random.default_rng(0)
+  return rng.uniform(size=(n, h, 2 * h, 3)).astype(np.float32)
+
+
+def test_single_batch_uint8_and_compile_once(predictor):
+  images = _images()
+  batch = predictor(images)
+  assert batch.shape == (2, 64, 128) and batch.dtype == np.float32
+  traces = predictor.trace_count
+  single = predictor(images[0])
+  np.testing.assert_allclose(single, batch[0], rtol=1e-4, atol=1e-4)
+  u8 = np.round(images * 255).astype(np.uint8)
+  np.testing.assert_allclose(predictor(u8), predictor(u8.astype(np.float32) / 255), atol=1e-5)
+  predictor(images)
+  assert predictor.trace_count == traces + 1       # the single-image shape traced once, no more
+  assert np.all(batch >= predictor.d_min) and np.all(batch <= predictor.d_max)
+
+
+def test_other_resolutions_in_and_out(predictor):
+  big = _images(1, 128)[0]
+  depth = predictor(big)
+  assert depth.shape == (128, 256)
+  out = predictor(big, outputs=("depth", "coarse", "levels", "synth", "confidence"))
+  assert out["coarse"].shape == (128, 256) and out["confidence"].shape == (128, 256)
+  assert [lv.shape for lv in out["levels"]] == [(128, 256)] * 2
+  assert out["synth"].shape == (3, 128, 256, 3)
+  with pytest.raises(ValueError, match="W == 2H"):
+    predictor(np.zeros((64, 100, 3), np.float32))
+  with pytest.raises(ValueError, match="outputs"):
+    predictor(big, outputs=("nope",))
+
+
+def test_pure_function_and_export_round_trip(predictor, tmp_path):
+  images = _images(1)
+  direct = np.asarray(predictor.fn(predictor.params, images))
+  np.testing.assert_allclose(direct, predictor(images), rtol=1e-5, atol=1e-5)
+  path = predictor.export(tmp_path / "model.jaxexport")
+  exported = inference.load_exported(path)
+  np.testing.assert_allclose(np.asarray(exported(images)), direct, rtol=1e-5, atol=1e-5)
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+  with pytest.raises(FileNotFoundError, match="not a panojax workdir"):
+    inference.load_predictor(tmp_path)
+
+
+def test_ply_and_depth_file_round_trips(tmp_path):
+  rng = np.random.default_rng(1)
+  pts = rng.normal(size=(50, 3)).astype(np.float32)
+  cols = rng.integers(0, 256, (50, 3)).astype(np.uint8)
+  io.write_ply(tmp_path / "a.ply", pts, cols)
+  p2, c2 = io.read_ply(tmp_path / "a.ply")
+  np.testing.assert_array_equal(p2, pts)
+  np.testing.assert_array_equal(c2, cols)
+  d = rng.uniform(0.3, 9, (8, 16)).astype(np.float32)
+  np.save(tmp_path / "d.npy", d)
+  np.testing.assert_array_equal(io.read_depth(tmp_path / "d.npy"), d)
+  io.write_exr_depth(tmp_path / "d.exr", d)
+  np.testing.assert_array_equal(io.read_depth(tmp_path / "d.exr"), d)
+  io.write_depth_png(tmp_path / "d.png", d)
+  np.testing.assert_allclose(io.read_depth(tmp_path / "d.png"), d, atol=5e-4)
+
+
+def test_predict_cli_end_to_end(workdir, tmp_path):
+  inp = tmp_path / "in"
+  inp.mkdir()
+  for i, im in enumerate(_images(2)):
+    io.write_image(inp / f"good{i}.png", im)
+  io.write_image(inp / "square.png", np.zeros((64, 64, 3)))
+  (inp / "corrupt.png").write_bytes(b"\x89PNG broken")
+  out = tmp_path / "out"
+  cmd = [sys.executable, "bin/predict.py", str(inp), "--checkpoint", str(workdir), "--out",
+         str(out), "--formats", "npy", "png16", "exr", "color", "ply", "views", "panel",
+         "--no-progress"]
+  res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+  assert res.returncode == 1, res.stderr[-2000:]
+  assert "square.png: not a 2:1 equirectangular image: 64x64" in res.stderr
+  assert "corrupt.png" in res.stderr and "2 failed" in res.stdout
+  for suffix in ("_depth.npy", "_depth.png", "_depth.exr", "_depth_color.png", ".ply",
+                 "_view0.png", "_panel.png"):
+    assert (out / f"good0{suffix}").exists(), suffix
+  depth = np.load(out / "good0_depth.npy")
+  assert depth.shape == (64, 128)
+  pts, cols = io.read_ply(out / "good0.ply")
+  assert len(pts) > 0 and cols.shape == pts.shape
+  # A second run keeps existing outputs; --allow-resize pads the square image.
+  before = (out / "good0_depth.npy").stat().st_mtime_ns
+  res = subprocess.run(cmd + ["--allow-resize"], capture_output=True, text=True, timeout=600)
+  assert (out / "good0_depth.npy").stat().st_mtime_ns == before
+  assert (out / "square_depth.npy").exists() and "1 failed" in res.stdout
+
+
+def test_render_cli_and_example_script(workdir, tmp_path):
+  img = tmp_path / "p.png"
+  io.write_image(img, _images(1)[0])
+  np.save(tmp_path / "d.npy", np.full((64, 128), 2.0, np.float32))
+  res = subprocess.run([sys.executable, "bin/render.py", str(img), "--depth",
+                        str(tmp_path / "d.npy"), "--translation", "0", "0.1", "0", "--out",
+                        str(tmp_path / "m.png")], capture_output=True, text=True, timeout=300)
+  assert res.returncode == 0, res.stderr[-2000:]
+  assert io.read_image(tmp_path / "m.png").shape == (64, 128, 3)
+  res = subprocess.run([sys.executable, "examples/quickstart.py", str(workdir)],
+                       capture_output=True, text=True, timeout=600)
+  assert res.returncode == 0, res.stderr[-2000:]
+  assert "AbsRel" in res.stdout and "novel view" in res.stdout

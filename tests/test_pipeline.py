@@ -1,0 +1,98 @@
+import numpy as np
+import pytest
+
+from panojax.data import pipeline, synthetic
+from tests import reference as ref
+
+
+@pytest.fixture(scope="module")
+def source():
+  return synthetic.SyntheticScenes(seed=1, height=16, width=32, length=6,
+                                   translations=[(0, 0.24, 0), (0, -0.24, 0)])
+
+
+def batches(source, seed, n=3, augment=None):
+  it = pipeline.to_iterator(pipeline.train_dataset(source, batch_size=2, seed=seed,
+                                                   augment=augment))
+  return [next(it) for _ in range(n)]
+
+
+def test_same_seed_same_batches_different_seed_different(source):
+  a, b, c = batches(source, 0), batches(source, 0), batches(source, 1)
+  for x, y in zip(a, b, strict=True):
+    np.testing.assert_array_equal(x["rgb"], y["rgb"])
+  assert any(not np.array_equal(x["rgb"], y["rgb"]) for x, y in zip(a, c, strict=True))
+  assert a[0]["rgb"].shape == (2, 16, 32, 3) and a[0]["views"].shape == (2, 2, 16, 32, 3)
+
+
+def test_iterator_state_resumes_exactly(source):
+  ds = pipeline.train_dataset(source, batch_size=2, seed=0, augment=pipeline.Augment())
+  it = pipeline.to_iterator(ds)
+  next(it)
+  state = it.get_state()
+  expect = [next(it) for _ in range(2)]
+  it2 = pipeline.to_iterator(ds)
+  it2.set_state(state)
+  for x, y in zip(expect, [next(it2) for _ in range(2)], strict=True):
+    np.testing.assert_array_equal(x["rgb"], y["rgb"])
+    np.testing.assert_array_equal(x["depth"], y["depth"])
+
+
+def test_augmentation_is_consistent_with_the_renderer(source):
+  """A rolled / flipped RGB and its depth still agree with the scene: the rolled example equals
+  the render of the scene seen by a camera rotated by that yaw (and a flip by a mirror)."""
+  ex = source[0]
+  aug = pipeline.Augment(brightness=0, contrast=0, saturation=0, gamma=0)
+  rng = np.random.default_rng(3)
+  out = aug(ex, rng)
+  # Recover the applied roll k (and flip) by matching depth, then check every array agrees.
+  d = ex["depth"]
+  for flip in (False, True):
+    base = {k: (v[:, ::-1] if flip and k in ("rgb", "depth", "mask") else
+                v[:, :, ::-1] if flip and k in ("views", "view_depths") else v)
+            for k, v in ex.items()}
+    for k in range(32):
+      if np.array_equal(np.roll(base["depth"], k, axis=1), out["depth"]):
+        np.testing.assert_array_equal(np.roll(base["rgb"], k, axis=1), out["rgb"])
+        np.testing.assert_array_equal(np.roll(base["views"], k, axis=2), out["views"])
+        np.testing.assert_array_equal(np.roll(base["view_depths"], k, axis=2),
+                                      out["view_depths"])
+        np.testing.assert_array_equal(out["translations"], ex["translations"])
+        return
+  del d
+  pytest.fail("augmented depth is not a roll/flip of the original")
+
+
+def test_flip_is_a_mirror_of_the_scene():
+  """Flipping columns maps lon -> -lon: the mirror x -> -x of the scene (ERP identity)."""
+  lat, lon = ref.grid(8, 16)
+  rays = ref.rays(lat, lon)
+  flipped = rays[:, ::-1]
+  np.testing.assert_allclose(flipped[..., 0], -rays[..., 0], atol=1e-12)
+  np.testing.assert_allclose(flipped[..., 1:], rays[..., 1:], atol=1e-12)
+
+
+def test_colour_jitter_is_shared_by_views_and_bounded(source):
+  ex = source[1]
+  ex["views"] = np.repeat(ex["rgb"][None], 2, axis=0)
+  out = pipeline.Augment(roll=False, flip=False, brightness=0.3, contrast=0.3, saturation=0.3,
+                         gamma=0.3)(ex, np.random.default_rng(0))
+  np.testing.assert_array_equal(out["views"][0], out["rgb"])
+  assert out["rgb"].min() >= 0 and out["rgb"].max() <= 1 and out["rgb"].dtype == np.float32
+  assert not np.array_equal(out["rgb"], ex["rgb"])
+
+
+def test_horizontal_rigs_are_not_rolled():
+  ds = synthetic.SyntheticScenes(seed=1, height=16, width=32, length=2,
+                                 translations=[(0.24, 0, 0)])
+  ex = ds[0]
+  out = pipeline.Augment(brightness=0, contrast=0, saturation=0, gamma=0)(
+      ex, np.random.default_rng(0))
+  np.testing.assert_array_equal(out["depth"], ex["depth"])
+
+
+def test_bad_batch_size(source):
+  with pytest.raises(ValueError, match="batch_size"):
+    pipeline.train_dataset(source, batch_size=0, seed=0)
+  with pytest.raises(ValueError, match="fewer than batch_size"):
+    pipeline.train_dataset(source, batch_size=7, seed=0)

@@ -1,0 +1,128 @@
+import json
+import shutil
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from configs.tiny import get_config
+from panojax import checkpoint, train
+from panojax.data import sources
+
+
+def tiny(num_steps=6, mode="two_stage"):
+  c = get_config(mode)
+  c.train.num_steps = num_steps
+  return c
+
+
+def final_params(workdir, config):
+  ck = checkpoint.Checkpoints(workdir / "checkpoints", save_every=1)
+  state, data = ck.restore(ck.latest_step(), train.abstract_state(config))
+  ck.close()
+  return jax.tree.map(np.asarray, state), data
+
+
+def test_a_few_dozen_steps_lower_the_loss(tmp_path):
+  c = tiny(30)
+  c.optim.lr_coarse = 2e-3
+  c.train.log_every = 1
+  c.eval.every = 30
+  res = train.train(c, tmp_path / "run", progress=False)
+  losses = [r["loss"] for r in res.history]
+  assert len(losses) == 30
+  assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5]), losses
+  records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").open()]
+  assert {r["kind"] for r in records} == {"train", "eval"}
+  evals = [r for r in records if r["kind"] == "eval"]
+  assert "metric/abs_rel" in evals[-1] and "median/abs_rel" in evals[-1]
+  assert (tmp_path / "run" / "config.json").exists()
+  assert list((tmp_path / "run" / "samples").glob("step_*.png"))
+  assert "Abs Rel" in (tmp_path / "run" / "summary.md").read_text()
+
+
+def test_resume_continues_exactly(tmp_path):
+  c = tiny(6)
+  train.train(c, tmp_path / "straight", progress=False)
+  train.train(c, tmp_path / "stopped", progress=False, max_steps=4)   # "killed" after step 4
+  assert checkpoint.Checkpoints(tmp_path / "stopped" / "checkpoints",
+                                save_every=2).latest_step() == 4
+  res = train.train(c, tmp_path / "stopped", progress=False)          # resumes at 4
+  assert res.history[0]["step"] == 6
+  a, data_a = final_params(tmp_path / "straight", c)
+  b, data_b = final_params(tmp_path / "stopped", c)
+  assert data_a == data_b
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+    np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+
+
+def test_corrupt_checkpoint_is_a_clear_error_and_newer_good_one_resumes(tmp_path):
+  c = tiny(4)
+  train.train(c, tmp_path / "run", progress=False)
+  ckdir = tmp_path / "run" / "checkpoints"
+  # Corrupt the older checkpoint (step 2): resuming uses the newer, good one (step 4).
+  for f in (ckdir / "2" / "state").rglob("*"):
+    if f.is_file():
+      f.write_bytes(b"garbage")
+  c8 = tiny(6)
+  res = train.train(c8, tmp_path / "run", progress=False)
+  assert res.history[0]["step"] == 6
+  # Now corrupt the newest: a clear error naming it.
+  latest = max(int(p.name) for p in ckdir.iterdir() if p.name.isdigit())
+  shutil.rmtree(ckdir / str(latest) / "state")
+  (ckdir / str(latest) / "state").mkdir()
+  with pytest.raises(checkpoint.CheckpointError, match=f"step {latest}.*cannot be restored"):
+    train.train(tiny(8), tmp_path / "run", progress=False)
+
+
+class _Poisoned:
+  """Wraps a source: every example's image is NaN."""
+
+  def __init__(self, src):
+    self.src = src
+
+  def __len__(self):
+    return len(self.src)
+
+  def __getitem__(self, i):
+    ex = dict(self.src[i])
+    ex["rgb"] = np.full_like(ex["rgb"], np.nan)
+    return ex
+
+
+@pytest.mark.parametrize("policy", ["stop", "skip"])
+def test_nan_stops_with_last_good_checkpoint_or_is_skipped(tmp_path, monkeypatch, policy):
+  c = tiny(8)
+  c.train.on_nonfinite = policy
+  train.train(c, tmp_path / "run", progress=False, max_steps=4)     # 4 good steps, saved
+  good, _ = final_params(tmp_path / "run", c)
+  real = sources.make_source
+  monkeypatch.setattr(sources, "make_source",
+                      lambda cfg, split: _Poisoned(real(cfg, split)) if split == "train"
+                      else real(cfg, split))
+  if policy == "stop":
+    with pytest.raises(train.NonFiniteLossError, match="step 5.*Last good checkpoint: step 4"):
+      train.train(c, tmp_path / "run", progress=False)
+    state, _ = final_params(tmp_path / "run", c)
+    for x, y in zip(jax.tree.leaves(state), jax.tree.leaves(good), strict=True):
+      np.testing.assert_array_equal(x, y)
+  else:
+    res = train.train(c, tmp_path / "run", progress=False)
+    assert res.skipped_steps == 4
+    state, _ = final_params(tmp_path / "run", c)
+    # Every poisoned step was skipped: the parameters are those of step 4.
+    for x, y in zip(jax.tree.leaves(state), jax.tree.leaves(good), strict=True):
+      if np.issubdtype(x.dtype, np.floating):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_two_devices_equal_one_device():
+  out = subprocess.run([sys.executable, "tests/two_devices.py"], capture_output=True, text=True,
+                       timeout=600)
+  assert out.returncode == 0, out.stderr[-3000:]
+  line = [x for x in out.stdout.splitlines() if "MAX_DIFF=" in x][-1]
+  diff = float(line.split("MAX_DIFF=")[1])
+  print("\n", line)
+  assert diff < 1e-4, line
