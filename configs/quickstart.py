@@ -5,7 +5,7 @@
 
 64x128 panoramas, a narrow CoordNet (width 8) and stereo net (width 8, D = 24 / 12 planes,
 one hourglass per level), batch 4, the paper's two training stages (coarse alone for the first
-200 steps, then end to end), 1000 steps: about 10 minutes on 2 CPU cores. The `coarse_only`
+150 steps, then end to end), 600 steps: about 10 minutes on 2 CPU cores. The `coarse_only`
 variant trains the one-stage baseline (same CoordNet) for the same wall-clock time (it runs
 more, cheaper steps). What it reached here is in README.md.
 """
@@ -34,20 +34,21 @@ def get_config(arg=None):
   c.data.num_test = 64
   c.optim.lr_coarse = 1e-3
   c.optim.lr_stereo = 1e-3
-  c.optim.decay_every = 400
+  c.optim.decay_every = 300
   c.train.batch_size = 4
-  c.train.num_steps = 1000
-  c.train.coarse_only_steps = 200
+  c.train.num_steps = 600
+  c.train.coarse_only_steps = 150
   c.train.log_every = 25
-  c.train.checkpoint_every = 250
-  c.eval.every = 250
+  c.train.checkpoint_every = 150
+  c.eval.every = 300
   c.eval.batch_size = 8
   if arg == "coarse_only":
     m.mode = "coarse"
     c.train.coarse_only_steps = 0
-    c.train.num_steps = 3000          # about the wall time of the two-stage run (README)
-    c.train.checkpoint_every = 750
-    c.eval.every = 750
+    c.train.num_steps = 4000          # about the wall time of the two-stage run (README)
+    c.optim.decay_every = 2000        # the same schedule shape over the run
+    c.train.checkpoint_every = 1000
+    c.eval.every = 2000
   elif arg not in (None, ""):
     raise ValueError(f"configs/quickstart.py: unknown variant {arg!r} (none or coarse_only)")
   return c

@@ -97,7 +97,140 @@ def foundation_suite():
   return out
 
 
-SUITES = {"foundation": foundation_suite}
+def _model_config(name):
+  from panojax.models import panodepth
+
+  c = panodepth.paper_config()
+  if name == "reference-equivalent":
+    # What the public PyTorch code effectively computes: 12 planes per level, three stacked
+    # hourglasses per level, one synthesised view.
+    c.stereo.planes = (12, 12)
+    c.views = ((0.0, 0.24, 0.0),)
+  return c
+
+
+def models_suite(configs=("reference-equivalent", "paper")):
+  """Whole-model forward and training step at 256x512, batch 1, and the 3D aggregation alone."""
+  from flax import nnx
+
+  from panojax import losses
+  from panojax.models import panodepth, stereo
+
+  out = []
+  rng = np.random.default_rng(0)
+  images = jnp.asarray(rng.uniform(size=(1, 256, 512, 3)), jnp.float32)
+  gt = jnp.asarray(rng.uniform(0.5, 8.0, (1, 256, 512)), jnp.float32)
+  for name in configs:
+    c = _model_config(name)
+    model = panodepth.PanoDepth(c, rngs=nnx.Rngs(0))
+    graphdef, state = nnx.split(model)
+
+    def forward(state, x, graphdef=graphdef):
+      return nnx.merge(graphdef, state)(x)["depth"]
+
+    def grad_step(state, x, y, graphdef=graphdef):
+      def loss(st):
+        return losses.total_loss(nnx.merge(graphdef, st)(x), y, y > 0)[0]
+      return jax.grad(loss)(state)
+
+    out.append(time_jitted(f"PanoDepth {name} fwd 256x512 b1", forward, state, images,
+                           repeat=2, min_time=0, params=panodepth.num_params(model)))
+    out.append(time_jitted(f"PanoDepth {name} fwd+bwd 256x512 b1", grad_step, state, images,
+                           gt, repeat=2, min_time=0))
+  # The 3D aggregation of level 1 (paper: D = 48 at 64x128, 32 channels, 3 hourglasses).
+  agg = stereo.Aggregation(32, 32, 3, rngs=nnx.Rngs(0))
+  gd, st = nnx.split(agg)
+  vol = jnp.asarray(rng.normal(size=(1, 48, 64, 128, 32)), jnp.float32)
+  fwd = lambda st, v: nnx.merge(gd, st)(v)[-1]
+  out.append(time_jitted("3D aggregation L1 (48x64x128x32, 3 HG) fwd", fwd, st, vol, repeat=2,
+                         min_time=0))
+  bwd = lambda st, v: jax.grad(lambda s, vv: jnp.sum(nnx.merge(gd, s)(vv)[-1]),
+                               argnums=(0, 1))(st, v)
+  out.append(time_jitted("3D aggregation L1 fwd+bwd", bwd, st, vol, repeat=2, min_time=0))
+  return out
+
+
+def training_suite():
+  """Training throughput (examples/s) of the quickstart config, and the input pipeline."""
+  import importlib
+  import sys
+  from pathlib import Path
+
+  from panojax import train
+  from panojax.data import pipeline, sources
+
+  sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+  qs = importlib.import_module("configs.quickstart").get_config()
+  out = []
+  src = sources.make_source(qs.data, "train")
+  for workers in (0, 2):
+    it = pipeline.to_iterator(pipeline.train_dataset(src, batch_size=qs.train.batch_size,
+                                                     seed=0, augment=pipeline.Augment()),
+                              num_workers=workers)
+    next(it)
+    t0 = time.perf_counter()
+    n = 10
+    for _ in range(n):
+      next(it)
+    dt = time.perf_counter() - t0
+    out.append(Result(f"input pipeline quickstart ({workers} workers)",
+                      1e3 * dt / n, extra={"examples_per_s": round(n * qs.train.batch_size / dt,
+                                                                   1)}))
+  graphdef, state = train.create_state(qs)
+  step = train.make_train_step(graphdef, qs)
+  batch = next(pipeline.to_iterator(pipeline.train_dataset(src, batch_size=qs.train.batch_size,
+                                                           seed=0)))
+  batch = {k: jnp.asarray(v) for k, v in batch.items() if k in ("rgb", "depth", "mask")}
+  state, _ = step(state, batch)
+  times = []
+  for _ in range(5):
+    t = time.perf_counter()
+    state, m = step(state, batch)
+    jax.block_until_ready(m)
+    times.append(time.perf_counter() - t)
+  ms = 1e3 * float(np.median(times))
+  out.append(Result("train step quickstart (two-stage, 64x128, batch 4)", ms,
+                    extra={"examples_per_s": round(qs.train.batch_size / (ms / 1e3), 2)}))
+  return out
+
+
+def inference_suite():
+  """Predictor latency (first call with compile, then steady) and images/s over 16 images, for
+  the quickstart model (freshly initialised weights: the timing does not depend on them)."""
+  import importlib
+  import sys
+  from pathlib import Path
+
+  from panojax import inference, train
+
+  sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+  qs = importlib.import_module("configs.quickstart").get_config()
+  out = []
+  for h in (256, 512):
+    qs.data.height = h
+    graphdef, state = train.create_state(qs)
+    pred = inference.Predictor(qs, graphdef, state, 0)
+    image = np.random.default_rng(0).uniform(size=(h, 2 * h, 3)).astype(np.float32)
+    t = time.perf_counter()
+    pred(image)
+    first = time.perf_counter() - t
+    times = []
+    for _ in range(3):
+      t = time.perf_counter()
+      pred(image)
+      times.append(time.perf_counter() - t)
+    t = time.perf_counter()
+    for _ in range(16):
+      pred(image)
+    rate = 16 / (time.perf_counter() - t)
+    out.append(Result(f"predictor quickstart model {h}x{2 * h}", 1e3 * float(np.median(times)),
+                      compile_s=first, extra={"first_call_s": round(first, 2),
+                                              "images_per_s_16": round(rate, 2)}))
+  return out
+
+
+SUITES = {"foundation": foundation_suite, "models": models_suite, "training": training_suite,
+          "inference": inference_suite}
 
 
 def environment():

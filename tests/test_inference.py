@@ -61,7 +61,8 @@ def test_pure_function_and_export_round_trip(predictor, tmp_path):
   np.testing.assert_allclose(direct, predictor(images), rtol=1e-5, atol=1e-5)
   path = predictor.export(tmp_path / "model.jaxexport")
   exported = inference.load_exported(path)
-  np.testing.assert_allclose(np.asarray(exported(images)), direct, rtol=1e-5, atol=1e-5)
+  # Weights become constants of the exported program, so XLA fuses differently: float noise.
+  np.testing.assert_allclose(np.asarray(exported(images)), direct, rtol=1e-4, atol=1e-4)
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path):

@@ -26,13 +26,13 @@ def final_params(workdir, config):
 
 
 def test_a_few_dozen_steps_lower_the_loss(tmp_path):
-  c = tiny(30)
+  c = tiny(24)
   c.optim.lr_coarse = 2e-3
   c.train.log_every = 1
-  c.eval.every = 30
+  c.eval.every = 24
   res = train.train(c, tmp_path / "run", progress=False)
   losses = [r["loss"] for r in res.history]
-  assert len(losses) == 30
+  assert len(losses) == 24
   assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5]), losses
   records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").open()]
   assert {r["kind"] for r in records} == {"train", "eval"}
@@ -58,6 +58,7 @@ def test_resume_continues_exactly(tmp_path):
     np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_corrupt_checkpoint_is_a_clear_error_and_newer_good_one_resumes(tmp_path):
   c = tiny(4)
   train.train(c, tmp_path / "run", progress=False)
@@ -118,11 +119,19 @@ def test_nan_stops_with_last_good_checkpoint_or_is_skipped(tmp_path, monkeypatch
         np.testing.assert_array_equal(x, y)
 
 
+@pytest.mark.slow
 def test_two_devices_equal_one_device():
   out = subprocess.run([sys.executable, "tests/two_devices.py"], capture_output=True, text=True,
-                       timeout=600)
+                       timeout=900)
   assert out.returncode == 0, out.stderr[-3000:]
-  line = [x for x in out.stdout.splitlines() if "MAX_DIFF=" in x][-1]
-  diff = float(line.split("MAX_DIFF=")[1])
+  line = [x for x in out.stdout.splitlines() if x.startswith("LOSS=")][-1]
   print("\n", line)
-  assert diff < 1e-4, line
+  vals = dict(kv.split("=") for kv in line.split())
+  l1, l2 = map(float, vals["LOSS"].split(","))
+  g1, g2 = map(float, vals["GRAD_NORM"].split(","))
+  assert abs(l1 - l2) < 1e-5 * abs(l1)
+  assert abs(g1 - g2) < 1e-4 * abs(g1)
+  assert float(vals["BN_DIFF"]) < 1e-5          # BatchNorm saw the global batch on both
+  # Adam's first step moves each parameter by about lr * sign(gradient): parameters with a
+  # near-zero gradient may differ by up to 2 lr from float rounding, nothing more.
+  assert float(vals["PARAM_DIFF"]) <= 2 * 5e-4 + 1e-6

@@ -1,5 +1,6 @@
 """Run as a script with 2 forced host devices: one train step on a 2-device mesh equals the
-same step on 1 device (same global batch). Prints MAX_DIFF=<float>."""
+same step on 1 device (same global batch). Prints the loss, gradient norm and BatchNorm
+statistics (global over the batch) of both, and the largest parameter difference."""
 
 import os
 import sys
@@ -10,6 +11,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+from flax import nnx  # noqa: E402
 
 from configs.tiny import get_config  # noqa: E402
 from panojax import train  # noqa: E402
@@ -28,13 +30,15 @@ def main():
     graphdef, state = train.create_state(c)
     state = train.replicate(state, mesh)
     step = train.make_train_step(graphdef, c)
-    for _ in range(2):
-      state, m = step(state, train.shard_batch(batch, mesh))
-    results.append((jax.tree.map(np.asarray, state), float(m["loss"])))
-  (s1, l1), (s2, l2) = results
-  diffs = [float(np.max(np.abs(a - b))) if a.size else 0.0
-           for a, b in zip(jax.tree.leaves(s1), jax.tree.leaves(s2), strict=True)]
-  print(f"LOSS1={l1} LOSS2={l2} MAX_DIFF={max(diffs)}")
+    state, m = step(state, train.shard_batch(batch, mesh))
+    stats = nnx.state(nnx.merge(graphdef, state)[0], nnx.BatchStat)
+    params = nnx.state(nnx.merge(graphdef, state)[0], nnx.Param)
+    results.append((jax.tree.map(np.asarray, stats), jax.tree.map(np.asarray, params),
+                    float(m["loss"]), float(m["grad_norm"])))
+  (b1, p1, l1, g1), (b2, p2, l2, g2) = results
+  diff = lambda t1, t2: max(float(np.max(np.abs(a - b))) if a.size else 0.0
+                            for a, b in zip(jax.tree.leaves(t1), jax.tree.leaves(t2), strict=True))
+  print(f"LOSS={l1},{l2} GRAD_NORM={g1},{g2} BN_DIFF={diff(b1, b2)} PARAM_DIFF={diff(p1, p2)}")
 
 
 if __name__ == "__main__":
