@@ -59,3 +59,18 @@ def base_config():
   c.eval.d_max = 10.0
   c.eval.max_batches = None
   return c
+
+
+def paper_schedule(c, steps_per_epoch, *, checkpoint_epochs=1):
+  """The paper's monocular schedule in steps: batch 8, 10 epochs of the coarse net alone, then
+  200 end to end, both learning rates halved every 30 epochs; evaluation every 5 epochs with
+  the paper code's 0.3-8 m range."""
+  c.data.height = 256
+  c.train.batch_size = 8
+  c.train.coarse_only_steps = 10 * steps_per_epoch
+  c.train.num_steps = 210 * steps_per_epoch
+  c.optim.decay_every = 30 * steps_per_epoch
+  c.train.checkpoint_every = checkpoint_epochs * steps_per_epoch
+  c.eval.every = 5 * steps_per_epoch
+  c.eval.d_min, c.eval.d_max = 0.3, 8.0
+  return c

@@ -11,7 +11,7 @@ RMSE 0.1955, delta1 0.9830, delta2 0.9957, delta3 0.9984.
 Epochs here are in steps: 360D has about 35,977 panoramas (train split ~ 34,679).
 """
 
-from configs.base import base_config
+from configs.base import base_config, paper_schedule
 
 STEPS_PER_EPOCH = 34_679 // 8
 
@@ -19,12 +19,4 @@ STEPS_PER_EPOCH = 34_679 // 8
 def get_config(arg=None):
   c = base_config()
   c.data.name = "3d60"
-  c.data.height = 256
-  c.train.batch_size = 8
-  c.train.coarse_only_steps = 10 * STEPS_PER_EPOCH
-  c.train.num_steps = 210 * STEPS_PER_EPOCH
-  c.optim.decay_every = 30 * STEPS_PER_EPOCH
-  c.train.checkpoint_every = STEPS_PER_EPOCH
-  c.eval.every = 5 * STEPS_PER_EPOCH
-  c.eval.d_min, c.eval.d_max = 0.3, 8.0     # the paper's code
-  return c
+  return paper_schedule(c, STEPS_PER_EPOCH)

@@ -10,7 +10,7 @@ appendix table "one-stage vs two-stage" gives Abs Rel 0.1030 for PanoDepth (D1 =
 and 0.1264 for CoordNet alone.
 """
 
-from configs.base import base_config
+from configs.base import base_config, paper_schedule
 
 STEPS_PER_EPOCH = 1040 // 8
 
@@ -18,12 +18,4 @@ STEPS_PER_EPOCH = 1040 // 8
 def get_config(arg=None):
   c = base_config()
   c.data.name = "stanford2d3d"
-  c.data.height = 256
-  c.train.batch_size = 8
-  c.train.coarse_only_steps = 10 * STEPS_PER_EPOCH
-  c.train.num_steps = 210 * STEPS_PER_EPOCH
-  c.optim.decay_every = 30 * STEPS_PER_EPOCH
-  c.train.checkpoint_every = 5 * STEPS_PER_EPOCH
-  c.eval.every = 5 * STEPS_PER_EPOCH
-  c.eval.d_min, c.eval.d_max = 0.3, 8.0
-  return c
+  return paper_schedule(c, STEPS_PER_EPOCH, checkpoint_epochs=5)

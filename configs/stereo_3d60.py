@@ -18,7 +18,6 @@ def get_config(arg=None):
   c = base_config()
   c.model.mode = "stereo"
   c.model.views = ((0.0, 0.26, 0.0),)
-  c.data.views = c.model.get_ref("views")
   c.data.name = "3d60"
   c.data.extra_views = ("Up",)
   c.data.height = 256
