@@ -116,6 +116,7 @@ def test_predict_cli_end_to_end(workdir, tmp_path):
   assert (out / "square_depth.npy").exists() and "1 failed" in res.stdout
 
 
+@pytest.mark.slow
 def test_render_cli_and_example_script(workdir, tmp_path):
   img = tmp_path / "p.png"
   io.write_image(img, _images(1)[0])

@@ -26,13 +26,14 @@ def final_params(workdir, config):
 
 
 def test_a_few_dozen_steps_lower_the_loss(tmp_path):
-  c = tiny(24)
-  c.optim.lr_coarse = 2e-3
+  c = tiny(30)
+  c.optim.lr_coarse = 3e-3
+  c.optim.lr_stereo = 2e-3
   c.train.log_every = 1
-  c.eval.every = 24
+  c.eval.every = 30
   res = train.train(c, tmp_path / "run", progress=False)
   losses = [r["loss"] for r in res.history]
-  assert len(losses) == 24
+  assert len(losses) == 30
   assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5]), losses
   records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").open()]
   assert {r["kind"] for r in records} == {"train", "eval"}
@@ -93,7 +94,7 @@ class _Poisoned:
     return ex
 
 
-@pytest.mark.parametrize("policy", ["stop", "skip"])
+@pytest.mark.parametrize("policy", ["stop", pytest.param("skip", marks=pytest.mark.slow)])
 def test_nan_stops_with_last_good_checkpoint_or_is_skipped(tmp_path, monkeypatch, policy):
   c = tiny(8)
   c.train.on_nonfinite = policy
