@@ -14,7 +14,6 @@ assembled from the local ones.
 """
 
 import dataclasses
-import functools
 import json
 import math
 import os
@@ -349,4 +348,3 @@ def write_summary(workdir, config, final_eval, history, skipped):
 # Re-exported for users composing their own loops.
 __all__ = ["create_state", "make_train_step", "make_eval_step", "train", "evaluate",
            "make_mesh", "shard_batch", "NonFiniteLossError"]
-del functools
