@@ -21,13 +21,17 @@ def main():
                       help="suite to run (default: all)")
   parser.add_argument("--out", default=".", help="folder for bench.json and bench.md")
   args = parser.parse_args()
+  env = benchmark.environment()
+  out = pathlib.Path(args.out)
+  out.mkdir(parents=True, exist_ok=True)
   results = [benchmark.matmul_peak()]
   for name in args.suite or list(benchmark.SUITES):
     print(f"running suite {name} ...", flush=True)
     results += benchmark.SUITES[name]()
-  env = benchmark.environment()
-  out = pathlib.Path(args.out)
-  out.mkdir(parents=True, exist_ok=True)
+    # Written after every suite, so a long run that is stopped keeps what it measured.
+    (out / "bench.json").write_text(benchmark.to_json(results, env))
+    (out / "bench.md").write_text(benchmark.to_markdown(results, env))
+  results.append(benchmark.matmul_peak())   # again at the end: the machine's load drifts
   (out / "bench.json").write_text(benchmark.to_json(results, env))
   table = benchmark.to_markdown(results, env)
   (out / "bench.md").write_text(table)

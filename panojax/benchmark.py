@@ -4,6 +4,8 @@ XLA's FLOP count and memory estimate). Times are medians; compare ratios within 
 import dataclasses
 import json
 import platform
+import resource
+import sys
 import time
 
 import jax
@@ -42,12 +44,7 @@ def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, **extra):
     gflop = float(cost.get("flops", 0.0)) / 1e9 or None
   except Exception:  # noqa: BLE001 - cost analysis is best effort on some backends
     pass
-  try:
-    mem = compiled.memory_analysis()
-    peak = (mem.argument_size_in_bytes + mem.output_size_in_bytes
-            + mem.temp_size_in_bytes) / 2**20
-  except Exception:  # noqa: BLE001
-    pass
+  peak = compiled_peak_mb(compiled)
   for _ in range(warmup):
     _block(compiled(*args))
   times = []
@@ -57,6 +54,22 @@ def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, **extra):
     _block(compiled(*args))
     times.append(time.perf_counter() - t)
   return Result(name, 1e3 * float(np.median(times)), compile_s, gflop, peak, extra)
+
+
+def compiled_peak_mb(compiled):
+  """XLA's memory estimate of a compiled function (arguments + outputs + temporaries), MiB."""
+  try:
+    mem = compiled.memory_analysis()
+    return (mem.argument_size_in_bytes + mem.output_size_in_bytes
+            + mem.temp_size_in_bytes) / 2**20
+  except Exception:  # noqa: BLE001 - memory analysis is best effort on some backends
+    return None
+
+
+def process_peak_rss_mb():
+  """The peak resident memory of this process so far (MiB)."""
+  kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+  return kb / 2**20 if sys.platform == "darwin" else kb / 2**10   # bytes on macOS
 
 
 def matmul_peak(n=2048):
@@ -114,7 +127,7 @@ def models_suite(configs=("reference-equivalent", "paper")):
   from flax import nnx
 
   from panojax import losses
-  from panojax.models import panodepth, stereo
+  from panojax.models import layers, panodepth, stereo
 
   out = []
   rng = np.random.default_rng(0)
@@ -133,27 +146,64 @@ def models_suite(configs=("reference-equivalent", "paper")):
         return losses.total_loss(nnx.merge(graphdef, st)(x), y, y > 0)[0]
       return jax.grad(loss)(state)
 
+    # One timed call after the compile: these take seconds to minutes each on a CPU.
     out.append(time_jitted(f"PanoDepth {name} fwd 256x512 b1", forward, state, images,
-                           repeat=2, min_time=0, params=panodepth.num_params(model)))
+                           repeat=1, warmup=0, min_time=0, params=panodepth.num_params(model)))
     out.append(time_jitted(f"PanoDepth {name} fwd+bwd 256x512 b1", grad_step, state, images,
-                           gt, repeat=2, min_time=0))
+                           gt, repeat=1, warmup=0, min_time=0))
   # The 3D aggregation of level 1 (paper: D = 48 at 64x128, 32 channels, 3 hourglasses).
   agg = stereo.Aggregation(32, 32, 3, rngs=nnx.Rngs(0))
   gd, st = nnx.split(agg)
   vol = jnp.asarray(rng.normal(size=(1, 48, 64, 128, 32)), jnp.float32)
   fwd = lambda st, v: nnx.merge(gd, st)(v)[-1]
   out.append(time_jitted("3D aggregation L1 (48x64x128x32, 3 HG) fwd", fwd, st, vol, repeat=2,
-                         min_time=0))
+                         min_time=0, impl=layers.default_impl()))
   bwd = lambda st, v: jax.grad(lambda s, vv: jnp.sum(nnx.merge(gd, s)(vv)[-1]),
                                argnums=(0, 1))(st, v)
   out.append(time_jitted("3D aggregation L1 fwd+bwd", bwd, st, vol, repeat=2, min_time=0))
   return out
 
 
+def _module_timings(label, module, *inputs):
+  """Forward and forward+backward (w.r.t. parameters) of an NNX module on `inputs`."""
+  from flax import nnx
+
+  gd, st = nnx.split(module)
+
+  def fwd(st, *x):
+    out = nnx.merge(gd, st)(*x)
+    return out[-1] if isinstance(out, (list, tuple)) else out
+
+  def bwd(st, *x):
+    return jax.grad(lambda s: sum(jnp.sum(o.astype(jnp.float32))
+                                  for o in jax.tree.leaves(fwd(s, *x))))(st)
+
+  return [time_jitted(f"{label} fwd", fwd, st, *inputs, repeat=3, min_time=0),
+          time_jitted(f"{label} fwd+bwd", bwd, st, *inputs, repeat=3, min_time=0)]
+
+
+def components_suite():
+  """The paper configuration's parts at 256x512, batch 1: the coarse CoordNet, the shared
+  feature extractor on the 4 views, and DIBR + the level-1 cost volume at the paper's sizes."""
+  from flax import nnx
+
+  from panojax.models import coordnet, panodepth, stereo
+
+  c = panodepth.paper_config()
+  rng = np.random.default_rng(0)
+  images = jnp.asarray(rng.uniform(size=(1, 256, 512, 3)), jnp.float32)
+  out = _module_timings("CoordNet paper 256x512 b1", coordnet.CoordNet(c.coarse,
+                                                                      rngs=nnx.Rngs(0)), images)
+  views = jnp.asarray(rng.uniform(size=(4, 256, 512, 3)), jnp.float32)
+  out += _module_timings("feature extractor paper, 4 views 256x512",
+                         stereo.FeatureExtractor(c.stereo, len(c.stereo.planes),
+                                                 rngs=nnx.Rngs(0)), views)
+  return out
+
+
 def training_suite():
   """Training throughput (examples/s) of the quickstart config, and the input pipeline."""
   import importlib
-  import sys
   from pathlib import Path
 
   from panojax import train
@@ -198,7 +248,6 @@ def inference_suite():
   """Predictor latency (first call with compile, then steady) and images/s over 16 images, for
   the quickstart model (freshly initialised weights: the timing does not depend on them)."""
   import importlib
-  import sys
   from pathlib import Path
 
   from panojax import inference, train
@@ -223,14 +272,17 @@ def inference_suite():
     for _ in range(16):
       pred(image)
     rate = 16 / (time.perf_counter() - t)
+    model_in = jnp.asarray(image[None])
+    peak = compiled_peak_mb(pred.fn.lower(pred.params, model_in).compile())
     out.append(Result(f"predictor quickstart model {h}x{2 * h}", 1e3 * float(np.median(times)),
-                      compile_s=first, extra={"first_call_s": round(first, 2),
-                                              "images_per_s_16": round(rate, 2)}))
+                      compile_s=first, peak_mb=peak,
+                      extra={"first_call_s": round(first, 2), "images_per_s_16": round(rate, 2),
+                             "process_peak_rss_mb": round(process_peak_rss_mb())}))
   return out
 
 
-SUITES = {"foundation": foundation_suite, "models": models_suite, "training": training_suite,
-          "inference": inference_suite}
+SUITES = {"foundation": foundation_suite, "components": components_suite,
+          "models": models_suite, "training": training_suite, "inference": inference_suite}
 
 
 def environment():

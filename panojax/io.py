@@ -104,10 +104,18 @@ def read_depth_png(path, scale=DEPTH_PNG_SCALE, invalid=None):
   return d
 
 
-def put_text(image_u8, text, origin, scale=0.45, colour=(255, 255, 255)):
+def put_text(image_u8, text, origin, scale=0.45, colour=(255, 255, 255), *, outline=True):
   """Draws text on an RGB uint8 image in place (with a dark outline for legibility)."""
-  cv2.putText(image_u8, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+  if outline:
+    cv2.putText(image_u8, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3,
+                cv2.LINE_AA)
   cv2.putText(image_u8, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+
+
+def draw_polyline(image_u8, xy, colour, thickness=1):
+  """Draws a polyline through pixel points xy [N, 2] (x, y) on an RGB uint8 image in place."""
+  pts = np.round(np.asarray(xy, np.float64)).astype(np.int32).reshape(-1, 1, 2)
+  cv2.polylines(image_u8, [pts], False, tuple(int(c) for c in colour), thickness, cv2.LINE_AA)
 
 
 def apply_colormap(gray_u8, name):

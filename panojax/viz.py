@@ -87,3 +87,48 @@ def training_panel(inputs, outputs, *, d_max=8.0, index=0):
                            if "synth" in outputs else []):
     tiles.append((f"synth view {m}", view))
   return panel(tiles, columns=2)
+
+
+_PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+            (140, 86, 75), (227, 119, 194), (127, 127, 127))
+
+
+def line_plot(series, *, title="", xlabel="", ylabel="", log_y=False, size=(360, 560)):
+  """A line chart of {label: (x [N], y [N])} as RGB uint8 [H, W, 3] (white background)."""
+  if not series:
+    raise ValueError("series: need at least one (x, y)")
+  h, w = size
+  left, right, top, bottom = 62, 150, 28, 34
+  image = np.full((h, w, 3), 255, np.uint8)
+  xs = np.concatenate([np.asarray(x, np.float64) for x, _ in series.values()])
+  ys = np.concatenate([np.asarray(y, np.float64) for _, y in series.values()])
+  tf = (lambda v: np.log10(np.maximum(v, 1e-12))) if log_y else (lambda v: v)
+  finite = np.isfinite(tf(ys))
+  y_lo, y_hi = (tf(ys)[finite].min(), tf(ys)[finite].max()) if finite.any() else (0.0, 1.0)
+  x_lo, x_hi = xs.min(), xs.max()
+  y_hi, x_hi = max(y_hi, y_lo + 1e-9), max(x_hi, x_lo + 1e-9)
+  to_px = lambda x, y: np.stack([left + (x - x_lo) / (x_hi - x_lo) * (w - left - right),
+                                 h - bottom - (tf(y) - y_lo) / (y_hi - y_lo) * (h - top - bottom)],
+                                -1)
+  axis = [(left, top), (left, h - bottom), (w - right, h - bottom)]
+  io.draw_polyline(image, axis, (0, 0, 0))
+  dark = (0, 0, 0)
+  for frac in (0.0, 0.5, 1.0):
+    yv = y_lo + frac * (y_hi - y_lo)
+    label = f"{10 ** yv:.3g}" if log_y else f"{yv:.3g}"
+    io.put_text(image, label, (4, int(h - bottom - frac * (h - top - bottom)) + 4), 0.35, dark,
+                outline=False)
+    xv = x_lo + frac * (x_hi - x_lo)
+    io.put_text(image, f"{xv:.4g}", (int(left + frac * (w - left - right)) - 12, h - bottom + 14),
+                0.35, dark, outline=False)
+  io.put_text(image, title, (left, 18), 0.45, dark, outline=False)
+  io.put_text(image, xlabel, ((w - right + left) // 2 - 12, h - 6), 0.4, dark, outline=False)
+  io.put_text(image, ylabel, (4, 18), 0.4, dark, outline=False)
+  for i, (label, (x, y)) in enumerate(series.items()):
+    colour = _PALETTE[i % len(_PALETTE)]
+    io.draw_polyline(image, to_px(np.asarray(x, np.float64), np.asarray(y, np.float64)), colour,
+                     2)
+    yl = top + 16 * i + 8
+    io.draw_polyline(image, [(w - right + 8, yl), (w - right + 24, yl)], colour, 2)
+    io.put_text(image, str(label)[:18], (w - right + 28, yl + 4), 0.35, dark, outline=False)
+  return image

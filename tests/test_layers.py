@@ -9,31 +9,33 @@ from panojax.models import layers
 RNG = np.random.default_rng(0)
 
 
+@pytest.mark.parametrize("impl", ["matmul", "taps"])
 @pytest.mark.parametrize("stride", [1, 2])
-def test_conv3d_taps_equal_xla(stride):
+def test_conv3d_fast_forms_equal_xla(stride, impl):
   x = jnp.asarray(RNG.normal(size=(2, 8, 8, 16, 3)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, 5)), jnp.float32)
   xp = layers.pad_depth(layers.pad_erp(x, 1, 1), 1, 1)
   s = (stride,) * 3
   f = lambda impl: lambda a, b: layers.conv3d_valid(a, b, stride=s, impl=impl)
-  np.testing.assert_allclose(f("taps")(xp, k), f("xla")(xp, k), rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(f(impl)(xp, k), f("xla")(xp, k), rtol=1e-4, atol=1e-4)
   loss = lambda impl: lambda a, b: jnp.sum(jnp.sin(f(impl)(a, b)))
-  ga = jax.grad(loss("taps"), argnums=(0, 1))(xp, k)
+  ga = jax.grad(loss(impl), argnums=(0, 1))(xp, k)
   gb = jax.grad(loss("xla"), argnums=(0, 1))(xp, k)
   for a, b in zip(ga, gb, strict=True):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
-def test_conv_transpose_phases_equal_xla():
+@pytest.mark.parametrize("impl", ["matmul", "taps"])
+def test_conv_transpose_phases_equal_xla(impl):
   x = jnp.asarray(RNG.normal(size=(2, 4, 4, 8, 3)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, 5)), jnp.float32)
-  a = layers.conv_transpose3d_x2(x, k, impl="taps")
+  a = layers.conv_transpose3d_x2(x, k, impl=impl)
   b = layers.conv_transpose3d_x2(x, k, impl="xla")
   assert a.shape == (2, 8, 8, 16, 5)
   np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
   loss = lambda impl: lambda xx, kk: jnp.sum(jnp.sin(layers.conv_transpose3d_x2(xx, kk,
                                                                                 impl=impl)))
-  ga = jax.grad(loss("taps"), argnums=(0, 1))(x, k)
+  ga = jax.grad(loss(impl), argnums=(0, 1))(x, k)
   gb = jax.grad(loss("xla"), argnums=(0, 1))(x, k)
   for u, v in zip(ga, gb, strict=True):
     np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-4)

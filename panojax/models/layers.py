@@ -4,12 +4,14 @@ Padding follows the sphere: horizontally the panorama wraps around the seam (cir
 padding), vertically it does not (zeros). 3D convolutions on cost volumes [B, D, H, W, C] wrap
 in W too, and zero-pad D and H.
 
-3D convolutions dispatch to the fastest exact formulation for the backend (DESIGN.md section 6):
-on CPU, XLA's native conv3d runs far below its 2D-conv throughput and its strided transposed
-conv3d is slower still, so there a 3D convolution is a sum of 2D convolutions over the depth
-taps, and the x2 transposed convolution is its sub-pixel (phase) decomposition. Both equal the
-plain `lax.conv_general_dilated` form (tests check values and gradients); on GPU/TPU the plain
-form is used.
+3D convolutions dispatch to the fastest exact formulation for the backend (DESIGN.md section 6).
+On CPU, XLA's convolutions run at 15-30 GFLOP/s for the narrow (8-64 channel) cost-volume
+layers, several times below its matmul, so there a 3D convolution is an im2col over the (kh, kw)
+taps feeding one matmul whose outputs are the kd depth taps, summed over shifted depth slices
+("matmul"); the older "taps" form sums one 2D convolution per depth tap. The x2 transposed
+convolution is its sub-pixel (phase) decomposition. All equal the plain
+`lax.conv_general_dilated` form (tests check values and gradients); on GPU/TPU the plain form
+is used.
 """
 
 import jax
@@ -21,9 +23,12 @@ _DN2 = ("NHWC", "HWIO", "NHWC")
 _DN3 = ("NDHWC", "DHWIO", "NDHWC")
 
 
+IMPLS = ("matmul", "taps", "xla")
+
+
 def default_impl():
-  """"taps" (sums of 2D convolutions) on CPU, "xla" (native 3D ops) elsewhere."""
-  return "taps" if jax.default_backend() == "cpu" else "xla"
+  """"matmul" (im2col + matmul) on CPU, "xla" (native 3D ops) elsewhere."""
+  return "matmul" if jax.default_backend() == "cpu" else "xla"
 
 
 def pad_erp(x, pad_h, pad_w):
@@ -49,21 +54,46 @@ def conv2d(x, kernel, *, stride=1, dilation=1):
                                       dimension_numbers=_DN2)
 
 
+def im2col_hw(x, kh, kw, sh=1, sw=1):
+  """[B, D, H, W, C] -> [B, D, OH, OW, kh*kw*C]: the VALID (kh, kw) patches, (i, j, c) order.
+
+  Built in two stacks (W taps, then H taps): XLA's CPU concatenate of nine strided slices is
+  about twice as slow."""
+  b, d, h, w, c = x.shape
+  oh, ow = (h - kh) // sh + 1, (w - kw) // sw + 1
+  cols = jnp.stack([x[:, :, :, j: j + sw * (ow - 1) + 1: sw] for j in range(kw)], axis=-2)
+  cols = cols.reshape(b, d, h, ow, kw * c)
+  cols = jnp.stack([cols[:, :, i: i + sh * (oh - 1) + 1: sh] for i in range(kh)], axis=-2)
+  return cols.reshape(b, d, oh, ow, kh * kw * c)
+
+
 def conv3d_valid(x, kernel, *, stride=(1, 1, 1), impl=None):
   """VALID 3D convolution of [B, D, H, W, Cin] with [kd, kh, kw, Cin, Cout].
 
-  impl="xla" is `lax.conv_general_dilated`; impl="taps" sums one 2D convolution per depth tap
-  over the depth-strided slices (exact, several times faster on CPU).
+  impl="xla" is `lax.conv_general_dilated`; "matmul" is an im2col over (kh, kw) and one matmul
+  (depth stride 1: the kd taps are output channels, summed over shifted depth slices; stride
+  > 1: one matmul per tap on the depth-strided slices); "taps" sums one 2D convolution per
+  depth tap. All are exact; "matmul" is the fastest on CPU.
   """
   impl = impl or default_impl()
+  if impl not in IMPLS:
+    raise ValueError(f"impl: expected one of {IMPLS}, got {impl!r}")
   if impl == "xla":
     return jax.lax.conv_general_dilated(x, kernel, stride, "VALID", dimension_numbers=_DN3)
-  if impl != "taps":
-    raise ValueError(f"impl: expected 'taps' or 'xla', got {impl!r}")
   b, d, h, w, c = x.shape
-  kd = kernel.shape[0]
+  kd, kh, kw, _, cout = kernel.shape
   sd = stride[0]
   out_d = (d - kd) // sd + 1
+  if impl == "matmul":
+    cols = im2col_hw(x, kh, kw, *stride[1:])                       # [B, D, OH, OW, K]
+    k2 = kernel.reshape(kd, kh * kw * c, cout)
+    if sd == 1:
+      z = jnp.einsum("bdhwk,kn->bdhwn", cols,
+                     jnp.transpose(k2, (1, 0, 2)).reshape(-1, kd * cout))
+      z = z.reshape(z.shape[:4] + (kd, cout))
+      return sum(z[:, t: t + out_d, :, :, t] for t in range(kd))
+    return sum(jnp.einsum("bdhwk,kn->bdhwn", cols[:, t: t + sd * (out_d - 1) + 1: sd], k2[t])
+               for t in range(kd))
   total = None
   for k in range(kd):
     sl = x[:, k: k + sd * (out_d - 1) + 1: sd]                     # [B, out_d, H, W, C]
@@ -91,8 +121,9 @@ def conv_transpose3d_x2(x, kernel, *, impl=None):
   Args:
     x: [B, D, H, W, Cin].
     kernel: [3, 3, 3, Cin, Cout] in the forward-convolution orientation of the transpose.
-    impl: "xla" (input-dilated convolution) or "taps" (sub-pixel phases: the H/W phases are one
-      2x2 convolution with 4 Cout outputs, the D phases one or two depth taps of it).
+    impl: "xla" (input-dilated convolution), or "taps" / "matmul" (sub-pixel phases: the H/W
+      phases are one 2x2 convolution with 4 Cout outputs — a 2D convolution, or an im2col and
+      a matmul — the D phases one or two depth taps of it).
   Returns:
     [B, 2D, 2H, 2W, Cout].
   """
@@ -105,8 +136,8 @@ def conv_transpose3d_x2(x, kernel, *, impl=None):
     y = jax.lax.conv_general_dilated(xp, flipped, (1, 1, 1), [(1, 1)] * 3,
                                      lhs_dilation=(2, 2, 2), dimension_numbers=_DN3)
     return y[:, : 2 * d, : 2 * h, : 2 * w]
-  if impl != "taps":
-    raise ValueError(f"impl: expected 'taps' or 'xla', got {impl!r}")
+  if impl not in IMPLS:
+    raise ValueError(f"impl: expected one of {IMPLS}, got {impl!r}")
 
   def subpixel_kernel(kd):
     """[2, 2, Cin, 4 Cout]: the four (ph, pw) phases of depth tap kd as 2x2 kernels."""
@@ -122,8 +153,12 @@ def conv_transpose3d_x2(x, kernel, *, impl=None):
     for (p, od), kd in _PHASE_TAP.items():
       if p != pd:
         continue
-      sl = xp[:, od: od + d].reshape(b * d, h + 1, w + 1, cin)
-      y = conv2d(sl, subpixel_kernel(kd))
+      sl = xp[:, od: od + d]                                       # [B, D, H+1, W+1, Cin]
+      if impl == "matmul":
+        y = jnp.einsum("bdhwk,kn->bdhwn", im2col_hw(sl, 2, 2),
+                       subpixel_kernel(kd).reshape(4 * cin, 4 * cout))
+      else:
+        y = conv2d(sl.reshape(b * d, h + 1, w + 1, cin), subpixel_kernel(kd))
       total = y if total is None else total + y
     phases.append(total.reshape(b, d, h, w, 2, 2, cout))
   y = jnp.stack(phases, axis=2)                                    # [B, D, 2, H, W, 2, 2, C]

@@ -1,0 +1,55 @@
+#!/usr/bin/env python
+"""Runs an ablation table of configs/ablations.py: trains its unfinished rows, evaluates each on
+the held-out synthetic test split (both protocols), then refreshes REPORT.md.
+
+  python bin/ablate.py --suite swl --workdir runs/ablations
+  python bin/ablate.py --suite all --workdir runs/ablations     # every table, in order
+  python bin/ablate.py --list
+
+Resumable: a finished row (rows/NAME/row.json) is not re-run, a partly trained row resumes
+from its checkpoint, and rows shared between tables are trained once. Time per suite on this
+2-core machine (training + evaluation, shared rows counted once, in the order of `all`):
+see docs/ablations/REPORT.md.
+"""
+
+import argparse
+import pathlib
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+
+def main():
+  from configs import ablations
+
+  p = argparse.ArgumentParser(description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--suite", action="append", choices=[*ablations.SUITES, "all"])
+  p.add_argument("--workdir", default="runs/ablations")
+  p.add_argument("--list", action="store_true", help="print the suites and their rows")
+  p.add_argument("--no-progress", action="store_true")
+  args = p.parse_args()
+  if args.list or not args.suite:
+    for name, suite in ablations.SUITES.items():
+      print(f"{name}: {suite['title']}\n  rows: {', '.join(suite['rows'])}")
+    return 0 if args.list else 2
+
+  from absl import logging
+  logging.set_verbosity(logging.WARNING)
+  from panojax import ablation
+
+  names = list(ablations.SUITES) if "all" in args.suite else args.suite
+  descriptions = {k: v[0] for k, v in ablations.ROWS.items()}
+  for name in names:
+    t0 = time.perf_counter()
+    ablation.run_suite(name, ablations.SUITES[name], ablations.row_config, args.workdir,
+                       progress=not args.no_progress)
+    print(f"[{name}] finished in {(time.perf_counter() - t0) / 60:.1f} min")
+  path = ablation.write_report(args.workdir, ablations.SUITES, descriptions)
+  print(f"wrote {path}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,184 @@
+"""The paper's ablations at CPU scale, one named variant per table row (synthetic scenes).
+
+  python bin/ablate.py --suite swl --workdir runs/ablations          # a whole table
+  python bin/train.py --config configs/ablations.py:row=swl_1level --workdir runs/one_row
+  python bin/report.py runs/ablations                                # -> REPORT.md
+
+Every row: 64x128 panoramas, the same 2000 training scenes, the same held-out test split
+(64 scenes after the train and val ranges), the same seed, and the same number of steps as
+the other rows of its table. The stereo suites (swl, cascade, directions, sampling, warp) train
+the stereo network alone on exact synthetic views, as the paper's stereo ablations use GT
+views; `stages` trains the whole pipeline. `SUITES` below names each table's rows, the paper's
+own row for each (measured on other data: 3D60 / Stanford2D3D at 256x512, full width), and the
+orderings the paper claims. Time per suite on 2 CPU cores is in docs/ablations/REPORT.md.
+"""
+
+
+from configs.base import base_config
+
+# CPU budget: a two-level stereo row is ~5 min here (0.9 s/step + compiles + test eval).
+STEREO_STEPS = 200
+STAGES_STEPS = 300
+VERTICAL = ((0.0, -0.24, 0.0), (0.0, 0.24, 0.0))
+
+# name -> (description, field overrides on top of the suite's base)
+STEREO_ROWS = {
+    "stereo_base": ("two-level SWL (linear), D1=24, D2=12, inverse depth, V ±0.24 m", {}),
+    "disparity_1level": ("PSMNet-style sampling on disparity, one level, D=24",
+                         {"warp": "disparity", "planes": (24,)}),
+    "swl_1level": ("SWL (linear), one level, D=24", {"planes": (24,)}),
+    "planes_1x16": ("one level, D=16", {"planes": (16,)}),
+    "planes_1x32": ("one level, D=32", {"planes": (32,)}),
+    "planes_2x16_8": ("two levels, D1=16, D2=8", {"planes": (16, 8)}),
+    "planes_2x32_16": ("two levels, D1=32, D2=16", {"planes": (32, 16)}),
+    "sampling_uniform": ("uniform depth planes", {"plane_mode": "uniform"}),
+    "sampling_random": ("random planes", {"plane_mode": "random"}),
+    "warp_exact": ("exact spherical warp, V ±0.24 m", {"warp": "exact"}),
+    "views_horizontal": ("H ±0.24 m (exact warp)",
+                         {"warp": "exact", "views": ((-0.24, 0.0, 0.0), (0.24, 0.0, 0.0))}),
+    "views_mixed": ("H +0.24 m, V +0.24 m (exact warp)",
+                    {"warp": "exact", "views": ((0.24, 0.0, 0.0), (0.0, 0.24, 0.0))}),
+}
+STAGES_ROWS = {
+    "coarse_only": ("CoordNet (one stage)", {"mode": "coarse"}),
+    "coarse_refine": ("CoordNet with refinement (a second CoordNet on RGB + coarse depth)",
+                      {"mode": "refine"}),
+    "panodepth": ("PanoDepth: CoordNet -> DIBR (3 views) -> two-level SWL stereo",
+                  {"mode": "two_stage"}),
+}
+ROWS = {**STEREO_ROWS, **STAGES_ROWS}
+
+
+def _paper(abs_rel, sq_rel, rmse, rmse_log, d1, d2, d3, params=None, label=""):
+  return dict(label=label, abs_rel=abs_rel, sq_rel=sq_rel, rmse=rmse, rmse_log=rmse_log,
+              delta1=d1, delta2=d2, delta3=d3, params=params)
+
+
+# suite -> title, the paper's table, rows with the paper's matching row, and claimed orderings
+# (better, worse) on Abs Rel.
+SUITES = {
+    "stages": dict(
+        title="Claim 1: two stages beat one (paper Table 7, Stanford2D3D)",
+        paper_table="Table 7",
+        rows={"coarse_only": _paper(0.1264, 0.0888, 0.4456, 0.2084, 0.8533, 0.9558, 0.9813,
+                                    "6.1M", "CoordNet"),
+              "coarse_refine": _paper(0.1165, 0.0794, 0.4186, 0.1927, 0.8668, 0.9615, 0.9852,
+                                      "12.2M", "CoordNet with Refinement"),
+              "panodepth": _paper(0.1030, 0.0635, 0.4001, 0.1828, 0.8821, 0.9682, 0.9877,
+                                  "16.6M", "PanoDepth")},
+        claims=[("panodepth", "coarse_only"), ("panodepth", "coarse_refine")]),
+    "swl": dict(
+        title="Claim 2: the SWL beats sampling on disparity (paper Table 2, 3D60 stereo)",
+        paper_table="Table 2",
+        rows={"disparity_1level": _paper(0.0433, 0.0252, 0.2541, 0.1340, 0.9722, 0.9833,
+                                         0.9900, label="(1) PSMNet, sample on disparity, D=64"),
+              "swl_1level": _paper(0.0253, 0.0222, 0.2268, 0.0686, 0.9756, 0.9874, 0.9976,
+                                   label="(3) one-level, D=32"),
+              "stereo_base": _paper(0.0178, 0.0064, 0.1415, 0.0519, 0.9928, 0.9976, 0.9990,
+                                    label="(5) two-level, D1=48, D2=24")},
+        claims=[("swl_1level", "disparity_1level"), ("stereo_base", "swl_1level")]),
+    "cascade": dict(
+        title="Claim 3: two cascade levels beat one, more planes help (paper Table 6)",
+        paper_table="Table 6",
+        rows={"planes_1x16": _paper(0.0253, 0.0222, 0.2268, 0.0686, 0.9756, 0.9874, 0.9976,
+                                    label="1 level, D=32"),
+              "swl_1level": _paper(0.0236, 0.0102, 0.1860, 0.0626, 0.9854, 0.9960, 0.9984,
+                                   label="1 level, D=48"),
+              "planes_1x32": _paper(0.0229, 0.0087, 0.1731, 0.0606, 0.9900, 0.9969, 0.9987,
+                                    label="1 level, D=64"),
+              "planes_2x16_8": _paper(0.0186, 0.0069, 0.1491, 0.0544, 0.9920, 0.9974, 0.9989,
+                                      label="2 levels, D1=32, D2=16"),
+              "stereo_base": _paper(0.0178, 0.0064, 0.1415, 0.0519, 0.9928, 0.9976, 0.9990,
+                                    label="2 levels, D1=48, D2=24"),
+              "planes_2x32_16": _paper(0.0166, 0.0062, 0.1419, 0.0513, 0.9933, 0.9976, 0.9989,
+                                       label="2 levels, D1=64, D2=32")},
+        claims=[("planes_2x16_8", "planes_1x16"), ("stereo_base", "swl_1level"),
+                ("planes_2x32_16", "planes_1x32"), ("swl_1level", "planes_1x16"),
+                ("planes_1x32", "swl_1level"), ("stereo_base", "planes_2x16_8"),
+                ("planes_2x32_16", "stereo_base")]),
+    "directions": dict(
+        title="Claim 4: vertical baselines beat horizontal ones (paper appendix, stereo "
+              "directions)",
+        paper_table="appendix table 'stereo directions'",
+        rows={"warp_exact": _paper(0.0553, 0.0220, 0.2561, 0.0995, 0.9625, 0.9926, 0.9977,
+                                   label="V 0.24m, V -0.24m"),
+              "views_horizontal": _paper(0.0937, 0.0415, 0.3496, 0.1403, 0.9057, 0.9850,
+                                         0.9966, label="H 0.24m, H -0.24m"),
+              "views_mixed": _paper(0.0881, 0.0365, 0.3190, 0.1339, 0.9279, 0.9863, 0.9961,
+                                    label="H 0.24m, V 0.24m")},
+        claims=[("warp_exact", "views_horizontal"), ("warp_exact", "views_mixed")]),
+    "sampling": dict(
+        title="Claim 5: planes uniform in inverse depth beat uniform-depth and random planes "
+              "(paper appendix, sampling)",
+        paper_table="appendix table 'sampling'",
+        rows={"sampling_random": _paper(0.0818, 0.0410, 0.3198, 0.1204, 0.9199, 0.9893,
+                                        0.9972, label="Random sampling"),
+              "sampling_uniform": _paper(0.0662, 0.0334, 0.2559, 0.1065, 0.9625, 0.9922,
+                                         0.9962, label="Uniform depth sampling"),
+              "stereo_base": _paper(0.0553, 0.0220, 0.2561, 0.0995, 0.9625, 0.9926, 0.9977,
+                                    label="Uniform reverse depth sampling")},
+        claims=[("stereo_base", "sampling_uniform"), ("stereo_base", "sampling_random")]),
+    "warp": dict(
+        title="Claim 6 (panojax): the exact spherical warp versus the paper's linearisation",
+        paper_table=None,
+        rows={"stereo_base": None, "warp_exact": None},
+        claims=[("warp_exact", "stereo_base")]),
+}
+
+
+def _cpu_base(steps):
+  c = base_config()
+  m = c.model
+  m.coarse.width, m.coarse.pairs = 8, (1, 2, 3)
+  m.coarse.aspp_width, m.coarse.aspp_dilations = 32, (3, 6, 9)
+  s = m.stereo
+  s.width, s.blocks = 8, (1, 2, 1, 1)
+  s.feature_channels, s.spp_scales = (16, 8, 4), (16, 8, 4)
+  s.volume_channels, s.hourglasses = (8, 8, 4), (1, 1, 1)
+  s.planes = (24, 12)
+  c.data.height = 64
+  c.data.num_train, c.data.num_val, c.data.num_test = 2000, 16, 64
+  c.optim.lr_coarse = c.optim.lr_stereo = 1e-3
+  c.optim.decay_every = steps // 2
+  c.train.batch_size = 4
+  c.train.num_steps = steps
+  c.train.log_every = 25
+  c.train.checkpoint_every = steps // 2
+  c.train.keep_best = 1
+  c.eval.every = steps                # validation once, at the end (test eval follows)
+  c.eval.batch_size = 8
+  return c
+
+
+def row_config(row):
+  """The training config of one ablation row (a key of `ROWS`)."""
+  if row not in ROWS:
+    raise ValueError(f"configs/ablations.py: unknown row {row!r}; rows: {', '.join(ROWS)}")
+  _, overrides = ROWS[row]
+  if row in STAGES_ROWS:
+    c = _cpu_base(STAGES_STEPS)
+    c.model.mode = overrides["mode"]
+    c.train.coarse_only_steps = STAGES_STEPS // 4 if c.model.mode == "two_stage" else 0
+    return c
+  c = _cpu_base(STEREO_STEPS)
+  c.model.mode = "stereo"
+  c.model.views = VERTICAL
+  c.data.with_views = True
+  c.loss.stereo_weight = 1.0          # the stereo loss alone: omega_2 only rescales it
+  for k, v in overrides.items():
+    if k == "views":
+      c.model.views = v
+    else:
+      c.model.stereo[k] = v
+  return c
+
+
+def get_config(arg=None):
+  """`row=NAME` (big_vision style) or just `NAME`; see `ROWS`."""
+  if not arg:
+    raise ValueError("configs/ablations.py needs a row: configs/ablations.py:row=NAME; rows: "
+                     + ", ".join(ROWS))
+  row = arg.split("=", 1)[1] if arg.startswith("row=") else arg
+  c = row_config(row)
+  c.ablation_row = row
+  return c
