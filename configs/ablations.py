@@ -16,9 +16,9 @@ orderings the paper claims. Time per suite on 2 CPU cores is in docs/ablations/R
 
 from configs.base import base_config
 
-# CPU budget: a two-level stereo row is ~5 min here (0.9 s/step + compiles + test eval).
-STEREO_STEPS = 200
-STAGES_STEPS = 300
+# CPU budget: a two-level stereo row is ~4 min here (0.8 s/step, compiles, the test eval).
+STEREO_STEPS = 160
+STAGES_STEPS = 240
 VERTICAL = ((0.0, -0.24, 0.0), (0.0, 0.24, 0.0))
 
 # name -> (description, field overrides on top of the suite's base)

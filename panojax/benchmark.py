@@ -204,12 +204,11 @@ def components_suite():
 def training_suite():
   """Training throughput (examples/s) of the quickstart config, and the input pipeline."""
   import importlib
-  from pathlib import Path
 
   from panojax import train
   from panojax.data import pipeline, sources
 
-  sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+  sys.path.insert(0, str(_repo_root()))
   qs = importlib.import_module("configs.quickstart").get_config()
   out = []
   src = sources.make_source(qs.data, "train")
@@ -241,18 +240,74 @@ def training_suite():
   ms = 1e3 * float(np.median(times))
   out.append(Result("train step quickstart (two-stage, 64x128, batch 4)", ms,
                     extra={"examples_per_s": round(qs.train.batch_size / (ms / 1e3), 2)}))
+  out += data_parallel_speedup()
   return out
+
+
+def data_parallel_speedup(devices=2):
+  """The quickstart train step on a 1-device and a `devices`-device mesh of forced host
+  devices (a child process: the device count is fixed at jax start-up), same global batch."""
+  import os
+  import subprocess
+
+  env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+             + f" --xla_force_host_platform_device_count={devices}")
+  code = "from panojax import benchmark; benchmark._data_parallel_child()"
+  r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                     cwd=str(_repo_root()))
+  if r.returncode:
+    raise RuntimeError(f"data-parallel benchmark failed:\n{r.stderr[-2000:]}")
+  res = json.loads(r.stdout.strip().splitlines()[-1])
+  one, many = res["1"], res[str(devices)]
+  return [Result("train step quickstart, 1 host device", one),
+          Result(f"train step quickstart, {devices} host devices (data parallel)", many,
+                 extra={"speedup": round(one / many, 2)})]
+
+
+def _repo_root():
+  from pathlib import Path
+  return Path(__file__).resolve().parents[1]
+
+
+def _data_parallel_child():
+  import importlib
+
+  from panojax import train
+  from panojax.data import synthetic
+
+  sys.path.insert(0, str(_repo_root()))
+  qs = importlib.import_module("configs.quickstart").get_config()
+  ds = synthetic.SyntheticScenes(seed=5, height=qs.data.height, width=2 * qs.data.height,
+                                 length=qs.train.batch_size)
+  batch = {k: np.stack([ds[i][k] for i in range(len(ds))]) for k in ("rgb", "depth", "mask")}
+  res = {}
+  for n in (1, jax.device_count()):
+    mesh = jax.make_mesh((n,), ("data",), devices=jax.devices()[:n],
+                         axis_types=(jax.sharding.AxisType.Auto,))
+    graphdef, state = train.create_state(qs)
+    state = train.replicate(state, mesh)
+    step = train.make_train_step(graphdef, qs)
+    sharded = train.shard_batch(batch, mesh)
+    state, m = step(state, sharded)
+    jax.block_until_ready(m)
+    times = []
+    for _ in range(4):
+      t = time.perf_counter()
+      state, m = step(state, sharded)
+      jax.block_until_ready(m)
+      times.append(time.perf_counter() - t)
+    res[str(n)] = 1e3 * float(np.median(times))
+  print(json.dumps(res))
 
 
 def inference_suite():
   """Predictor latency (first call with compile, then steady) and images/s over 16 images, for
   the quickstart model (freshly initialised weights: the timing does not depend on them)."""
   import importlib
-  from pathlib import Path
 
   from panojax import inference, train
 
-  sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+  sys.path.insert(0, str(_repo_root()))
   qs = importlib.import_module("configs.quickstart").get_config()
   out = []
   for h in (256, 512):

@@ -47,11 +47,37 @@ def pad_depth(x, before, after):
   return jnp.pad(x, ((0, 0), (before, after), (0, 0), (0, 0), (0, 0)))
 
 
-def conv2d(x, kernel, *, stride=1, dilation=1):
-  """VALID 2D convolution of [B, H, W, Cin] with [kh, kw, Cin, Cout]."""
+def conv2d(x, kernel, *, stride=1, dilation=1, impl=None):
+  """VALID 2D convolution of [B, H, W, Cin] with [kh, kw, Cin, Cout].
+
+  A stride-2 convolution on CPU ("matmul" / "taps" impl) runs as a stride-1 convolution of the
+  space-to-depth input: XLA's CPU gradient of a strided convolution (an input-dilated one) was
+  ten times slower than the forward.
+  """
+  impl = impl or default_impl()
+  if stride == 2 and dilation == 1 and impl != "xla":
+    return _conv2d_stride2_s2d(x, kernel)
   return jax.lax.conv_general_dilated(x, kernel, (stride, stride), "VALID",
                                       rhs_dilation=(dilation, dilation),
                                       dimension_numbers=_DN2)
+
+
+def _conv2d_stride2_s2d(x, kernel):
+  """Stride-2 VALID conv as a stride-1 conv on space-to-depth blocks: tap a = 2q + p of the
+  kernel reads phase p of block row i + q, so the block kernel is [ceil(k/2)] * 2 taps of
+  4 Cin channels (the taps past k are zero)."""
+  b, h, w, c = x.shape
+  kh, kw, _, cout = kernel.shape
+  oh, ow = (h - kh) // 2 + 1, (w - kw) // 2 + 1
+  qh, qw = (kh + 1) // 2, (kw + 1) // 2
+  hh, ww = 2 * (oh + qh - 1), 2 * (ow + qw - 1)        # the rows / cols the output reads
+  x = x[:, : min(h, hh), : min(w, ww)]
+  x = jnp.pad(x, ((0, 0), (0, hh - x.shape[1]), (0, ww - x.shape[2]), (0, 0)))
+  s = x.reshape(b, hh // 2, 2, ww // 2, 2, c).transpose(0, 1, 3, 2, 4, 5)
+  s = s.reshape(b, hh // 2, ww // 2, 4 * c)
+  k = jnp.pad(kernel, ((0, 2 * qh - kh), (0, 2 * qw - kw), (0, 0), (0, 0)))
+  k = k.reshape(qh, 2, qw, 2, c, cout).transpose(0, 2, 1, 3, 4, 5).reshape(qh, qw, 4 * c, cout)
+  return jax.lax.conv_general_dilated(s, k, (1, 1), "VALID", dimension_numbers=_DN2)
 
 
 def im2col_hw(x, kh, kw, sh=1, sw=1):
