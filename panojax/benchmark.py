@@ -157,7 +157,7 @@ def models_suite(configs=("reference-equivalent", "paper")):
   vol = jnp.asarray(rng.normal(size=(1, 48, 64, 128, 32)), jnp.float32)
   fwd = lambda st, v: nnx.merge(gd, st)(v)[-1]
   out.append(time_jitted("3D aggregation L1 (48x64x128x32, 3 HG) fwd", fwd, st, vol, repeat=2,
-                         min_time=0, impl=layers.default_impl()))
+                         min_time=0, impl=layers.default_impl(32)))
   bwd = lambda st, v: jax.grad(lambda s, vv: jnp.sum(nnx.merge(gd, s)(vv)[-1]),
                                argnums=(0, 1))(st, v)
   out.append(time_jitted("3D aggregation L1 fwd+bwd", bwd, st, vol, repeat=2, min_time=0))

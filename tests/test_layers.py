@@ -25,19 +25,6 @@ def test_conv3d_fast_forms_equal_xla(stride, impl):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("shape,k", [((2, 9, 16, 3), 3), ((1, 8, 12, 4), 1), ((1, 10, 10, 2), 7),
-                                     ((1, 7, 9, 3), 2)])
-def test_conv2d_stride2_space_to_depth_equals_xla(shape, k):
-  x = jnp.asarray(RNG.normal(size=shape), jnp.float32)
-  w = jnp.asarray(RNG.normal(size=(k, k, shape[-1], 5)), jnp.float32)
-  f = lambda impl: lambda a, b: layers.conv2d(a, b, stride=2, impl=impl)
-  np.testing.assert_allclose(f("matmul")(x, w), f("xla")(x, w), rtol=1e-4, atol=1e-4)
-  loss = lambda impl: lambda a, b: jnp.sum(jnp.sin(f(impl)(a, b)))
-  for u, v in zip(jax.grad(loss("matmul"), argnums=(0, 1))(x, w),
-                  jax.grad(loss("xla"), argnums=(0, 1))(x, w), strict=True):
-    np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-4)
-
-
 @pytest.mark.parametrize("impl", ["matmul", "taps"])
 def test_conv_transpose_phases_equal_xla(impl):
   x = jnp.asarray(RNG.normal(size=(2, 4, 4, 8, 3)), jnp.float32)

@@ -5,11 +5,11 @@ padding), vertically it does not (zeros). 3D convolutions on cost volumes [B, D,
 in W too, and zero-pad D and H.
 
 3D convolutions dispatch to the fastest exact formulation for the backend (DESIGN.md section 6).
-On CPU, XLA's convolutions run at 15-30 GFLOP/s for the narrow (8-64 channel) cost-volume
-layers, several times below its matmul, so there a 3D convolution is an im2col over the (kh, kw)
-taps feeding one matmul whose outputs are the kd depth taps, summed over shifted depth slices
-("matmul"); the older "taps" form sums one 2D convolution per depth tap. The x2 transposed
-convolution is its sub-pixel (phase) decomposition. All equal the plain
+On CPU, XLA's convolutions run at 15-30 GFLOP/s for the 32-channel cost-volume layers, several
+times below its matmul, so there a 3D convolution is an im2col over the (kh, kw) taps feeding
+one matmul whose outputs are the kd depth taps, summed over shifted depth slices ("matmul",
+from 32 channels, see `default_impl`); "taps" sums one 2D convolution per depth tap. The x2
+transposed convolution is its sub-pixel (phase) decomposition. All equal the plain
 `lax.conv_general_dilated` form (tests check values and gradients); on GPU/TPU the plain form
 is used.
 """
@@ -26,9 +26,17 @@ _DN3 = ("NDHWC", "DHWIO", "NDHWC")
 IMPLS = ("matmul", "taps", "xla")
 
 
-def default_impl():
-  """"matmul" (im2col + matmul) on CPU, "xla" (native 3D ops) elsewhere."""
-  return "matmul" if jax.default_backend() == "cpu" else "xla"
+def default_impl(channels=None):
+  """The 3D-conv form for `channels` input channels: "xla" (native ops) off CPU; on CPU
+  "matmul" (im2col + matmul) from 32 channels, "taps" (2D convolutions) below. Measured here:
+  the 32-channel level-1 aggregation ran 2.9x faster forward and 1.5x with its gradient with
+  "matmul", but whole-model gradients at 256x512 ran 1.5-2.2x slower with "matmul" for every
+  layer (XLA's peak-memory estimate 3.5 -> 6.1 GB for the reference-equivalent config): the
+  9x im2col copies of the wide, shallow 16- and 8-channel volumes of levels 2-3 are the likely
+  cost, so those stay on "taps"."""
+  if jax.default_backend() != "cpu":
+    return "xla"
+  return "matmul" if channels is None or channels >= 32 else "taps"
 
 
 def pad_erp(x, pad_h, pad_w):
@@ -47,37 +55,11 @@ def pad_depth(x, before, after):
   return jnp.pad(x, ((0, 0), (before, after), (0, 0), (0, 0), (0, 0)))
 
 
-def conv2d(x, kernel, *, stride=1, dilation=1, impl=None):
-  """VALID 2D convolution of [B, H, W, Cin] with [kh, kw, Cin, Cout].
-
-  A stride-2 convolution on CPU ("matmul" / "taps" impl) runs as a stride-1 convolution of the
-  space-to-depth input: XLA's CPU gradient of a strided convolution (an input-dilated one) was
-  ten times slower than the forward.
-  """
-  impl = impl or default_impl()
-  if stride == 2 and dilation == 1 and impl != "xla":
-    return _conv2d_stride2_s2d(x, kernel)
+def conv2d(x, kernel, *, stride=1, dilation=1):
+  """VALID 2D convolution of [B, H, W, Cin] with [kh, kw, Cin, Cout]."""
   return jax.lax.conv_general_dilated(x, kernel, (stride, stride), "VALID",
                                       rhs_dilation=(dilation, dilation),
                                       dimension_numbers=_DN2)
-
-
-def _conv2d_stride2_s2d(x, kernel):
-  """Stride-2 VALID conv as a stride-1 conv on space-to-depth blocks: tap a = 2q + p of the
-  kernel reads phase p of block row i + q, so the block kernel is [ceil(k/2)] * 2 taps of
-  4 Cin channels (the taps past k are zero)."""
-  b, h, w, c = x.shape
-  kh, kw, _, cout = kernel.shape
-  oh, ow = (h - kh) // 2 + 1, (w - kw) // 2 + 1
-  qh, qw = (kh + 1) // 2, (kw + 1) // 2
-  hh, ww = 2 * (oh + qh - 1), 2 * (ow + qw - 1)        # the rows / cols the output reads
-  x = x[:, : min(h, hh), : min(w, ww)]
-  x = jnp.pad(x, ((0, 0), (0, hh - x.shape[1]), (0, ww - x.shape[2]), (0, 0)))
-  s = x.reshape(b, hh // 2, 2, ww // 2, 2, c).transpose(0, 1, 3, 2, 4, 5)
-  s = s.reshape(b, hh // 2, ww // 2, 4 * c)
-  k = jnp.pad(kernel, ((0, 2 * qh - kh), (0, 2 * qw - kw), (0, 0), (0, 0)))
-  k = k.reshape(qh, 2, qw, 2, c, cout).transpose(0, 2, 1, 3, 4, 5).reshape(qh, qw, 4 * c, cout)
-  return jax.lax.conv_general_dilated(s, k, (1, 1), "VALID", dimension_numbers=_DN2)
 
 
 def im2col_hw(x, kh, kw, sh=1, sw=1):
@@ -101,7 +83,7 @@ def conv3d_valid(x, kernel, *, stride=(1, 1, 1), impl=None):
   > 1: one matmul per tap on the depth-strided slices); "taps" sums one 2D convolution per
   depth tap. All are exact; "matmul" is the fastest on CPU.
   """
-  impl = impl or default_impl()
+  impl = impl or default_impl(x.shape[-1])
   if impl not in IMPLS:
     raise ValueError(f"impl: expected one of {IMPLS}, got {impl!r}")
   if impl == "xla":
@@ -153,7 +135,7 @@ def conv_transpose3d_x2(x, kernel, *, impl=None):
   Returns:
     [B, 2D, 2H, 2W, Cout].
   """
-  impl = impl or default_impl()
+  impl = impl or default_impl(x.shape[-1])
   b, d, h, w, cin = x.shape
   cout = kernel.shape[-1]
   xp = _pad_end(x)
