@@ -29,6 +29,8 @@ def main():
   p.add_argument("--workdir", default="runs/ablations")
   p.add_argument("--list", action="store_true", help="print the suites and their rows")
   p.add_argument("--no-progress", action="store_true")
+  p.add_argument("--skip", default="", help="comma-separated rows to leave out this time "
+                 "(their comparisons are reported as not judged)")
   args = p.parse_args()
   if args.list or not args.suite:
     for name, suite in ablations.SUITES.items():
@@ -44,7 +46,7 @@ def main():
   for name in names:
     t0 = time.perf_counter()
     ablation.run_suite(name, ablations.SUITES[name], ablations.row_config, args.workdir,
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, skip=set(filter(None, args.skip.split(","))))
     print(f"[{name}] finished in {(time.perf_counter() - t0) / 60:.1f} min")
   path = ablation.write_report(args.workdir, ablations.SUITES, descriptions)
   print(f"wrote {path}")

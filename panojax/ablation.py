@@ -50,14 +50,17 @@ def run_row(row, config, workdir, *, progress=True):
   return record
 
 
-def run_suite(name, suite, row_config, workdir, *, progress=True, log=print):
-  """Runs every unfinished row of `suite`; returns {row: record}. `row_config(row)` gives the
-  row's training config."""
+def run_suite(name, suite, row_config, workdir, *, progress=True, log=print, skip=()):
+  """Runs every unfinished row of `suite` (but those in `skip`); returns {row: record}.
+  `row_config(row)` gives the row's training config."""
   workdir = pathlib.Path(workdir)
   out = {}
   t0 = time.perf_counter()
   for row in suite["rows"]:
     rec = row_result(workdir, row)
+    if rec is None and row in skip:
+      log(f"[{name}] {row}: not run (--skip)")
+      continue
     if rec is not None:
       log(f"[{name}] {row}: done already (Abs Rel {rec['test']['metric/abs_rel']:.4f}), skipped")
     else:
@@ -79,9 +82,12 @@ def run_suite(name, suite, row_config, workdir, *, progress=True, log=print):
 
 
 def check_claims(suite, records, protocol="metric"):
-  """[(better, worse, held, abs_rel_better, abs_rel_worse)] for the suite's claims."""
+  """[(better, worse, held, abs_rel_better, abs_rel_worse)] for the suite's claims whose two
+  rows have results."""
   out = []
   for better, worse in suite["claims"]:
+    if better not in records or worse not in records:
+      continue
     a = records.get(better, {}).get("test", {}).get(f"{protocol}/abs_rel", math.nan)
     b = records.get(worse, {}).get("test", {}).get(f"{protocol}/abs_rel", math.nan)
     out.append((better, worse, bool(a < b), a, b))
@@ -122,8 +128,8 @@ def paper_table(suite):
 
 def claims_sentence(suite, records):
   checks = check_claims(suite, records)
-  if any(math.isnan(a) or math.isnan(b) for *_, a, b in checks):
-    return "Not every row has finished, so the ordering is not judged yet."
+  if not checks:
+    return "No comparison has both of its rows finished, so the ordering is not judged yet."
   held = [c for c in checks if c[2]]
   parts = [f"`{b}` {'<' if ok else '≥'} `{w}` ({a:.4f} vs {wv:.4f})"
            for b, w, ok, a, wv in checks]
@@ -133,7 +139,10 @@ def claims_sentence(suite, records):
     verdict = "**The paper's ordering did not hold here**"
   else:
     verdict = f"**The paper's ordering held in {len(held)} of {len(checks)} comparisons**"
-  return f"{verdict} (Abs Rel, metric protocol): " + "; ".join(parts) + "."
+  missing = [r for r in suite["rows"] if r not in records]
+  note = (f" Rows not run, so their comparisons are not judged: "
+          f"{', '.join(f'`{r}`' for r in missing)}." if missing else "")
+  return f"{verdict} (Abs Rel, metric protocol): " + "; ".join(parts) + "." + note
 
 
 def training_curves(workdir, rows):
@@ -172,10 +181,11 @@ def write_report(workdir, suites, descriptions, *, out=None, command=None):
     if not records:
       continue
     checks = check_claims(suite, records)
-    done = not any(math.isnan(a) or math.isnan(b) for *_, a, b in checks)
     n_held = sum(c[2] for c in checks)
-    verdict = ("not finished" if not done else "yes" if n_held == len(checks)
+    verdict = ("not judged" if not checks else "yes" if n_held == len(checks)
                else "no" if n_held == 0 else f"partly ({n_held}/{len(checks)})")
+    if checks and len(checks) < len(suite["claims"]):
+      verdict += f", {len(checks)} of {len(suite['claims'])} comparisons run"
     summary.append(f"| [{name}](#{name}) | {suite['title']} | {verdict} |")
     body += [f"## {name}", "", f"**{suite['title']}**", "",
              "Ours (test split, metric protocol: depth as predicted):", "",

@@ -138,7 +138,8 @@ def test_report_tables_and_verdicts(tmp_path):
   assert "| [stages](#stages) |" in text and "partly (1/2)" in text
   assert "| [swl](#swl) |" in text and "| yes |" in text
   cascade = next(line for line in text.splitlines() if line.startswith("| [cascade]"))
-  assert cascade.endswith("| not finished |")          # only 2 of its 6 rows exist
+  assert cascade.endswith("| yes, 1 of 7 comparisons run |")   # 2 of its 6 rows exist
+  assert "Rows not run, so their comparisons are not judged: `planes_1x16`" in text
   assert "directions" not in text                      # no rows at all: no section
   assert "0.1264" in text and "CoordNet with Refinement" in text    # the paper's numbers
   assert "`panodepth` < `coarse_only` (0.1800 vs 0.2000)" in text
@@ -154,3 +155,14 @@ def test_report_refuses_a_folder_without_rows(tmp_path):
   r = subprocess.run([sys.executable, "bin/report.py", str(tmp_path)], capture_output=True,
                      text=True)
   assert r.returncode == 1 and "no rows/ folder" in r.stderr
+
+
+def test_runner_leaves_out_skipped_rows(tmp_path, monkeypatch):
+  write_fake(tmp_path, "disparity_1level", 0.2)
+  write_fake(tmp_path, "stereo_base", 0.1)
+  monkeypatch.setattr(ablation, "run_row", lambda *a, **k: pytest.fail("nothing to train"))
+  out = ablation.run_suite("swl", ablations.SUITES["swl"], tiny_row, tmp_path, progress=False,
+                           log=lambda s: None, skip={"swl_1level"})
+  assert set(out) == {"disparity_1level", "stereo_base"}
+  checks = ablation.check_claims(ablations.SUITES["swl"], out)
+  assert checks == []          # both claims involve the skipped row
