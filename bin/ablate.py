@@ -7,9 +7,11 @@ the held-out synthetic test split (both protocols), then refreshes REPORT.md.
   python bin/ablate.py --list
 
 Resumable: a finished row (rows/NAME/row.json) is not re-run, a partly trained row resumes
-from its checkpoint, and rows shared between tables are trained once. Time per suite on this
-2-core machine (training + evaluation, shared rows counted once, in the order of `all`):
-see docs/ablations/REPORT.md.
+from its checkpoint, and rows shared between tables are trained once; `--skip a,b` leaves rows
+out. Time here (2 cores), in the order of `all`, each row counted in the first suite that
+trains it: stages 10.4 min, swl 13.0, cascade 7.0 (without planes_2x16_8 and planes_2x32_16,
+about 11 min more), directions 12.8 (without views_mixed, about 6.5 more), sampling 10.5,
+warp 0 (its rows are shared). A one-level stereo row takes 3-4 min, a two-level one 5-6.5.
 """
 
 import argparse

@@ -32,7 +32,8 @@ STEREO_ROWS = {
     "planes_2x16_8": ("two levels, D1=16, D2=8", {"planes": (16, 8)}),
     "planes_2x32_16": ("two levels, D1=32, D2=16", {"planes": (32, 16)}),
     "sampling_uniform": ("uniform depth planes", {"plane_mode": "uniform"}),
-    "sampling_random": ("random planes", {"plane_mode": "random"}),
+    "sampling_random": ("random planes: the inverse-depth planes jittered by N(0, 0.25) "
+                        "spacings (clipped to ±0.45), one fixed draw", {"plane_mode": "random"}),
     "warp_exact": ("exact spherical warp, V ±0.24 m", {"warp": "exact"}),
     "views_horizontal": ("H ±0.24 m (exact warp)",
                          {"warp": "exact", "views": ((-0.24, 0.0, 0.0), (0.24, 0.0, 0.0))}),

@@ -171,7 +171,10 @@ def write_report(workdir, suites, descriptions, *, out=None, command=None):
            "`configs/ablations.py`) and evaluated on the same 64 held-out test scenes. The "
            "paper's numbers are beside ours for orientation only: they were measured on "
            "other data (3D60, Stanford2D3D) at 256x512 with full-width networks and hundreds of "
-           "epochs, so only the orderings are comparable, not the values.", ""]
+           "epochs, so only the orderings are comparable, not the values. Each row is one "
+           "short run with one seed and the seed-to-seed spread was not measured, so a gap of "
+           "a few thousandths (say 0.132 vs 0.133) is no evidence either way; the verdicts "
+           "below are the raw orderings.", ""]
   if command:
     lines += [f"Produced by: `{command}`", ""]
   summary = ["| suite | claim | held here? |", "|---|---|---|"]
