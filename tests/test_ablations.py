@@ -72,11 +72,6 @@ def one_step(row):
   assert np.isfinite(float(m["loss"])) and int(m["skipped"]) == 0, (row, m)
 
 
-@pytest.mark.parametrize("row", ["views_mixed", "sampling_random"])
-def test_a_row_trains_one_step(row):
-  one_step(row)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("row", list(ablations.ROWS))
 def test_every_row_trains_one_step(row):
