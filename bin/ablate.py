@@ -43,12 +43,16 @@ def main():
   logging.set_verbosity(logging.WARNING)
   from panojax import ablation
 
+  skip = set(filter(None, args.skip.split(",")))
+  if skip - set(ablations.ROWS):
+    p.error(f"--skip: unknown rows {sorted(skip - set(ablations.ROWS))}; rows: "
+            + ", ".join(ablations.ROWS))
   names = list(ablations.SUITES) if "all" in args.suite else args.suite
   descriptions = {k: v[0] for k, v in ablations.ROWS.items()}
   for name in names:
     t0 = time.perf_counter()
     ablation.run_suite(name, ablations.SUITES[name], ablations.row_config, args.workdir,
-                       progress=not args.no_progress, skip=set(filter(None, args.skip.split(","))))
+                       progress=not args.no_progress, skip=skip)
     print(f"[{name}] finished in {(time.perf_counter() - t0) / 60:.1f} min")
   path = ablation.write_report(args.workdir, ablations.SUITES, descriptions)
   print(f"wrote {path}")

@@ -201,6 +201,19 @@ def components_suite():
   return out
 
 
+def time_train_step(step, state, batch, *, repeat):
+  """Median ms of a donated `step(state, batch) -> (state, metrics)` after one warm-up call."""
+  state, m = step(state, batch)
+  jax.block_until_ready(m)
+  times = []
+  for _ in range(repeat):
+    t = time.perf_counter()
+    state, m = step(state, batch)
+    jax.block_until_ready(m)
+    times.append(time.perf_counter() - t)
+  return 1e3 * float(np.median(times))
+
+
 def training_suite():
   """Training throughput (examples/s) of the quickstart config, and the input pipeline."""
   import importlib
@@ -230,14 +243,7 @@ def training_suite():
   batch = next(pipeline.to_iterator(pipeline.train_dataset(src, batch_size=qs.train.batch_size,
                                                            seed=0)))
   batch = {k: jnp.asarray(v) for k, v in batch.items() if k in ("rgb", "depth", "mask")}
-  state, _ = step(state, batch)
-  times = []
-  for _ in range(5):
-    t = time.perf_counter()
-    state, m = step(state, batch)
-    jax.block_until_ready(m)
-    times.append(time.perf_counter() - t)
-  ms = 1e3 * float(np.median(times))
+  ms = time_train_step(step, state, batch, repeat=5)
   out.append(Result("train step quickstart (two-stage, 64x128, batch 4)", ms,
                     extra={"examples_per_s": round(qs.train.batch_size / (ms / 1e3), 2)}))
   out += data_parallel_speedup()
@@ -287,16 +293,7 @@ def _data_parallel_child():
     graphdef, state = train.create_state(qs)
     state = train.replicate(state, mesh)
     step = train.make_train_step(graphdef, qs)
-    sharded = train.shard_batch(batch, mesh)
-    state, m = step(state, sharded)
-    jax.block_until_ready(m)
-    times = []
-    for _ in range(4):
-      t = time.perf_counter()
-      state, m = step(state, sharded)
-      jax.block_until_ready(m)
-      times.append(time.perf_counter() - t)
-    res[str(n)] = 1e3 * float(np.median(times))
+    res[str(n)] = time_train_step(step, state, train.shard_batch(batch, mesh), repeat=4)
   print(json.dumps(res))
 
 
