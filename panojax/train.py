@@ -116,8 +116,21 @@ def _finite(tree):
   return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
 
 
+def _in_group(path, group):
+  """Whether a state leaf's path lies in optimizer parameter group `group` (the optax
+  partition's `inner_states[group]`)."""
+  keys = [getattr(k, "key", None) for k in path]
+  return any(a == "inner_states" and b == group for a, b in zip(keys, keys[1:]))
+
+
 def make_train_step(graphdef, config, *, coarse_only=False):
-  """The pure step `(state, batch) -> (state, metrics)`, jitted with the state donated."""
+  """The pure step `(state, batch) -> (state, metrics)`, jitted with the state donated.
+
+  With `coarse_only` (the paper's first stage) the stereo group's optimizer state stays as it
+  was: its Adam moments, bias-correction count and learning-rate schedule start when the
+  second stage does. (Advancing them on zero gradients would leave Adam's second moment
+  bias-corrected for thousands of steps it never saw, and the stereo net's first updates
+  up to ~30x too large.)"""
   d_min, d_max = config.model.d_min, config.model.d_max
   kwargs = loss_kwargs(config)
 
@@ -137,6 +150,10 @@ def make_train_step(graphdef, config, *, coarse_only=False):
     optimizer.update(model, grads)
     new_state = nnx.state((model, optimizer))
     ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & _finite(new_state)
+    if coarse_only:
+      new_state = jax.tree_util.tree_map_with_path(
+          lambda p, new, prev: prev if _in_group(p, "stereo") else new, new_state,
+          jax.tree.unflatten(jax.tree.structure(new_state), old))
     leaves, treedef = jax.tree.flatten(new_state)
     # A conditional, not a per-leaf select: XLA fused selects into their producers and the
     # compile time exploded (minutes) on CPU.

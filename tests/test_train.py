@@ -136,3 +136,29 @@ def test_two_devices_equal_one_device():
   # Adam's first step moves each parameter by about lr * sign(gradient): parameters with a
   # near-zero gradient may differ by up to 2 lr from float rounding, nothing more.
   assert float(vals["PARAM_DIFF"]) <= 2 * 5e-4 + 1e-6
+
+
+def test_first_stage_leaves_the_stereo_optimizer_untouched():
+  """The coarse-alone stage must not advance the stereo group's Adam count, moments or
+  schedule, so the second stage starts it fresh; the coarse group does advance. (The
+  "refine" mode has the same two groups and compiles in a fraction of the two-stage time.)"""
+  import jax.numpy as jnp
+
+  c = tiny(mode="refine")
+  graphdef, state = train.create_state(c)
+  rng = np.random.default_rng(0)
+  batch = {"rgb": jnp.asarray(rng.uniform(size=(2, 64, 128, 3)), jnp.float32),
+           "depth": jnp.asarray(rng.uniform(1, 3, size=(2, 64, 128)), jnp.float32)}
+  counts = lambda st, group: sorted(
+      int(x) for p, x in jax.tree_util.tree_leaves_with_path(st)
+      if train._in_group(p, group) and jax.tree_util.keystr(p).endswith("['count'].value"))
+  before = jax.tree.map(np.asarray, state)
+  state, m = train.make_train_step(graphdef, c, coarse_only=True)(state, batch)
+  assert int(m["skipped"]) == 0
+  assert counts(state, "coarse") == [1, 1] and counts(state, "stereo") == [0, 0]
+  for (p, x), y in zip(jax.tree_util.tree_leaves_with_path(state), jax.tree.leaves(before),
+                       strict=True):
+    if train._in_group(p, "stereo"):
+      np.testing.assert_array_equal(np.asarray(x), y)
+  state, _ = train.make_train_step(graphdef, c)(state, batch)
+  assert counts(state, "coarse") == [2, 2] and counts(state, "stereo") == [1, 1]
