@@ -46,6 +46,9 @@ STAGES_ROWS = {
                       {"mode": "refine"}),
     "panodepth": ("PanoDepth: CoordNet -> DIBR (3 views) -> two-level SWL stereo",
                   {"mode": "two_stage"}),
+    "panodepth_prior": ("PanoDepth with the stereo's level 1 centred on the coarse depth "
+                        "(panojax's level1='prior', not in the paper)",
+                        {"mode": "two_stage", "level1": "prior"}),
 }
 ROWS = {**STEREO_ROWS, **STAGES_ROWS}
 
@@ -66,7 +69,8 @@ SUITES = {
               "coarse_refine": _paper(0.1165, 0.0794, 0.4186, 0.1927, 0.8668, 0.9615, 0.9852,
                                       "12.2M", "CoordNet with Refinement"),
               "panodepth": _paper(0.1030, 0.0635, 0.4001, 0.1828, 0.8821, 0.9682, 0.9877,
-                                  "16.6M", "PanoDepth")},
+                                  "16.6M", "PanoDepth"),
+              "panodepth_prior": None},
         claims=[("panodepth", "coarse_only"), ("panodepth", "coarse_refine")]),
     "swl": dict(
         title="Claim 2: the SWL beats sampling on disparity (paper Table 2, 3D60 stereo)",
@@ -159,6 +163,9 @@ def row_config(row):
   if row in STAGES_ROWS:
     c = _cpu_base(STAGES_STEPS)
     c.model.mode = overrides["mode"]
+    for k, v in overrides.items():
+      if k != "mode":
+        c.model.stereo[k] = v
     c.train.coarse_only_steps = STAGES_STEPS // 4 if c.model.mode == "two_stage" else 0
     return c
   c = _cpu_base(STEREO_STEPS)

@@ -2,12 +2,16 @@
 
   python bin/train.py                                   # = --config configs/quickstart.py
   python bin/train.py --config configs/quickstart.py:coarse_only --workdir runs/qs_coarse
+  python bin/train.py --config configs/quickstart.py:sweep --workdir runs/qs_sweep
 
 64x128 panoramas, a narrow CoordNet (width 8) and stereo net (width 8, D = 24 / 12 planes,
 one hourglass per level), batch 4, the paper's two training stages (coarse alone for the first
-150 steps, then end to end), 600 steps: about 10 minutes on 2 CPU cores. The `coarse_only`
-variant trains the one-stage baseline (same CoordNet) for the same wall-clock time (it runs
-more, cheaper steps). What it reached here is in README.md.
+900 steps, then 180 steps end to end), 1080 steps: about 11 minutes on 2 CPU cores. The
+stereo's level 1 searches around the coarse depth (`stereo.level1 = "prior"`, a panojax option;
+`:sweep` is the paper's full-range level 1): a stereo stage that has had only a few hundred
+steps then refines the coarse depth instead of replacing it with a worse one. The
+`coarse_only` variant trains the one-stage baseline (same CoordNet) for about the same
+wall-clock time (it runs more, cheaper steps). What each reached here is in README.md.
 """
 
 from configs.base import base_config
@@ -28,21 +32,25 @@ def get_config(arg=None):
   s.volume_channels = (8, 8, 4)
   s.hourglasses = (1, 1, 1)
   s.planes = (24, 12)
+  s.level1 = "prior"           # level 1 searches around the coarse depth (see below)
+  s.prior_interval_ratio = 0.1
   c.data.height = 64
   c.data.num_train = 4000
   c.data.num_val = 32
   c.data.num_test = 64
   c.optim.lr_coarse = 1e-3
   c.optim.lr_stereo = 1e-3
-  c.optim.decay_every = 300
+  c.optim.decay_every = 500
   c.train.batch_size = 4
-  c.train.num_steps = 600
-  c.train.coarse_only_steps = 150
-  c.train.log_every = 25
-  c.train.checkpoint_every = 150
-  c.eval.every = 300
+  c.train.num_steps = 1080
+  c.train.coarse_only_steps = 900
+  c.train.log_every = 20
+  c.train.checkpoint_every = 270
+  c.eval.every = 540
   c.eval.batch_size = 8
-  if arg == "coarse_only":
+  if arg == "sweep":                   # the paper's level 1: planes over [d_min, d_max]
+    s.level1 = "sweep"
+  elif arg == "coarse_only":
     m.mode = "coarse"
     c.train.coarse_only_steps = 0
     c.train.num_steps = 4000          # about the wall time of the two-stage run (README)
@@ -50,5 +58,6 @@ def get_config(arg=None):
     c.train.checkpoint_every = 1000
     c.eval.every = 2000
   elif arg not in (None, ""):
-    raise ValueError(f"configs/quickstart.py: unknown variant {arg!r} (none or coarse_only)")
+    raise ValueError(f"configs/quickstart.py: unknown variant {arg!r} (none, sweep or "
+                     "coarse_only)")
   return c

@@ -8,7 +8,7 @@ from flax import nnx
 
 from panojax.models import panodepth
 
-CONFIGS = [("quickstart", None), ("quickstart", "coarse_only"), ("tiny", None),
+CONFIGS = [("quickstart", None), ("quickstart", "sweep"), ("quickstart", "coarse_only"), ("tiny", None),
            ("tiny", "stereo"), ("panodepth_3d60", None), ("panodepth_stanford2d3d", None),
            ("stereo_3d60", None), ("stereo_3d60", "one_level"), ("stereo_3d60", "disparity")]
 

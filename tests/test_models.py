@@ -138,3 +138,38 @@ def test_loss_is_finite_with_holes_and_invalid_depth(batch):
   loss, grads = nnx.jit(nnx.value_and_grad(loss_fn))(model)
   assert np.isfinite(float(loss))
   assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(grads))
+
+
+def test_prior_level1_starts_from_the_prior_and_refines_it(batch):
+  """level1='prior': planes around the given depth, outputs = prior + upsampled inverse-depth
+  correction. Untrained (zero final cost convolutions, so flat logits) every output is the prior
+  itself, at full resolution, even where the plane window is clipped at a range bound; other
+  head weights move it; a missing prior is refused."""
+  images, gt = batch
+  c = panodepth.tiny_config().stereo
+  c.level1 = "prior"
+  net = stereo.SphericalStereo(c, rngs=nnx.Rngs(0))
+  sources = jnp.repeat(images[:, None], 2, axis=1)
+  baselines = jnp.asarray([-0.24, 0.24])
+  prior = jnp.clip(gt, 0.3, 7.0)
+  levels = nnx.jit(lambda net, p: net(images, sources, baselines, p)["levels"])
+  out = levels(net, prior)
+  assert [d.shape for d in out] == [(2, H, W)] * 2
+  for depth in out:
+    np.testing.assert_allclose(np.asarray(depth), np.asarray(prior), rtol=1e-4)
+  key = jax.random.key(1)
+  for agg in net.aggregations:
+    for head in agg.heads:
+      key, sub = jax.random.split(key)
+      head[1].kernel[...] = jax.random.normal(sub, head[1].kernel.shape)
+  moved = np.asarray(levels(net, prior)[-1])
+  assert np.all(np.isfinite(moved)) and np.abs(moved - np.asarray(prior)).max() > 1e-3
+  with pytest.raises(ValueError, match="prior"):
+    net(images, sources, baselines)
+  two_stage = panodepth.tiny_config()
+  two_stage.stereo.level1 = "prior"
+  model = nnx.eval_shape(lambda: panodepth.PanoDepth(two_stage, rngs=nnx.Rngs(0)))
+  assert model.stereo_prior
+  two_stage.mode = "stereo"
+  with pytest.raises(ValueError, match="prior"):
+    panodepth.PanoDepth(two_stage, rngs=nnx.Rngs(0))

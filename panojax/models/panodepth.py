@@ -64,6 +64,10 @@ class PanoDepth(nnx.Module):
                          f"stereo.warp='exact', got {c.stereo.warp!r}")
       s = ml_collections.ConfigDict(c.stereo.to_dict())
       s.d_min, s.d_max = c.d_min, c.d_max
+      self.stereo_prior = s.get("level1", "sweep") == "prior"
+      if self.stereo_prior and self.mode == "stereo":
+        raise ValueError("stereo.level1='prior' centres the stereo on the coarse depth; the "
+                         "stereo-only mode has none (use level1='sweep')")
       self.stereo = stereo.SphericalStereo(s, impl=impl, rngs=rngs)
 
   def __call__(self, images, views=None, *, coarse_only=False):
@@ -98,7 +102,8 @@ class PanoDepth(nnx.Module):
         raise ValueError("views: stereo mode needs the extra views [B, M, H, W, 3]")
       elif views.shape[1] != len(self.translations):
         raise ValueError(f"views: expected {len(self.translations)} views, got {views.shape}")
-      st = self.stereo(images, views, self.baselines)
+      prior = d if self.mode == "two_stage" and self.stereo_prior else None
+      st = self.stereo(images, views, self.baselines, prior)
       out.update(st)
       out["depth"] = st["levels"][-1]
     return out

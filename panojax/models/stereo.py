@@ -7,6 +7,13 @@ the finer features). Level 1 sweeps `planes[0]` hypothesis planes over [d_min, d
 l > 1 re-centres `planes[l-1]` per-pixel planes on the previous level's (upsampled,
 stop-gradient) depth with `swl.cascade_planes`, at an inverse-depth interval of
 `interval_ratio[l-2]` times level 1's plane spacing.
+
+`level1="prior"` (a panojax option, not the paper's) treats a given depth map -- in PanoDepth
+the coarse network's -- as level 0 of the cascade: level 1's planes are re-centred on it
+(stop-gradient) at `prior_interval_ratio` times the sweep's spacing, later levels on the
+estimate before them, and each level's output is that estimate plus the upsampled
+inverse-depth correction the level found. The prior's full resolution survives; the final
+cost convolutions start at zero, so the untrained net (flat logits) returns the prior exactly.
 """
 
 import functools
@@ -18,6 +25,8 @@ from flax import nnx
 
 from panojax import swl
 from panojax.models import layers
+
+LEVEL1_MODES = ("sweep", "prior")
 
 
 def paper_config():
@@ -33,6 +42,8 @@ def paper_config():
   c.interval_ratio = (0.5, 0.25)  # level l > 1 interval / level-1 spacing (inverse depth)
   c.plane_mode = "inverse"        # inverse | uniform | random (level 1)
   c.plane_seed = 0                # for plane_mode = random
+  c.level1 = "sweep"              # sweep (paper) | prior (planes around a given depth map)
+  c.prior_interval_ratio = 0.25   # level1 = prior: its interval / the sweep's spacing
   c.warp = "linear"               # linear | exact | disparity
   c.d_min = 0.2
   c.d_max = 8.0
@@ -172,7 +183,8 @@ class SphericalStereo(nnx.Module):
   """Reference + M source views -> per-level depths at full resolution.
 
   Call with images [B, H, W, 3], sources [B, M, H, W, 3] and the sources' baselines: [M]
-  vertical (metres, + = up) or [M, 3] translations (needs warp="exact").
+  vertical (metres, + = up) or [M, 3] translations (needs warp="exact"); with
+  `level1="prior"` also `prior` [B, H, W], metres.
   """
 
   def __init__(self, config=None, *, impl=None, rngs: nnx.Rngs):
@@ -183,6 +195,8 @@ class SphericalStereo(nnx.Module):
       raise ValueError(f"planes: 1 to 3 cascade levels, got {tuple(c.planes)}")
     if c.warp not in swl.WARP_MODES:
       raise ValueError(f"warp: expected one of {swl.WARP_MODES}, got {c.warp!r}")
+    if c.get("level1", "sweep") not in LEVEL1_MODES:
+      raise ValueError(f"level1: expected one of {LEVEL1_MODES}, got {c.level1!r}")
     for d in c.planes:
       if d % 4:
         raise ValueError(f"planes: each D_l must be divisible by 4 (hourglass), got {d}")
@@ -190,11 +204,17 @@ class SphericalStereo(nnx.Module):
     self.aggregations = nnx.List([
         Aggregation(c.feature_channels[l], c.volume_channels[l], c.hourglasses[l], impl=impl,
                     rngs=rngs) for l in range(self.num_levels)])
+    if c.get("level1", "sweep") == "prior":
+      # Zero final cost convolutions: flat logits, so the untrained net returns the prior and
+      # the corrections grow from there (their gradients are not zero).
+      for agg in self.aggregations:
+        for head in agg.heads:
+          head[1].kernel[...] = jnp.zeros_like(head[1].kernel[...])
     key = jax.random.key(c.plane_seed)
     self.level1_planes = nnx.Variable(swl.hypothesis_planes(c.d_min, c.d_max, c.planes[0],
                                                             c.plane_mode, key=key))
 
-  def __call__(self, images, sources, baselines):
+  def __call__(self, images, sources, baselines, prior=None):
     c = self.config
     b, h, w, _ = images.shape
     m = sources.shape[1]
@@ -207,30 +227,50 @@ class SphericalStereo(nnx.Module):
       raise ValueError(f"baselines: expected [{m}] or [{m}, 3], got {baselines.shape}")
     if baselines.ndim == 2 and c.warp != "exact":
       raise ValueError(f"baselines: 3-vector translations need warp='exact', got {c.warp!r}")
+    use_prior = c.get("level1", "sweep") == "prior"
+    if use_prior and (prior is None or prior.shape != (b, h, w)):
+      raise ValueError(f"prior: level1='prior' needs a depth map [{b}, {h}, {w}], got "
+                       f"{None if prior is None else prior.shape}")
     feats = self.features(jnp.concatenate([images[:, None], sources], 1).reshape(-1, h, w, 3))
     spacing = (1 / c.d_min - 1 / c.d_max) / (c.planes[0] - 1)
+    if use_prior:
+      spacing *= c.prior_interval_ratio
+      estimate = 1.0 / jax.lax.stop_gradient(jnp.clip(prior, c.d_min, c.d_max))  # inverse
     volume = functools.partial(swl.variance_cost_volume, mode=c.warp)
     regress = jax.vmap(swl.regress_depth, in_axes=(0, None))
     levels, intermediates, prev, probs = [], [], None, None
     for l in range(self.num_levels):
       f = feats[l].reshape((b, m + 1) + feats[l].shape[1:])
       fh, fw = f.shape[2:4]
-      if l == 0:
+      if l == 0 and not use_prior:
         planes = self.level1_planes[...]
         cost = jax.vmap(volume, in_axes=(0, 0, None, None))(f[:, 0], f[:, 1:], baselines, planes)
         logits = self.aggregations[l](cost)
         depths = [regress(lg, planes) for lg in logits]
       else:
-        prev_up = layers.upsample_bilinear(jax.lax.stop_gradient(prev)[..., None], fh, fw)[..., 0]
-        interval = spacing * c.interval_ratio[l - 1]
+        if use_prior:       # centred on the estimate so far (its block mean, inverse depth)
+          centre = 1.0 / estimate.reshape(b, fh, h // fh, fw, w // fw).mean(axis=(2, 4))
+        else:
+          centre = layers.upsample_bilinear(jax.lax.stop_gradient(prev)[..., None], fh,
+                                            fw)[..., 0]
+        interval = spacing * (c.interval_ratio[l - 1] if l else 1.0)
         planes = jax.vmap(lambda p, n=c.planes[l], iv=interval: swl.cascade_planes(
-            p, n, iv, c.d_min, c.d_max))(prev_up)                   # [B, D, fh, fw]
+            p, n, iv, c.d_min, c.d_max))(centre)                    # [B, D, fh, fw]
         cost = jax.vmap(volume, in_axes=(0, 0, None, 0))(f[:, 0], f[:, 1:], baselines, planes)
         logits = self.aggregations[l](cost)
         depths = [jax.vmap(swl.regress_depth)(lg, planes) for lg in logits]
       prev = depths[-1]
       probs = jax.nn.softmax(logits[-1], axis=1)
-      full = [layers.upsample_bilinear(d[..., None], h, w)[..., 0] for d in depths]
+      if use_prior:
+        # The level's correction: its expected inverse depth minus that of flat logits (so
+        # an untrained level changes nothing, even where the window is clipped at a bound).
+        flat = jnp.mean(1.0 / planes, axis=1)
+        full = [1.0 / jnp.clip(estimate + layers.upsample_bilinear(
+            (1.0 / d - flat)[..., None], h, w)[..., 0], 1 / c.d_max, 1 / c.d_min)
+            for d in depths]
+        estimate = jax.lax.stop_gradient(1.0 / full[-1])
+      else:
+        full = [layers.upsample_bilinear(d[..., None], h, w)[..., 0] for d in depths]
       levels.append(full[-1])
       intermediates.append(full)
     confidence = layers.upsample_bilinear(jnp.max(probs, axis=1)[..., None], h, w)[..., 0]
