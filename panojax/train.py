@@ -120,7 +120,7 @@ def _in_group(path, group):
   """Whether a state leaf's path lies in optimizer parameter group `group` (the optax
   partition's `inner_states[group]`)."""
   keys = [getattr(k, "key", None) for k in path]
-  return any(a == "inner_states" and b == group for a, b in zip(keys, keys[1:]))
+  return any(a == "inner_states" and b == group for a, b in zip(keys[:-1], keys[1:], strict=True))
 
 
 def make_train_step(graphdef, config, *, coarse_only=False):
