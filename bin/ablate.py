@@ -9,9 +9,9 @@ the held-out synthetic test split (both protocols), then refreshes REPORT.md.
 Resumable: a finished row (rows/NAME/row.json) is not re-run, a partly trained row resumes
 from its checkpoint, and rows shared between tables are trained once; `--skip a,b` leaves rows
 out. Time here (2 cores), in the order of `all`, each row counted in the first suite that
-trains it: stages 10.4 min, swl 13.0, cascade 7.0 (without planes_2x16_8 and planes_2x32_16,
-about 11 min more), directions 12.8 (without views_mixed, about 6.5 more), sampling 10.5,
-warp 0 (its rows are shared). A one-level stereo row takes 3-4 min, a two-level one 5-6.5.
+trains it: stages 18.9 min (4 rows), swl 13.0, cascade 17.7, directions 17.9, sampling 10.5,
+warp 0 (its rows are shared): 78 min in all. A one-level stereo row takes 3-4 min, a
+two-level one 4-6.5, a whole-pipeline row 6.5-8.
 """
 
 import argparse
