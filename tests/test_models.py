@@ -169,7 +169,7 @@ def test_prior_level1_starts_from_the_prior_and_refines_it(batch):
   two_stage = panodepth.tiny_config()
   two_stage.stereo.level1 = "prior"
   model = nnx.eval_shape(lambda: panodepth.PanoDepth(two_stage, rngs=nnx.Rngs(0)))
-  assert model.stereo_prior
+  assert model.stereo.use_prior
   two_stage.mode = "stereo"
   with pytest.raises(ValueError, match="prior"):
     panodepth.PanoDepth(two_stage, rngs=nnx.Rngs(0))

@@ -64,11 +64,10 @@ class PanoDepth(nnx.Module):
                          f"stereo.warp='exact', got {c.stereo.warp!r}")
       s = ml_collections.ConfigDict(c.stereo.to_dict())
       s.d_min, s.d_max = c.d_min, c.d_max
-      self.stereo_prior = s.get("level1", "sweep") == "prior"
-      if self.stereo_prior and self.mode == "stereo":
+      self.stereo = stereo.SphericalStereo(s, impl=impl, rngs=rngs)
+      if self.stereo.use_prior and self.mode == "stereo":
         raise ValueError("stereo.level1='prior' centres the stereo on the coarse depth; the "
                          "stereo-only mode has none (use level1='sweep')")
-      self.stereo = stereo.SphericalStereo(s, impl=impl, rngs=rngs)
 
   def __call__(self, images, views=None, *, coarse_only=False):
     """images [B, H, W, 3] in [0, 1]; views [B, M, H, W, 3] (stereo mode only).
@@ -102,7 +101,7 @@ class PanoDepth(nnx.Module):
         raise ValueError("views: stereo mode needs the extra views [B, M, H, W, 3]")
       elif views.shape[1] != len(self.translations):
         raise ValueError(f"views: expected {len(self.translations)} views, got {views.shape}")
-      prior = d if self.mode == "two_stage" and self.stereo_prior else None
+      prior = d if self.stereo.use_prior else None       # two_stage only (see __init__)
       st = self.stereo(images, views, self.baselines, prior)
       out.update(st)
       out["depth"] = st["levels"][-1]

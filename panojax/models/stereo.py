@@ -195,8 +195,10 @@ class SphericalStereo(nnx.Module):
       raise ValueError(f"planes: 1 to 3 cascade levels, got {tuple(c.planes)}")
     if c.warp not in swl.WARP_MODES:
       raise ValueError(f"warp: expected one of {swl.WARP_MODES}, got {c.warp!r}")
-    if c.get("level1", "sweep") not in LEVEL1_MODES:
-      raise ValueError(f"level1: expected one of {LEVEL1_MODES}, got {c.level1!r}")
+    level1 = c.get("level1", "sweep")
+    if level1 not in LEVEL1_MODES:
+      raise ValueError(f"level1: expected one of {LEVEL1_MODES}, got {level1!r}")
+    self.use_prior = level1 == "prior"
     for d in c.planes:
       if d % 4:
         raise ValueError(f"planes: each D_l must be divisible by 4 (hourglass), got {d}")
@@ -204,7 +206,7 @@ class SphericalStereo(nnx.Module):
     self.aggregations = nnx.List([
         Aggregation(c.feature_channels[l], c.volume_channels[l], c.hourglasses[l], impl=impl,
                     rngs=rngs) for l in range(self.num_levels)])
-    if c.get("level1", "sweep") == "prior":
+    if self.use_prior:
       # Zero final cost convolutions: flat logits, so the untrained net returns the prior and
       # the corrections grow from there (their gradients are not zero).
       for agg in self.aggregations:
@@ -227,7 +229,7 @@ class SphericalStereo(nnx.Module):
       raise ValueError(f"baselines: expected [{m}] or [{m}, 3], got {baselines.shape}")
     if baselines.ndim == 2 and c.warp != "exact":
       raise ValueError(f"baselines: 3-vector translations need warp='exact', got {c.warp!r}")
-    use_prior = c.get("level1", "sweep") == "prior"
+    use_prior = self.use_prior
     if use_prior and (prior is None or prior.shape != (b, h, w)):
       raise ValueError(f"prior: level1='prior' needs a depth map [{b}, {h}, {w}], got "
                        f"{None if prior is None else prior.shape}")
