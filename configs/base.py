@@ -51,6 +51,8 @@ def base_config():
   c.train.keep_latest = 2
   c.train.keep_best = 3
   c.train.on_nonfinite = "stop"      # stop | skip
+  c.train.init_from = ""             # a workdir: start from its latest checkpoint's matching
+                                     # arrays (e.g. a coarse-only run's CoordNet); not on resume
 
   c.eval = ml_collections.ConfigDict()
   c.eval.every = 5000

@@ -105,6 +105,39 @@ def abstract_state(config):
   return nnx.eval_shape(lambda: create_state(config)[1])
 
 
+def warm_start(state, source):
+  """`state` with the model's variables (parameters, BatchNorm statistics) that `source`, another
+  run's train state, has at the same path and shape copied from it, and the optimizer state of
+  each parameter group whose parameters were copied: e.g. a two-stage model starting from a
+  coarse-only run's CoordNet and its Adam state. Groups with nothing copied (the stereo net
+  here) keep their fresh optimizer state, so their schedule and bias correction start at zero;
+  so does the optimizer's own step. Returns (state, copied, total) array counts."""
+  src = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(source)[0]}
+  flat, treedef = jax.tree_util.tree_flatten_with_path(state)
+
+  def match(path, leaf):
+    other = src.get(jax.tree_util.keystr(path))
+    return other is not None and other.shape == leaf.shape and other.dtype == leaf.dtype
+
+  def model_variable(path):          # [0][module]...value: a Variable, not a plain attribute
+    return getattr(path[0], "key", None) == 0 and getattr(path[-1], "name", None) == "value"
+
+  groups = set()
+  for path, leaf in flat:
+    if model_variable(path) and match(path, leaf):
+      groups.add("coarse" if getattr(path[1], "key", None) == "coarse" else "stereo")
+  leaves, copied = [], 0
+  for path, leaf in flat:
+    take = match(path, leaf) and (model_variable(path) or any(_in_group(path, g)
+                                                              for g in groups))
+    leaves.append(src[jax.tree_util.keystr(path)] if take else leaf)
+    copied += take
+  if not copied:
+    raise ValueError("init_from: the source checkpoint shares no parameter (same path and "
+                     "shape) with this model")
+  return jax.tree_util.tree_unflatten(treedef, leaves), copied, len(leaves)
+
+
 def loss_kwargs(config):
   lc = config.loss
   return dict(coarse_weight=lc.coarse_weight, stereo_weight=lc.stereo_weight,
@@ -269,6 +302,12 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True):
     state, data_state = ckpt.restore(latest, abstract_state(config))
     it.set_state(data_state)
     start = latest
+  elif tc.get("init_from"):
+    from panojax import run
+    _, _, source, source_step = run.load_state(tc.init_from)
+    state, copied, n = warm_start(state, source)
+    print(f"init_from: {copied} of {n} state arrays from {tc.init_from} (step {source_step})",
+          flush=True)
   state = replicate(state, mesh)
   steps = {False: make_train_step(graphdef, config, coarse_only=False)}
   coarse_steps = tc.get("coarse_only_steps", 0) if config.model.mode in ("two_stage",

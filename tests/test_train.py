@@ -162,3 +162,31 @@ def test_first_stage_leaves_the_stereo_optimizer_untouched():
       np.testing.assert_array_equal(np.asarray(x), y)
   state, _ = train.make_train_step(graphdef, c)(state, batch)
   assert counts(state, "coarse") == [2, 2] and counts(state, "stereo") == [1, 1]
+
+
+def test_warm_start_takes_the_coarse_net_and_its_adam_state_only():
+  src_cfg = get_config()
+  src_cfg.model.mode, src_cfg.seed = "coarse", 1
+  _, source = train.create_state(src_cfg)
+  # A source that has trained: its Adam counts and the optimizer step are non-zero.
+  source = jax.tree_util.tree_map_with_path(
+      lambda p, x: x + 7 if "count" in jax.tree_util.keystr(p) or "step" in
+      jax.tree_util.keystr(p) else x, source)
+  cfg = get_config()
+  cfg.model.views = ((0.0, 0.3, 0.0),)
+  _, fresh = train.create_state(cfg)
+  out, copied, total = train.warm_start(fresh, source)
+  flat = lambda t: {jax.tree_util.keystr(k): np.asarray(v)
+                    for k, v in jax.tree_util.tree_flatten_with_path(t)[0]}
+  o, s, f = flat(out), flat(source), flat(fresh)
+  coarse = [k for k in o if k.startswith("[0]['coarse']")]
+  stereo = [k for k in o if k.startswith("[0]['stereo']")]
+  assert coarse and stereo and 0 < copied < total
+  for k in coarse:
+    np.testing.assert_array_equal(o[k], s[k])
+  for k in stereo + ["[0]['baselines']", "[0]['translations']", "[1]['step'].value"]:
+    np.testing.assert_array_equal(o[k], f[k])
+  counts = {k: int(v) for k, v in o.items() if k.endswith("['count'].value")}
+  assert counts and all(v == (7 if "['coarse']" in k else 0) for k, v in counts.items()), counts
+  with pytest.raises(ValueError, match="shares no parameter"):
+    train.warm_start(fresh, {"other": np.zeros(3)})

@@ -5,18 +5,20 @@ padding), vertically it does not (zeros). 3D convolutions on cost volumes [B, D,
 in W too, and zero-pad D and H.
 
 3D convolutions dispatch to the fastest exact formulation for the backend (DESIGN.md section 6).
-On CPU, XLA's convolutions run at 15-30 GFLOP/s for the 32-channel cost-volume layers, several
-times below its matmul, so there a 3D convolution is an im2col over the (kh, kw) taps feeding
-one matmul whose outputs are the kd depth taps, summed over shifted depth slices ("matmul",
-from 32 channels, see `default_impl`); "taps" sums one 2D convolution per depth tap. The x2
-transposed convolution is its sub-pixel (phase) decomposition. All equal the plain
-`lax.conv_general_dilated` form (tests check values and gradients); on GPU/TPU the plain form
-is used.
+On CPU, XLA's native 3D convolutions are several times slower than summing one 2D convolution
+per depth tap ("taps"), which is the default there when YNNPACK runs the 2D convolutions
+(`panojax.xla_defaults`); without it, an im2col over the (kh, kw) taps feeding one matmul whose
+outputs are the kd depth taps, summed over shifted depth slices ("matmul"), is faster from 32
+channels (see `default_impl`). The x2 transposed convolution is its sub-pixel (phase)
+decomposition. All equal the plain `lax.conv_general_dilated` form (tests check values and
+gradients); on GPU/TPU the plain form is used.
 """
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
+
+from panojax import xla_defaults
 
 _HE = jax.nn.initializers.he_normal()
 _DN2 = ("NHWC", "HWIO", "NHWC")
@@ -27,15 +29,18 @@ IMPLS = ("matmul", "taps", "xla")
 
 
 def default_impl(channels=None):
-  """The 3D-conv form for `channels` input channels: "xla" (native ops) off CPU; on CPU
-  "matmul" (im2col + matmul) from 32 channels, "taps" (2D convolutions) below. Measured here:
-  the 32-channel level-1 aggregation ran 2.9x faster forward and 1.5x with its gradient with
-  "matmul", but whole-model gradients at 256x512 ran 1.5-2.2x slower with "matmul" for every
-  layer (XLA's peak-memory estimate 3.5 -> 6.1 GB for the reference-equivalent config): the
-  9x im2col copies of the wide, shallow 16- and 8-channel volumes of levels 2-3 are the likely
-  cost, so those stay on "taps"."""
+  """The 3D-conv form for `channels` input channels: "xla" (native ops) off CPU. On CPU with
+  YNNPACK's dot fusion (panojax's default, `panojax.xla_defaults`) "taps" (2D convolutions)
+  for every width: the paper's 32-channel level-1 aggregation ran forward 3.5 s with "taps"
+  against 4.8 s with "matmul", forward + backward 16.0 s against 24.9 s. Without it, "matmul"
+  (im2col + matmul) from 32 channels and "taps" below: there the 32-channel aggregation ran
+  2.9x faster forward and 1.5x with its gradient with "matmul", but whole-model gradients at
+  256x512 ran 1.5-2.2x slower with "matmul" for every layer (the 9x im2col copies of the wide,
+  shallow 16- and 8-channel volumes of levels 2-3), so those stay on "taps"."""
   if jax.default_backend() != "cpu":
     return "xla"
+  if xla_defaults.ynn_requested():
+    return "taps"
   return "matmul" if channels is None or channels >= 32 else "taps"
 
 

@@ -1,0 +1,39 @@
+"""panojax's XLA:CPU defaults: added before the backend starts, never over the user's flags."""
+
+import os
+
+from panojax import xla_defaults
+
+
+def test_import_asks_for_ynn_dot_fusion_in_this_process():
+  # conftest imports jax but computes nothing before panojax is imported: the flag is in effect.
+  version = xla_defaults._jaxlib_version()
+  tested = version is not None and xla_defaults._TESTED[0] <= version < xla_defaults._TESTED[1]
+  wanted = tested and os.environ.get("PANOJAX_XLA_DEFAULTS", "1") != "0"
+  if wanted:
+    assert xla_defaults.ynn_requested()
+    assert f"{xla_defaults.YNN_FLAG}=dot" in os.environ["XLA_FLAGS"]
+
+
+def test_apply_adds_the_flag_and_keeps_other_flags(monkeypatch):
+  monkeypatch.setattr(xla_defaults, "_jaxlib_version", lambda: (0, 10))
+  env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+  assert xla_defaults.apply(env)
+  assert env["XLA_FLAGS"] == ("--xla_force_host_platform_device_count=2 "
+                              "--xla_cpu_experimental_ynn_fusion_type=dot")
+  assert xla_defaults.apply(env)                      # idempotent
+  assert env["XLA_FLAGS"].count(xla_defaults.YNN_FLAG) == 1
+
+
+def test_apply_respects_the_user_and_untested_jaxlibs(monkeypatch):
+  monkeypatch.setattr(xla_defaults, "_jaxlib_version", lambda: (0, 10))
+  env = {"XLA_FLAGS": "--xla_cpu_experimental_ynn_fusion_type=eltwise"}
+  assert not xla_defaults.apply(env)                  # the user's choice stands
+  assert env["XLA_FLAGS"] == "--xla_cpu_experimental_ynn_fusion_type=eltwise"
+  env = {"PANOJAX_XLA_DEFAULTS": "0"}
+  assert not xla_defaults.apply(env) and "XLA_FLAGS" not in env
+  for version in ((0, 9), (0, 11), None):             # an unknown flag would abort XLA
+    monkeypatch.setattr(xla_defaults, "_jaxlib_version", lambda v=version: v)
+    env = {}
+    assert not xla_defaults.apply(env) and "XLA_FLAGS" not in env
+  assert xla_defaults.ynn_requested({"XLA_FLAGS": "--xla_cpu_experimental_ynn_fusion_type=+dot"})
