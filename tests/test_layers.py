@@ -80,3 +80,17 @@ def test_modules_run_and_keep_shapes():
   v = jnp.ones((1, 8, 8, 16, 4))
   assert layers.Conv3dBN(4, 6, stride=2, rngs=rngs)(v).shape == (1, 4, 4, 8, 6)
   assert layers.ConvTranspose3d(4, 6, rngs=rngs)(v).shape == (1, 16, 16, 32, 6)
+
+
+@pytest.mark.parametrize("k,h,w", [(3, 10, 18), (3, 11, 17), (1, 8, 16), (7, 13, 20)])
+def test_stride2_space_to_depth_conv_equals_the_strided_conv(k, h, w):
+  x = jnp.asarray(RNG.normal(size=(2, h, w, 3)), jnp.float32)
+  kern = jnp.asarray(RNG.normal(size=(k, k, 3, 4)), jnp.float32)
+  plain = lambda a, b: jax.lax.conv_general_dilated(a, b, (2, 2), "VALID",
+                                                    dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  np.testing.assert_allclose(layers.conv2d_stride2_s2d(x, kern), plain(x, kern), rtol=1e-4,
+                             atol=1e-4)
+  loss = lambda f: lambda a, b: jnp.sum(jnp.sin(f(a, b)))
+  for u, v in zip(jax.grad(loss(layers.conv2d_stride2_s2d), argnums=(0, 1))(x, kern),
+                  jax.grad(loss(plain), argnums=(0, 1))(x, kern), strict=True):
+    np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-4)

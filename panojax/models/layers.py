@@ -61,10 +61,35 @@ def pad_depth(x, before, after):
 
 
 def conv2d(x, kernel, *, stride=1, dilation=1):
-  """VALID 2D convolution of [B, H, W, Cin] with [kh, kw, Cin, Cout]."""
+  """VALID 2D convolution of [B, H, W, Cin] with [kh, kw, Cin, Cout].
+
+  On CPU a stride-2 convolution is computed as a stride-1 one on the space-to-depth input
+  (`conv2d_stride2_s2d`): XLA:CPU's gradient of a strided convolution is an input-dilated
+  convolution that YNNPACK does not take, and it was 30% of the 3D aggregation's backward."""
+  if stride == 2 and dilation == 1 and jax.default_backend() == "cpu":
+    return conv2d_stride2_s2d(x, kernel)
   return jax.lax.conv_general_dilated(x, kernel, (stride, stride), "VALID",
                                       rhs_dilation=(dilation, dilation),
                                       dimension_numbers=_DN2)
+
+
+def conv2d_stride2_s2d(x, kernel):
+  """The VALID stride-2 convolution of [B, H, W, Cin] with [k, k, Cin, Cout] as a stride-1
+  convolution: the input's four (row, column) parity phases become 4 Cin channels of a
+  [B, ceil(H/2), ceil(W/2)] image, the kernel a [ceil(k/2), ceil(k/2), 4 Cin, Cout] one
+  (tap (a, b) of the original goes to (a // 2, b // 2) of phase (a % 2, b % 2), zeros
+  elsewhere). Exact (same sums, in another order)."""
+  b, h, w, c = x.shape
+  k = kernel.shape[0]
+  oh, ow = (h - k) // 2 + 1, (w - k) // 2 + 1
+  x = jnp.pad(x, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)))
+  hs, ws = x.shape[1] // 2, x.shape[2] // 2
+  x = x.reshape(b, hs, 2, ws, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, hs, ws, 4 * c)
+  ks = (k + 1) // 2
+  padded = jnp.pad(kernel, ((0, 2 * ks - k), (0, 2 * ks - k), (0, 0), (0, 0)))
+  k2 = padded.reshape(ks, 2, ks, 2, c, -1).transpose(0, 2, 1, 3, 4, 5).reshape(ks, ks, 4 * c, -1)
+  y = jax.lax.conv_general_dilated(x, k2, (1, 1), "VALID", dimension_numbers=_DN2)
+  return y[:, :oh, :ow]
 
 
 def im2col_hw(x, kh, kw, sh=1, sw=1):
@@ -110,8 +135,11 @@ def conv3d_valid(x, kernel, *, stride=(1, 1, 1), impl=None):
   total = None
   for k in range(kd):
     sl = x[:, k: k + sd * (out_d - 1) + 1: sd]                     # [B, out_d, H, W, C]
-    y = jax.lax.conv_general_dilated(sl.reshape(b * out_d, h, w, c), kernel[k], stride[1:],
-                                     "VALID", dimension_numbers=_DN2)
+    if stride[1] == stride[2]:
+      y = conv2d(sl.reshape(b * out_d, h, w, c), kernel[k], stride=stride[1])
+    else:
+      y = jax.lax.conv_general_dilated(sl.reshape(b * out_d, h, w, c), kernel[k], stride[1:],
+                                       "VALID", dimension_numbers=_DN2)
     total = y if total is None else total + y
   return total.reshape((b, out_d) + total.shape[1:])
 
