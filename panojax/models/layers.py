@@ -63,10 +63,12 @@ def pad_depth(x, before, after):
 def conv2d(x, kernel, *, stride=1, dilation=1):
   """VALID 2D convolution of [B, H, W, Cin] with [kh, kw, Cin, Cout].
 
-  On CPU a stride-2 convolution is computed as a stride-1 one on the space-to-depth input
-  (`conv2d_stride2_s2d`): XLA:CPU's gradient of a strided convolution is an input-dilated
-  convolution that YNNPACK does not take, and it was 30% of the 3D aggregation's backward."""
-  if stride == 2 and dilation == 1 and jax.default_backend() == "cpu":
+  On CPU with YNNPACK a stride-2 convolution is computed as a stride-1 one on the
+  space-to-depth input (`conv2d_stride2_s2d`): XLA:CPU's gradient of a strided convolution is
+  an input-dilated convolution that YNNPACK does not take, about a quarter of the 3D
+  aggregation's backward in a profile."""
+  if (stride == 2 and dilation == 1 and jax.default_backend() == "cpu"
+      and xla_defaults.ynn_requested()):
     return conv2d_stride2_s2d(x, kernel)
   return jax.lax.conv_general_dilated(x, kernel, (stride, stride), "VALID",
                                       rhs_dilation=(dilation, dilation),
