@@ -72,12 +72,14 @@ def replicate(tree, mesh):
 
 # --- state and steps -------------------------------------------------------------------------
 
+def param_group(module_key):
+  """The optimizer group of a parameter under the model's submodule `module_key`: 'coarse'
+  for the first-stage network, 'stereo' for everything else."""
+  return "coarse" if getattr(module_key, "key", None) == "coarse" else "stereo"
+
+
 def param_labels(params):
-  """'coarse' for the first-stage network's parameters, 'stereo' for everything else."""
-  def label(path, _):
-    head = path[0]
-    return "coarse" if getattr(head, "key", None) == "coarse" else "stereo"
-  return jax.tree_util.tree_map_with_path(label, params)
+  return jax.tree_util.tree_map_with_path(lambda path, _: param_group(path[0]), params)
 
 
 def make_optimizer(optim):
@@ -115,22 +117,22 @@ def warm_start(state, source):
   src = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(source)[0]}
   flat, treedef = jax.tree_util.tree_flatten_with_path(state)
 
-  def match(path, leaf):
+  def matching(path, leaf):          # the source's array for this leaf, or None
     other = src.get(jax.tree_util.keystr(path))
-    return other is not None and other.shape == leaf.shape and other.dtype == leaf.dtype
+    ok = other is not None and other.shape == leaf.shape and other.dtype == leaf.dtype
+    return other if ok else None
 
   def model_variable(path):          # [0][module]...value: a Variable, not a plain attribute
     return getattr(path[0], "key", None) == 0 and getattr(path[-1], "name", None) == "value"
 
-  groups = set()
-  for path, leaf in flat:
-    if model_variable(path) and match(path, leaf):
-      groups.add("coarse" if getattr(path[1], "key", None) == "coarse" else "stereo")
+  found = [(path, leaf, matching(path, leaf)) for path, leaf in flat]
+  groups = {param_group(path[1]) for path, _, other in found
+            if other is not None and model_variable(path)}
   leaves, copied = [], 0
-  for path, leaf in flat:
-    take = match(path, leaf) and (model_variable(path) or any(_in_group(path, g)
+  for path, leaf, other in found:
+    take = other is not None and (model_variable(path) or any(_in_group(path, g)
                                                               for g in groups))
-    leaves.append(src[jax.tree_util.keystr(path)] if take else leaf)
+    leaves.append(other if take else leaf)
     copied += take
   if not copied:
     raise ValueError("init_from: the source checkpoint shares no parameter (same path and "
