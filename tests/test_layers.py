@@ -3,6 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
+from jax.test_util import check_grads
 
 from panojax.models import layers
 
@@ -94,3 +95,47 @@ def test_stride2_space_to_depth_conv_equals_the_strided_conv(k, h, w):
   for u, v in zip(jax.grad(loss(layers.conv2d_stride2_s2d), argnums=(0, 1))(x, kern),
                   jax.grad(loss(plain), argnums=(0, 1))(x, kern), strict=True):
     np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-4)
+
+
+def _batch_norm_ref(x, scale, bias, eps, relu):
+  """float64 numpy: normalise over all axes but the last with the biased variance."""
+  x = np.asarray(x, np.float64)
+  axes = tuple(range(x.ndim - 1))
+  mean, var = x.mean(axes), x.var(axes)
+  y = (x - mean) / np.sqrt(var + eps) * scale + bias
+  return (np.maximum(y, 0) if relu else y), mean, var
+
+
+@pytest.mark.parametrize("relu", [False, True])
+@pytest.mark.parametrize("shape", [(2, 3, 5, 7, 4), (3, 6, 10, 8)])
+def test_fused_batch_norm_matches_numpy_and_its_gradient_checks(shape, relu):
+  x = jnp.asarray(RNG.normal(1.5, 2.0, size=shape), jnp.float32)
+  scale = jnp.asarray(RNG.uniform(0.5, 1.5, size=shape[-1:]), jnp.float32)
+  bias = jnp.asarray(RNG.normal(size=shape[-1:]), jnp.float32)
+  got = jax.jit(layers.batch_norm, static_argnums=(3, 4))(x, scale, bias, 1e-5, relu)
+  for a, b in zip(got, _batch_norm_ref(x, scale, bias, 1e-5, relu), strict=True):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+  # All three outputs carry gradient (the module stop-gradients the running statistics, but
+  # the function's VJP is complete), checked along random directions against finite
+  # differences.
+  f = lambda x, s, b: layers.batch_norm(x, s, b, 1e-5, relu)
+  check_grads(f, (x, scale, bias), order=1, modes=["rev"], atol=2e-2, rtol=2e-2)
+
+
+def test_batch_norm_module_is_nnx_batch_norm_with_a_fused_kernel():
+  x = jnp.asarray(RNG.normal(0.5, 3.0, size=(2, 4, 6, 12, 5)), jnp.float32)
+  ours = layers.BatchNorm(5, momentum=0.9, rngs=nnx.Rngs(0))
+  ref = nnx.BatchNorm(5, momentum=0.9, rngs=nnx.Rngs(0))
+  assert jax.tree.structure(nnx.state(ours)) == jax.tree.structure(nnx.state(ref))
+  for relu in (False, True):
+    y = ours(x, relu=relu)
+    want = ref(x)
+    np.testing.assert_allclose(y, jax.nn.relu(want) if relu else want, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(ours.mean[...], ref.mean[...], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ours.var[...], ref.var[...], rtol=1e-5, atol=1e-6)
+  g_ours = nnx.grad(lambda m: jnp.sum(jnp.sin(m(x))))(ours)
+  g_ref = nnx.grad(lambda m: jnp.sum(jnp.sin(m(x))))(ref)
+  for a, b in zip(jax.tree.leaves(g_ours), jax.tree.leaves(g_ref), strict=True):
+    np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
+  ev_ours, ev_ref = nnx.view(ours, use_running_average=True), nnx.view(ref, use_running_average=True)
+  np.testing.assert_allclose(ev_ours(x), ev_ref(x), rtol=1e-5, atol=1e-5)

@@ -14,6 +14,8 @@ decomposition. All equal the plain `lax.conv_general_dilated` form (tests check 
 gradients); on GPU/TPU the plain form is used.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -209,6 +211,74 @@ def conv_transpose3d_x2(x, kernel, *, impl=None):
   return y.reshape(b, 2 * d, 2 * h, 2 * w, cout)
 
 
+def _channel_sum(a):
+  """Sum of [..., W, C] over all axes but the last: first over rows of W*C values, then over W.
+
+  XLA:CPU makes a reduction of [N, C] to [C] a reduce-window chain; rows of W*C are summed
+  with vector adds. A training-mode BatchNorm with ReLU on a [12, 128, 256, 16] volume ran
+  forward + backward in 16 ms this way against 52 ms for nnx.BatchNorm."""
+  c = a.shape[-1]
+  return a.reshape(-1, a.shape[-2] * c).sum(axis=0).reshape(-1, c).sum(axis=0)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def batch_norm(x, scale, bias, epsilon=1e-5, relu=False):
+  """Training-mode BatchNorm over all axes but the last, optionally followed by ReLU.
+
+  Args:
+    x: [..., W, C]; scale, bias: [C].
+  Returns:
+    (y [..., W, C], mean [C], var [C]): the batch's mean and (biased) variance
+    E[x^2] - E[x]^2, as nnx.BatchNorm's fast variance. The VJP is the closed form (two
+    passes over x), with the gradients of mean and var included.
+  """
+  return _batch_norm_fwd(x, scale, bias, epsilon, relu)[0]
+
+
+def _batch_norm_fwd(x, scale, bias, epsilon, relu):
+  n = x.size // x.shape[-1]
+  mean = _channel_sum(x) / n
+  var = jnp.maximum(_channel_sum(jnp.square(x)) / n - jnp.square(mean), 0.0)
+  rstd = jax.lax.rsqrt(var + epsilon)
+  y = (x - mean) * (rstd * scale) + bias
+  if relu:
+    y = jax.nn.relu(y)
+  return (y, mean, var), (x, mean, rstd, scale, bias)
+
+
+def _batch_norm_bwd(epsilon, relu, residuals, cotangents):
+  x, mean, rstd, scale, bias = residuals
+  g, g_mean, g_var = cotangents
+  n = x.size // x.shape[-1]
+  if relu:      # the forward's pre-activation, recomputed (same expression, same mask)
+    g = jnp.where((x - mean) * (rstd * scale) + bias > 0, g, 0.0)
+  centred = x - mean
+  xhat = centred * rstd
+  d_bias = _channel_sum(g)
+  d_scale = _channel_sum(g * xhat)
+  dx = (scale * rstd) * (g - d_bias / n - xhat * (d_scale / n))
+  dx = dx + g_mean / n + centred * (2.0 * g_var / n)
+  return dx, d_scale, d_bias
+
+
+batch_norm.defvjp(_batch_norm_fwd, _batch_norm_bwd)
+
+
+class BatchNorm(nnx.BatchNorm):
+  """nnx.BatchNorm over the last axis (same variables, `nnx.view(use_running_average=...)`),
+  training mode through the fused `batch_norm`, with an optional ReLU."""
+
+  def __call__(self, x, *, relu=False):
+    if self.use_running_average:
+      y = super().__call__(x)
+      return jax.nn.relu(y) if relu else y
+    y, mean, var = batch_norm(x, self.scale[...], self.bias[...], self.epsilon, relu)
+    m = self.momentum
+    self.mean[...] = jax.lax.stop_gradient(m * self.mean[...] + (1 - m) * mean)
+    self.var[...] = jax.lax.stop_gradient(m * self.var[...] + (1 - m) * var)
+    return y
+
+
 class Conv2d(nnx.Module):
   """2D convolution with ERP padding ("same" output size, divided by the stride)."""
 
@@ -230,12 +300,11 @@ class ConvBN(nnx.Module):
 
   def __init__(self, cin, cout, kernel=3, *, stride=1, dilation=1, relu=True, rngs: nnx.Rngs):
     self.conv = Conv2d(cin, cout, kernel, stride=stride, dilation=dilation, rngs=rngs)
-    self.bn = nnx.BatchNorm(cout, momentum=0.9, rngs=rngs)
+    self.bn = BatchNorm(cout, momentum=0.9, rngs=rngs)
     self.relu = relu
 
   def __call__(self, x):
-    y = self.bn(self.conv(x))
-    return jax.nn.relu(y) if self.relu else y
+    return self.bn(self.conv(x), relu=self.relu)
 
 
 class Conv3d(nnx.Module):
@@ -266,12 +335,11 @@ class ConvTranspose3d(nnx.Module):
 class Conv3dBN(nnx.Module):
   def __init__(self, cin, cout, *, stride=1, relu=True, impl=None, rngs: nnx.Rngs):
     self.conv = Conv3d(cin, cout, stride=stride, impl=impl, rngs=rngs)
-    self.bn = nnx.BatchNorm(cout, momentum=0.9, rngs=rngs)
+    self.bn = BatchNorm(cout, momentum=0.9, rngs=rngs)
     self.relu = relu
 
   def __call__(self, x):
-    y = self.bn(self.conv(x))
-    return jax.nn.relu(y) if self.relu else y
+    return self.bn(self.conv(x), relu=self.relu)
 
 
 def upsample_bilinear(x, height, width):

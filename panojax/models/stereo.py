@@ -135,9 +135,9 @@ class Hourglass(nnx.Module):
     self.conv3 = layers.Conv3dBN(2 * c, 2 * c, stride=2, impl=impl, rngs=rngs)
     self.conv4 = layers.Conv3dBN(2 * c, 2 * c, impl=impl, rngs=rngs)
     self.conv5 = layers.ConvTranspose3d(2 * c, 2 * c, impl=impl, rngs=rngs)
-    self.bn5 = nnx.BatchNorm(2 * c, momentum=0.9, rngs=rngs)
+    self.bn5 = layers.BatchNorm(2 * c, momentum=0.9, rngs=rngs)
     self.conv6 = layers.ConvTranspose3d(2 * c, c, impl=impl, rngs=rngs)
-    self.bn6 = nnx.BatchNorm(c, momentum=0.9, rngs=rngs)
+    self.bn6 = layers.BatchNorm(c, momentum=0.9, rngs=rngs)
 
   def __call__(self, x, presqu=None, postsqu=None):
     out = self.conv2(self.conv1(x))
