@@ -1,5 +1,7 @@
 """XLA:CPU options panojax turns on by default (before the jax backend starts).
 
+1. YNNPACK convolutions.
+
 XLA:CPU's YNNPACK dot fusion (`--xla_cpu_experimental_ynn_fusion_type=dot`, off by default in
 jaxlib 0.10) runs the convolutions through YNNPACK. Measured here, 2 cores, jaxlib 0.10.2:
 64->64 3x3 convolution forward + backward 92 -> 30 ms; the paper's feature extractor on 4 views
@@ -11,10 +13,25 @@ XLA reads XLA_FLAGS once, when the backend starts, so this must run before the f
 computation: `import panojax` does it. A flag already in XLA_FLAGS is left as the user set it;
 `PANOJAX_XLA_DEFAULTS=0` turns the defaults off. Only jaxlib versions known to have the flag get
 it (an unknown flag aborts XLA).
+
+2. Freed memory stays in the process (glibc only). XLA:CPU allocates every buffer of a call
+afresh and frees it at the end; glibc hands large freed blocks back to the kernel, so every
+call page-faults its whole working set in again. The reference-equivalent training step at
+256x512 (3.1 GiB of temporaries) took about 830,000 page faults and 7-28 s of system time per
+call on this 2-core machine. `keep_freed_memory` asks glibc for one malloc arena, no mmap'ed
+blocks and no trimming; measured in one window, three calls each: 27-29 s per step by default,
+15.7 s with this; the same settings from the environment at process start
+(`MALLOC_ARENA_MAX=1 MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=68719476736`) gave 12.0-12.5 s.
+The price: the process keeps its peak heap until it exits. It must run before jax's threads
+start (arenas are per thread); `import panojax` does it, and `PANOJAX_XLA_DEFAULTS=0` leaves
+the allocator alone too.
 """
 
+import ctypes
+import ctypes.util
 import importlib.metadata
 import os
+import sys
 
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
 _TESTED = ((0, 10), (0, 11))     # jaxlib [0.10, 0.11): the versions the flag was measured on
@@ -40,6 +57,34 @@ def apply(environ=None):
     return False
   env["XLA_FLAGS"] = f"{flags} {YNN_FLAG}=dot".strip()
   return True
+
+
+# glibc's mallopt parameters (malloc.h) and the documented values that disable each behaviour.
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
+
+
+def _glibc():
+  if not sys.platform.startswith("linux"):
+    return None
+  try:
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+  except OSError:
+    return None
+  # Only glibc has gnu_get_libc_version (musl's mallopt is a no-op).
+  return libc if hasattr(libc, "gnu_get_libc_version") else None
+
+
+def keep_freed_memory(environ=None, libc=None):
+  """One malloc arena, no mmap'ed blocks, no trimming (see the module docstring). Returns
+  whether glibc took all three."""
+  env = os.environ if environ is None else environ
+  if env.get("PANOJAX_XLA_DEFAULTS", "1") == "0":
+    return False
+  libc = libc or _glibc()
+  if libc is None:
+    return False
+  return all([libc.mallopt(_M_ARENA_MAX, 1) == 1, libc.mallopt(_M_MMAP_MAX, 0) == 1,
+              libc.mallopt(_M_TRIM_THRESHOLD, -1) == 1])   # -1: never trim (mallopt(3))
 
 
 def ynn_requested(environ=None):

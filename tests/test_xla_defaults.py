@@ -1,6 +1,10 @@
 """panojax's XLA:CPU defaults: added before the backend starts, never over the user's flags."""
 
+import ctypes
 import os
+import resource
+
+import pytest
 
 from panojax import xla_defaults
 
@@ -37,3 +41,39 @@ def test_apply_respects_the_user_and_untested_jaxlibs(monkeypatch):
     env = {}
     assert not xla_defaults.apply(env) and "XLA_FLAGS" not in env
   assert xla_defaults.ynn_requested({"XLA_FLAGS": "--xla_cpu_experimental_ynn_fusion_type=+dot"})
+
+
+def _minor_faults():
+  return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
+@pytest.mark.skipif(xla_defaults._glibc() is None, reason="glibc's mallopt only")
+def test_import_keeps_freed_memory_so_a_second_large_buffer_does_not_fault_again():
+  if os.environ.get("PANOJAX_XLA_DEFAULTS", "1") == "0":
+    pytest.skip("panojax's process defaults are turned off")
+  libc = xla_defaults._glibc()
+  libc.malloc.restype = ctypes.c_void_p
+  libc.free.argtypes = [ctypes.c_void_p]
+  n = 2**27                          # 128 MiB: glibc would mmap it and unmap it on free
+  for _ in range(2):                 # (numpy's large arrays ask for huge pages: raw malloc here)
+    start = _minor_faults()
+    block = libc.malloc(n)
+    ctypes.memset(block, 1, n)
+    faults = _minor_faults() - start
+    libc.free(block)
+  assert faults < n // 4096 // 10, faults      # glibc's default: one fault per 4 KiB page
+
+
+def test_keep_freed_memory_asks_glibc_and_respects_the_switch():
+  calls = []
+
+  class FakeLibc:
+    def mallopt(self, param, value):
+      calls.append((param, value))
+      return 1
+
+  assert xla_defaults.keep_freed_memory({}, FakeLibc())
+  assert calls == [(-8, 1), (-4, 0), (-1, -1)]          # M_ARENA_MAX, M_MMAP_MAX, M_TRIM_THRESHOLD
+  calls.clear()
+  assert not xla_defaults.keep_freed_memory({"PANOJAX_XLA_DEFAULTS": "0"}, FakeLibc())
+  assert calls == []
