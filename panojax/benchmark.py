@@ -146,11 +146,12 @@ def models_suite(configs=("reference-equivalent", "paper")):
         return losses.total_loss(nnx.merge(graphdef, st)(x), y, y > 0)[0]
       return jax.grad(loss)(state)
 
-    # One timed call after the compile: these take seconds to minutes each on a CPU.
+    # Seconds to minutes per call on a CPU: one warm-up call (the first call also pays for
+    # first-touch page faults of its buffers), then the median of two.
     out.append(time_jitted(f"PanoDepth {name} fwd 256x512 b1", forward, state, images,
-                           repeat=1, warmup=0, min_time=0, params=panodepth.num_params(model)))
+                           repeat=2, warmup=1, min_time=0, params=panodepth.num_params(model)))
     out.append(time_jitted(f"PanoDepth {name} fwd+bwd 256x512 b1", grad_step, state, images,
-                           gt, repeat=1, warmup=0, min_time=0))
+                           gt, repeat=2, warmup=1, min_time=0))
   # The 3D aggregation of level 1 (paper: D = 48 at 64x128, 32 channels, 3 hourglasses).
   agg = stereo.Aggregation(32, 32, 3, rngs=nnx.Rngs(0))
   gd, st = nnx.split(agg)

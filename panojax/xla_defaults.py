@@ -23,8 +23,8 @@ blocks and no trimming; measured in one window, three calls each: 27-29 s per st
 15.7 s with this; the same settings from the environment at process start
 (`MALLOC_ARENA_MAX=1 MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=68719476736`) gave 12.0-12.5 s.
 The price: the process keeps its peak heap until it exits. It must run before jax's threads
-start (arenas are per thread); `import panojax` does it, and `PANOJAX_XLA_DEFAULTS=0` leaves
-the allocator alone too.
+start (arenas are per thread); `import panojax` does it. `PANOJAX_KEEP_FREED_MEMORY=0` (or
+`PANOJAX_XLA_DEFAULTS=0`, which turns off both defaults) leaves the allocator alone.
 """
 
 import ctypes
@@ -78,7 +78,7 @@ def keep_freed_memory(environ=None, libc=None):
   """One malloc arena, no mmap'ed blocks, no trimming (see the module docstring). Returns
   whether glibc took all three."""
   env = os.environ if environ is None else environ
-  if env.get("PANOJAX_XLA_DEFAULTS", "1") == "0":
+  if "0" in (env.get("PANOJAX_XLA_DEFAULTS", "1"), env.get("PANOJAX_KEEP_FREED_MEMORY", "1")):
     return False
   libc = libc or _glibc()
   if libc is None:

@@ -49,7 +49,8 @@ def _minor_faults():
 
 @pytest.mark.skipif(xla_defaults._glibc() is None, reason="glibc's mallopt only")
 def test_import_keeps_freed_memory_so_a_second_large_buffer_does_not_fault_again():
-  if os.environ.get("PANOJAX_XLA_DEFAULTS", "1") == "0":
+  if "0" in (os.environ.get("PANOJAX_XLA_DEFAULTS", "1"),
+             os.environ.get("PANOJAX_KEEP_FREED_MEMORY", "1")):
     pytest.skip("panojax's process defaults are turned off")
   libc = xla_defaults._glibc()
   libc.malloc.restype = ctypes.c_void_p
@@ -75,5 +76,6 @@ def test_keep_freed_memory_asks_glibc_and_respects_the_switch():
   assert xla_defaults.keep_freed_memory({}, FakeLibc())
   assert calls == [(-8, 1), (-4, 0), (-1, -1)]          # M_ARENA_MAX, M_MMAP_MAX, M_TRIM_THRESHOLD
   calls.clear()
-  assert not xla_defaults.keep_freed_memory({"PANOJAX_XLA_DEFAULTS": "0"}, FakeLibc())
+  for switch in ("PANOJAX_XLA_DEFAULTS", "PANOJAX_KEEP_FREED_MEMORY"):
+    assert not xla_defaults.keep_freed_memory({switch: "0"}, FakeLibc())
   assert calls == []
