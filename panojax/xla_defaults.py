@@ -19,9 +19,10 @@ afresh and frees it at the end; glibc hands large freed blocks back to the kerne
 call page-faults its whole working set in again. The reference-equivalent training step at
 256x512 (3.1 GiB of temporaries) took about 830,000 page faults and 7-28 s of system time per
 call on this 2-core machine. `keep_freed_memory` asks glibc for one malloc arena, no mmap'ed
-blocks and no trimming; measured in one window, three calls each: 27-29 s per step by default,
-15.7 s with this; the same settings from the environment at process start
-(`MALLOC_ARENA_MAX=1 MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=68719476736`) gave 12.0-12.5 s.
+blocks and no trimming. Measured, three calls each: 27-29 s per step by default and 12.0-12.5 s
+with the same settings from the environment at process start (`MALLOC_ARENA_MAX=1
+MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=68719476736`), back to back; 11.6-12.0 s in a later
+run with `import panojax` setting them (under 4,000 page faults per call after the first).
 The price: the process keeps its peak heap until it exits. It must run before jax's threads
 start (arenas are per thread); `import panojax` does it. `PANOJAX_KEEP_FREED_MEMORY=0` (or
 `PANOJAX_XLA_DEFAULTS=0`, which turns off both defaults) leaves the allocator alone.
