@@ -46,6 +46,11 @@ def _jaxlib_version():
     return None
 
 
+def _turned_off(env, *switches):
+  """Whether PANOJAX_XLA_DEFAULTS (all defaults) or one of `switches` is set to 0."""
+  return any(env.get(name, "1") == "0" for name in ("PANOJAX_XLA_DEFAULTS", *switches))
+
+
 def apply(environ=None):
   """Adds the defaults to `environ` (os.environ) where wanted; returns whether YNN is asked."""
   env = os.environ if environ is None else environ
@@ -53,7 +58,7 @@ def apply(environ=None):
   if YNN_FLAG in flags:
     return ynn_requested(env)
   version = _jaxlib_version()
-  if env.get("PANOJAX_XLA_DEFAULTS", "1") == "0" or version is None or not (
+  if _turned_off(env) or version is None or not (
       _TESTED[0] <= version < _TESTED[1]):
     return False
   env["XLA_FLAGS"] = f"{flags} {YNN_FLAG}=dot".strip()
@@ -79,7 +84,7 @@ def keep_freed_memory(environ=None, libc=None):
   """One malloc arena, no mmap'ed blocks, no trimming (see the module docstring). Returns
   whether glibc took all three."""
   env = os.environ if environ is None else environ
-  if "0" in (env.get("PANOJAX_XLA_DEFAULTS", "1"), env.get("PANOJAX_KEEP_FREED_MEMORY", "1")):
+  if _turned_off(env, "PANOJAX_KEEP_FREED_MEMORY"):
     return False
   libc = libc or _glibc()
   if libc is None:

@@ -139,3 +139,11 @@ def test_batch_norm_module_is_nnx_batch_norm_with_a_fused_kernel():
     np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
   ev_ours, ev_ref = nnx.view(ours, use_running_average=True), nnx.view(ref, use_running_average=True)
   np.testing.assert_allclose(ev_ours(x), ev_ref(x), rtol=1e-5, atol=1e-5)
+
+
+def test_batch_norm_rejects_mismatched_shapes():
+  x = jnp.zeros((2, 4, 6, 5))
+  with pytest.raises(ValueError, match="scale and bias"):
+    layers.batch_norm(x, jnp.ones(4), jnp.zeros(5))
+  with pytest.raises(ValueError, match="batch_norm"):
+    layers.batch_norm(jnp.zeros(5), jnp.ones(5), jnp.zeros(5))

@@ -236,6 +236,9 @@ def batch_norm(x, scale, bias, epsilon=1e-5, relu=False):
 
 
 def _batch_norm_fwd(x, scale, bias, epsilon, relu):
+  if x.ndim < 2 or scale.shape != x.shape[-1:] or bias.shape != x.shape[-1:]:
+    raise ValueError(f"batch_norm: expected x [..., W, C] with scale and bias [C], got x "
+                     f"{x.shape}, scale {scale.shape}, bias {bias.shape}")
   n = x.size // x.shape[-1]
   mean = _channel_sum(x) / n
   var = jnp.maximum(_channel_sum(jnp.square(x)) / n - jnp.square(mean), 0.0)
@@ -250,9 +253,9 @@ def _batch_norm_bwd(epsilon, relu, residuals, cotangents):
   x, mean, rstd, scale, bias = residuals
   g, g_mean, g_var = cotangents
   n = x.size // x.shape[-1]
-  if relu:      # the forward's pre-activation, recomputed (same expression, same mask)
-    g = jnp.where((x - mean) * (rstd * scale) + bias > 0, g, 0.0)
   centred = x - mean
+  if relu:      # the forward's pre-activation, recomputed (same expression, same mask)
+    g = jnp.where(centred * (rstd * scale) + bias > 0, g, 0.0)
   xhat = centred * rstd
   d_bias = _channel_sum(g)
   d_scale = _channel_sum(g * xhat)
