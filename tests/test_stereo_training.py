@@ -5,7 +5,13 @@ use GT views), trained briefly on a handful of scenes, generalises to held-out s
 better with the spherical warp than with the "sample on disparity" baseline, whose
 latitude-independent shift is wrong away from the equator. (Overfitting a single scene does
 not separate them: the net memorises the scene whatever the warp — seen here, AbsRel 0.040 vs
-0.042 after 60 steps — so the check is on held-out scenes.) A few minutes on 2 cores: `slow`.
+0.042 after 60 steps — so the check is on held-out scenes.)
+
+One short run is chaotic: a change of float rounding alone (a fused BatchNorm) moved the
+exact/disparity ratio of held-out AbsRel from 0.72 to 0.85, and initialisation seeds 0-2 gave
+0.78-0.93 on 4 held-out scenes; on 8 held-out scenes, seeds 0-2 gave 0.81, 0.84 and 0.76. So
+the check averages two seeds on 8 held-out scenes and asks for a 10% lower error. About ten
+minutes on 2 cores: `slow`.
 """
 
 import jax.numpy as jnp
@@ -17,6 +23,8 @@ from panojax import train
 from panojax.data import synthetic
 
 STEPS = 240
+SEEDS = (0, 1)
+NUM_TRAIN, NUM_HELD_OUT = 8, 8
 
 
 def small_stereo_config(warp):
@@ -34,17 +42,19 @@ def small_stereo_config(warp):
 @pytest.fixture(scope="module")
 def scenes():
   c = get_config("stereo")
-  ds = synthetic.SyntheticScenes(seed=11, height=64, width=128, length=12,
+  n = NUM_TRAIN + NUM_HELD_OUT
+  ds = synthetic.SyntheticScenes(seed=11, height=64, width=128, length=n,
                                  translations=np.asarray(c.model.views))
-  exs = [ds[i] for i in range(12)]
+  exs = [ds[i] for i in range(n)]
   stack = lambda idx: {k: jnp.asarray(np.stack([exs[i][k] for i in idx]))
                        for k in ("rgb", "depth", "mask", "views")}
-  return [stack([i, i + 1]) for i in range(0, 8, 2)], stack(range(8, 12))
+  return [stack([i, i + 1]) for i in range(0, NUM_TRAIN, 2)], stack(range(NUM_TRAIN, n))
 
 
-def train_and_eval(scenes, warp):
+def train_and_eval(scenes, warp, seed):
   batches, held_out = scenes
   c = small_stereo_config(warp)
+  c.seed = seed
   graphdef, state = train.create_state(c)
   step = train.make_train_step(graphdef, c)
   for i in range(STEPS):
@@ -55,7 +65,10 @@ def train_and_eval(scenes, warp):
 
 @pytest.mark.slow
 def test_spherical_warp_beats_disparity_sampling(scenes):
-  results = {w: train_and_eval(scenes, w) for w in ("exact", "linear", "disparity")}
-  print(f"\nheld-out AbsRel after {STEPS} steps:", {k: round(v, 4) for k, v in results.items()})
+  per_seed = {w: [train_and_eval(scenes, w, seed) for seed in SEEDS]
+              for w in ("exact", "linear", "disparity")}
+  print(f"\nheld-out AbsRel after {STEPS} steps, seeds {SEEDS}:",
+        {k: [round(v, 4) for v in vs] for k, vs in per_seed.items()})
+  results = {w: float(np.mean(vs)) for w, vs in per_seed.items()}
   for w in ("exact", "linear"):
-    assert results[w] < 0.85 * results["disparity"], results
+    assert results[w] < 0.9 * results["disparity"], per_seed
