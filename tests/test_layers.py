@@ -122,6 +122,13 @@ def test_fused_batch_norm_matches_numpy_and_its_gradient_checks(shape, relu):
   check_grads(f, (x, scale, bias), order=1, modes=["rev"], atol=2e-2, rtol=2e-2)
 
 
+def test_batch_norm_variance_keeps_precision_when_the_mean_dominates():
+  # E[x^2] - E[x]^2 cancels catastrophically here (relative error 1e-4 seen); two-pass: 1e-7.
+  x = RNG.normal(10.0, 0.5, size=(12, 64, 128, 16)).astype(np.float32)
+  _, _, var = jax.jit(layers.batch_norm)(jnp.asarray(x), jnp.ones(16), jnp.zeros(16))
+  np.testing.assert_allclose(var, x.astype(np.float64).reshape(-1, 16).var(0), rtol=1e-5)
+
+
 def test_batch_norm_module_is_nnx_batch_norm_with_a_fused_kernel():
   x = jnp.asarray(RNG.normal(0.5, 3.0, size=(2, 4, 6, 12, 5)), jnp.float32)
   ours = layers.BatchNorm(5, momentum=0.9, rngs=nnx.Rngs(0))
