@@ -13,7 +13,7 @@ def test_import_asks_for_ynn_dot_fusion_in_this_process():
   # conftest imports jax but computes nothing before panojax is imported: the flag is in effect.
   version = xla_defaults._jaxlib_version()
   tested = version is not None and xla_defaults._TESTED[0] <= version < xla_defaults._TESTED[1]
-  wanted = tested and os.environ.get("PANOJAX_XLA_DEFAULTS", "1") != "0"
+  wanted = tested and not xla_defaults._turned_off(os.environ)
   if wanted:
     assert xla_defaults.ynn_requested()
     assert f"{xla_defaults.YNN_FLAG}=dot" in os.environ["XLA_FLAGS"]
@@ -49,8 +49,7 @@ def _minor_faults():
 
 @pytest.mark.skipif(xla_defaults._glibc() is None, reason="glibc's mallopt only")
 def test_import_keeps_freed_memory_so_a_second_large_buffer_does_not_fault_again():
-  if "0" in (os.environ.get("PANOJAX_XLA_DEFAULTS", "1"),
-             os.environ.get("PANOJAX_KEEP_FREED_MEMORY", "1")):
+  if xla_defaults._turned_off(os.environ, "PANOJAX_KEEP_FREED_MEMORY"):
     pytest.skip("panojax's process defaults are turned off")
   libc = xla_defaults._glibc()
   libc.malloc.restype = ctypes.c_void_p

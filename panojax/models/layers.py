@@ -243,9 +243,10 @@ def _batch_norm_fwd(x, scale, bias, epsilon, relu):
                      f"{x.shape}, scale {scale.shape}, bias {bias.shape}")
   n = x.size // x.shape[-1]
   mean = _channel_sum(x) / n
-  var = _channel_sum(jnp.square(x - mean)) / n
+  centred = x - mean
+  var = _channel_sum(jnp.square(centred)) / n
   rstd = jax.lax.rsqrt(var + epsilon)
-  y = (x - mean) * (rstd * scale) + bias
+  y = centred * (rstd * scale) + bias
   if relu:
     y = jax.nn.relu(y)
   return (y, mean, var), (x, mean, rstd, scale, bias)
