@@ -21,10 +21,20 @@ class Result:
   gflop: float | None = None      # XLA cost analysis
   peak_mb: float | None = None    # XLA memory analysis: arguments + outputs + temporaries
   extra: dict = dataclasses.field(default_factory=dict)
+  matmul_gflops: float | None = None   # the practical peak, timed right after this row
 
   @property
   def gflops(self):
     return None if self.gflop is None else self.gflop / (self.ms / 1e3)
+
+  @property
+  def pct_of_matmul(self):
+    """Achieved GFLOP/s as a percentage of the matmul rate measured right after this row (the
+    machine's speed drifts by up to 2x within minutes, so a rate from the start of the run
+    would not be comparable)."""
+    if self.gflops is None or not self.matmul_gflops:
+      return None
+    return 100.0 * self.gflops / self.matmul_gflops
 
 
 def _block(x):
@@ -53,7 +63,26 @@ def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, **extra):
     t = time.perf_counter()
     _block(compiled(*args))
     times.append(time.perf_counter() - t)
-  return Result(name, 1e3 * float(np.median(times)), compile_s, gflop, peak, extra)
+  rate = matmul_rate() if gflop else None
+  return Result(name, 1e3 * float(np.median(times)), compile_s, gflop, peak, extra, rate)
+
+
+_MATMUL = {}
+
+
+def matmul_rate(n=2048, calls=5):
+  """GFLOP/s of an n x n float32 matmul now: the median of `calls` calls after a warm-up."""
+  if n not in _MATMUL:
+    a = jnp.ones((n, n), jnp.float32)
+    _MATMUL[n] = (jax.jit(lambda x, y: x @ y).lower(a, a).compile(), a)
+  f, a = _MATMUL[n]
+  _block(f(a, a))
+  times = []
+  for _ in range(calls):
+    t = time.perf_counter()
+    _block(f(a, a))
+    times.append(time.perf_counter() - t)
+  return 2 * n**3 / 1e9 / float(np.median(times))
 
 
 def compiled_peak_mb(compiled):
@@ -351,15 +380,17 @@ def _fmt(x, spec):
 
 def to_markdown(results, env):
   lines = [f"Environment: {json.dumps(env)}", "",
-           "| benchmark | ms | compile s | GFLOP | GFLOP/s | peak MB | notes |",
-           "|---|---:|---:|---:|---:|---:|---|"]
+           "| benchmark | ms | compile s | GFLOP | GFLOP/s | % of matmul | peak MB | notes |",
+           "|---|---:|---:|---:|---:|---:|---:|---|"]
   for r in results:
     notes = ", ".join(f"{k}={v}" for k, v in r.extra.items())
     lines.append(f"| {r.name} | {r.ms:.1f} | {_fmt(r.compile_s, '.2f')} | {_fmt(r.gflop, '.2f')} "
-                 f"| {_fmt(r.gflops, '.1f')} | {_fmt(r.peak_mb, '.0f')} | {notes} |")
+                 f"| {_fmt(r.gflops, '.1f')} | {_fmt(r.pct_of_matmul, '.0f')} "
+                 f"| {_fmt(r.peak_mb, '.0f')} | {notes} |")
   return "\n".join(lines) + "\n"
 
 
 def to_json(results, env):
-  rows = [{**dataclasses.asdict(r), "gflops": r.gflops} for r in results]
+  rows = [{**dataclasses.asdict(r), "gflops": r.gflops, "pct_of_matmul": r.pct_of_matmul}
+          for r in results]
   return json.dumps({"environment": env, "results": rows}, indent=2)

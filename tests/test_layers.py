@@ -27,6 +27,27 @@ def test_conv3d_fast_forms_equal_xla(stride, impl):
 
 
 @pytest.mark.parametrize("impl", ["matmul", "taps"])
+@pytest.mark.parametrize("cout", [1, 5])
+@pytest.mark.parametrize("stride,depth", [(1, 6), (2, 6), (2, 5)])
+def test_erp_conv3d_forms_equal_xla_on_the_padded_volume(stride, depth, cout, impl):
+  # conv3d_erp's own paths (depth taps summed shifted, stride-2 parity split, one output
+  # channel by tap outputs) against the plain convolution of the explicitly padded volume:
+  # values and gradients.
+  x = jnp.asarray(RNG.normal(size=(2, depth, 8, 16, 3)), jnp.float32)
+  k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, cout)), jnp.float32)
+  ref = lambda a, b: layers.conv3d_valid(layers.pad_depth(layers.pad_erp(a, 1, 1), 1, 1), b,
+                                         stride=(stride,) * 3, impl="xla")
+  fast = lambda a, b: layers.conv3d_erp(a, b, stride=stride, impl=impl)
+  assert fast(x, k).shape == (2, -(-depth // stride), 8 // stride, 16 // stride, cout)
+  np.testing.assert_allclose(jax.jit(fast)(x, k), ref(x, k), rtol=1e-4, atol=1e-4)
+  loss = lambda f: lambda a, b: jnp.sum(jnp.sin(f(a, b)))
+  ga = jax.jit(jax.grad(loss(fast), argnums=(0, 1)))(x, k)
+  gb = jax.grad(loss(ref), argnums=(0, 1))(x, k)
+  for a, b in zip(ga, gb, strict=True):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("impl", ["matmul", "taps"])
 def test_conv_transpose_phases_equal_xla(impl):
   x = jnp.asarray(RNG.normal(size=(2, 4, 4, 8, 3)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, 5)), jnp.float32)

@@ -9,9 +9,11 @@ On CPU, XLA's native 3D convolutions are several times slower than summing one 2
 per depth tap ("taps"), which is the default there when YNNPACK runs the 2D convolutions
 (`panojax.xla_defaults`); without it, an im2col over the (kh, kw) taps feeding one matmul whose
 outputs are the kd depth taps, summed over shifted depth slices ("matmul"), is faster from 32
-channels (see `default_impl`). The x2 transposed convolution is its sub-pixel (phase)
-decomposition. All equal the plain `lax.conv_general_dilated` form (tests check values and
-gradients); on GPU/TPU the plain form is used.
+channels (see `default_impl`). `conv3d_erp` (the padded "same" convolution the networks use)
+sums the depth taps' outputs shifted instead of slicing a padded copy, and one-channel outputs
+(the regression heads) take `conv3d_tap_outputs`. The x2 transposed convolution is its
+sub-pixel (phase) decomposition. All equal the plain `lax.conv_general_dilated` form (tests
+check values and gradients); on GPU/TPU the plain form is used.
 """
 
 import functools
@@ -115,7 +117,8 @@ def conv3d_valid(x, kernel, *, stride=(1, 1, 1), impl=None):
   impl="xla" is `lax.conv_general_dilated`; "matmul" is an im2col over (kh, kw) and one matmul
   (depth stride 1: the kd taps are output channels, summed over shifted depth slices; stride
   > 1: one matmul per tap on the depth-strided slices); "taps" sums one 2D convolution per
-  depth tap. All are exact; "matmul" is the fastest on CPU.
+  depth tap. With one output channel at stride 1 both use `conv3d_tap_outputs`. All are
+  exact.
   """
   impl = impl or default_impl(x.shape[-1])
   if impl not in IMPLS:
@@ -126,6 +129,8 @@ def conv3d_valid(x, kernel, *, stride=(1, 1, 1), impl=None):
   kd, kh, kw, _, cout = kernel.shape
   sd = stride[0]
   out_d = (d - kd) // sd + 1
+  if cout == 1 and tuple(stride) == (1, 1, 1):
+    return conv3d_tap_outputs(x, kernel)
   if impl == "matmul":
     cols = im2col_hw(x, kh, kw, *stride[1:])                       # [B, D, OH, OW, K]
     k2 = kernel.reshape(kd, kh * kw * c, cout)
@@ -146,6 +151,68 @@ def conv3d_valid(x, kernel, *, stride=(1, 1, 1), impl=None):
                                        "VALID", dimension_numbers=_DN2)
     total = y if total is None else total + y
   return total.reshape((b, out_d) + total.shape[1:])
+
+
+def conv3d_erp(x, kernel, *, stride=1, impl=None):
+  """3x3x3 convolution of a cost volume [B, D, H, W, Cin] with ERP padding (zeros in D and H,
+  wrap-around in W), stride 1 or 2: [B, D/s, H/s, W/s, Cout] (sizes rounded up).
+
+  With "taps" the depth taps are not sliced out of a depth-padded copy (XLA copies every
+  slice). At stride 1 each tap's 2D convolution runs on all depth slices and the three
+  outputs are summed shifted by one slice, zeros at the ends. One convolution, same
+  process, interleaved: at 48x64x128 with 32 channels forward 149 against 176 ms and forward
+  + backward 392 against 452 ms; at 12x128x256 with 16 channels 68 / 155 against 71 / 166 ms.
+  At stride 2 output slice i takes input slices 2i - 1, 2i and 2i + 1: the even slices go
+  through tap 1 and the odd ones through taps 0 and 2 at once (one 2D convolution with
+  2 Cout outputs), the tap-0 output shifted by one slice. At 48x64x128, 32 -> 64 channels:
+  forward 91 against 108 ms, forward + backward 250 against 279 ms; at 24x32x64, 64 -> 64:
+  29 / 62 against 35 / 84 ms.
+  Otherwise (and for one output channel) `conv3d_valid` of the padded volume.
+  """
+  impl = impl or default_impl(x.shape[-1])
+  cout = kernel.shape[-1]
+  if impl == "taps" and cout > 1 and kernel.shape[:3] == (3, 3, 3) and stride in (1, 2):
+    xp = pad_erp(x, 1, 1)
+    b, d, h, w, c = xp.shape
+
+    def conv(v, k):
+      y = conv2d(v.reshape(-1, h, w, c), k, stride=stride)
+      return y.reshape((b, v.shape[1]) + y.shape[1:])
+
+    if stride == 1:
+      z0, z1, z2 = (conv(xp, kernel[t]) for t in range(3))
+      return z1 + pad_depth(z0[:, :-1], 1, 0) + pad_depth(z2[:, 1:], 0, 1)
+    out_d = (d + 1) // 2
+    odd = conv(xp[:, 1::2], jnp.concatenate([kernel[0], kernel[2]], axis=-1))
+    z0, z2 = odd[..., :cout], odd[..., cout:]                      # d // 2 slices each
+    return (conv(xp[:, 0::2], kernel[1]) + pad_depth(z0[:, : out_d - 1], 1, 0)
+            + pad_depth(z2, 0, out_d - odd.shape[1]))
+  return conv3d_valid(pad_depth(pad_erp(x, 1, 1), 1, 1), kernel, stride=(stride,) * 3,
+                      impl=impl)
+
+
+def conv3d_tap_outputs(x, kernel):
+  """VALID stride-1 3D convolution for very few output channels (the Cout = 1 regression
+  heads): one matmul gives every voxel's contribution to each of the kd*kh*kw taps, then the
+  taps are summed over shifted windows (W, then H, then D). At 48x64x128 with 32 channels to
+  1, forward 12 ms against 82-88 ms for "taps" (whose 2D convolutions have one output
+  channel), its gradient 72 ms against 200-206 ms; 12x128x256 with 16 channels: 9 against
+  44-68 ms and 56 against 91-97 ms.
+
+  Args:
+    x: [B, D, H, W, Cin]; kernel: [kd, kh, kw, Cin, Cout].
+  Returns:
+    [B, D - kd + 1, H - kh + 1, W - kw + 1, Cout].
+  """
+  b, d, h, w, c = x.shape
+  kd, kh, kw, _, cout = kernel.shape
+  z = jnp.einsum("bdhwc,cn->bdhwn", x,
+                 jnp.transpose(kernel, (3, 0, 1, 2, 4)).reshape(c, -1))
+  z = z.reshape(b, d, h, w, kd, kh, kw, cout)
+  ow, oh, od = w - kw + 1, h - kh + 1, d - kd + 1
+  z = sum(z[:, :, :, j: j + ow, :, :, j] for j in range(kw))       # [B, D, H, OW, kd, kh, C]
+  z = sum(z[:, :, i: i + oh, :, :, i] for i in range(kh))          # [B, D, OH, OW, kd, C]
+  return sum(z[:, t: t + od, :, :, t] for t in range(kd))
 
 
 # Transposed x2 convolution (kernel 3, padding 1, output padding 1, as PSMNet's decoder):
@@ -322,8 +389,7 @@ class Conv3d(nnx.Module):
     self.stride, self.impl = stride, impl
 
   def __call__(self, x):
-    x = pad_depth(pad_erp(x, 1, 1), 1, 1)
-    y = conv3d_valid(x, self.kernel[...], stride=(self.stride,) * 3, impl=self.impl)
+    y = conv3d_erp(x, self.kernel[...], stride=self.stride, impl=self.impl)
     return y if self.bias is None else y + self.bias[...]
 
 
