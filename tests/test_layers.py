@@ -28,7 +28,7 @@ def test_conv3d_fast_forms_equal_xla(stride, impl):
 
 @pytest.mark.parametrize("impl", ["matmul", "taps"])
 @pytest.mark.parametrize("cout", [1, 5])
-@pytest.mark.parametrize("stride,depth", [(1, 6), (2, 6), (2, 5)])
+@pytest.mark.parametrize("stride,depth", [(1, 6), (2, 6), (2, 5), (2, 1)])
 def test_erp_conv3d_forms_equal_xla_on_the_padded_volume(stride, depth, cout, impl):
   # conv3d_erp's own paths (depth taps summed shifted, stride-2 parity split, one output
   # channel by tap outputs) against the plain convolution of the explicitly padded volume:
