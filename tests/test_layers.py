@@ -47,6 +47,16 @@ def test_erp_conv3d_forms_equal_xla_on_the_padded_volume(stride, depth, cout, im
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
+def test_erp_conv3d_rejects_other_kernels_and_strides():
+  x = jnp.zeros((1, 4, 8, 16, 3))
+  with pytest.raises(ValueError, match="kernel"):
+    layers.conv3d_erp(x, jnp.zeros((5, 5, 5, 3, 4)))
+  with pytest.raises(ValueError, match="Cin"):
+    layers.conv3d_erp(x, jnp.zeros((3, 3, 3, 2, 4)))
+  with pytest.raises(ValueError, match="stride"):
+    layers.conv3d_erp(x, jnp.zeros((3, 3, 3, 3, 4)), stride=3)
+
+
 @pytest.mark.parametrize("impl", ["matmul", "taps"])
 def test_conv_transpose_phases_equal_xla(impl):
   x = jnp.asarray(RNG.normal(size=(2, 4, 4, 8, 3)), jnp.float32)

@@ -169,9 +169,12 @@ def conv3d_erp(x, kernel, *, stride=1, impl=None):
   29 / 62 against 35 / 84 ms.
   Otherwise (and for one output channel) `conv3d_valid` of the padded volume.
   """
+  if x.ndim != 5 or kernel.shape[:4] != (3, 3, 3, x.shape[-1]) or stride not in (1, 2):
+    raise ValueError(f"conv3d_erp: expected x [B, D, H, W, Cin], a [3, 3, 3, Cin, Cout] kernel "
+                     f"and stride 1 or 2, got x {x.shape}, kernel {kernel.shape}, stride {stride}")
   impl = impl or default_impl(x.shape[-1])
   cout = kernel.shape[-1]
-  if impl == "taps" and cout > 1 and kernel.shape[:3] == (3, 3, 3) and stride in (1, 2):
+  if impl == "taps" and cout > 1:
     xp = pad_erp(x, 1, 1)
     b, d, h, w, c = xp.shape
 
