@@ -41,8 +41,9 @@ def _block(x):
   return jax.tree.map(lambda a: a.block_until_ready() if hasattr(a, "block_until_ready") else a, x)
 
 
-def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, **extra):
-  """Compiles `jax.jit(fn)` for `args`, then times it; returns a `Result`."""
+def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, vs_matmul=True, **extra):
+  """Compiles `jax.jit(fn)` for `args`, then times it; returns a `Result` (with the matmul
+  rate of the moment where `vs_matmul` and XLA counts FLOPs)."""
   jitted = jax.jit(fn)
   t0 = time.perf_counter()
   compiled = jitted.lower(*args).compile()
@@ -63,7 +64,7 @@ def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, **extra):
     t = time.perf_counter()
     _block(compiled(*args))
     times.append(time.perf_counter() - t)
-  rate = matmul_rate() if gflop else None
+  rate = matmul_rate() if gflop and vs_matmul else None
   return Result(name, 1e3 * float(np.median(times)), compile_s, gflop, peak, extra, rate)
 
 
@@ -104,7 +105,7 @@ def process_peak_rss_mb():
 def matmul_peak(n=2048):
   """The practical float32 peak: a large matmul, GFLOP/s."""
   a = jnp.ones((n, n), jnp.float32)
-  r = time_jitted(f"matmul {n}x{n} f32", lambda x, y: x @ y, a, a)
+  r = time_jitted(f"matmul {n}x{n} f32", lambda x, y: x @ y, a, a, vs_matmul=False)
   r.gflop = 2 * n**3 / 1e9
   return r
 
