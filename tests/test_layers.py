@@ -114,6 +114,27 @@ def test_modules_run_and_keep_shapes():
   assert layers.ConvTranspose3d(4, 6, rngs=rngs)(v).shape == (1, 16, 16, 32, 6)
 
 
+@pytest.mark.parametrize("kh,kw,h,w", [(4, 4, 8, 16), (3, 5, 10, 17), (8, 8, 8, 16), (1, 1, 3, 6)])
+def test_avg_pool_equals_a_numpy_window_mean(kh, kw, h, w):
+  x = RNG.normal(size=(2, h, w, 3))
+  oh, ow = h // kh, w // kw
+  ref = np.zeros((2, oh, ow, 3))
+  for i in range(oh):
+    for j in range(ow):
+      ref[:, i, j] = x[:, i * kh: (i + 1) * kh, j * kw: (j + 1) * kw].mean(axis=(1, 2))
+  xf = jnp.asarray(x, jnp.float32)
+  np.testing.assert_allclose(jax.jit(layers.avg_pool, static_argnums=(1, 2))(xf, kh, kw), ref,
+                             rtol=1e-5, atol=1e-6)
+  # The gradient spreads each window's cotangent evenly over its pixels; the cropped edge
+  # rows and columns get none.
+  g = jax.grad(lambda a: jnp.sum(layers.avg_pool(a, kh, kw) * jnp.arange(oh * ow).reshape(
+      1, oh, ow, 1)))(xf)
+  want = np.zeros((2, h, w, 3))
+  want[:, : oh * kh, : ow * kw] = np.repeat(np.repeat(
+      np.arange(oh * ow).reshape(oh, ow), kh, 0), kw, 1)[None, :, :, None] / (kh * kw)
+  np.testing.assert_allclose(g, want, rtol=1e-6, atol=1e-7)
+
+
 @pytest.mark.parametrize("k,h,w", [(3, 10, 18), (3, 11, 17), (1, 8, 16), (7, 13, 20)])
 def test_stride2_space_to_depth_conv_equals_the_strided_conv(k, h, w):
   x = jnp.asarray(RNG.normal(size=(2, h, w, 3)), jnp.float32)

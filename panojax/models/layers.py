@@ -432,6 +432,17 @@ def upsample_bilinear(x, height, width):
   return y[:, :, pad_out: pad_out + width]
 
 
+def avg_pool(x, kh, kw):
+  """Average pooling of [B, H, W, C] over non-overlapping kh x kw windows (VALID, stride = the
+  window): [B, H // kh, W // kw, C], as a reshape and a mean. The gradient of the same pool as
+  `lax.reduce_window` is a window sum over a padded, dilated cotangent: PSMNet's four SPP pools
+  (64 to 8 pixels on a [2, 64, 128, 128] map) took 655 ms forward + backward that way against
+  18 ms, a tenth of the reference-equivalent model's training step."""
+  b, h, w, c = x.shape
+  oh, ow = h // kh, w // kw
+  return x[:, : oh * kh, : ow * kw].reshape(b, oh, kh, ow, kw, c).mean(axis=(2, 4))
+
+
 class ASPP(nnx.Module):
   """Atrous spatial pyramid pooling: 1x1, three dilated 3x3 (6/12/18), image pooling, fuse."""
 
@@ -461,9 +472,7 @@ class SPP(nnx.Module):
     for s, conv in zip(self.scales, self.convs, strict=True):
       # PSMNet pools 64..8-pixel windows of a 1/4-resolution map: clamp to the map's size.
       kh, kw = max(1, min(s, h)), max(1, min(s, w))
-      pooled = jax.lax.reduce_window(x, 0.0, jax.lax.add, (1, kh, kw, 1), (1, kh, kw, 1),
-                                     "VALID") / (kh * kw)
-      y = conv(pooled)
+      y = conv(avg_pool(x, kh, kw))
       if h % y.shape[1] == 0 and w % y.shape[2] == 0 and h // y.shape[1] == w // y.shape[2]:
         out.append(upsample_bilinear(y, h, w))      # wraps at the seam
       else:
