@@ -158,10 +158,15 @@ def conv3d_erp(x, kernel, *, stride=1, impl=None):
   wrap-around in W), stride 1 or 2: [B, D/s, H/s, W/s, Cout] (sizes rounded up).
 
   With "taps" the depth taps are not sliced out of a depth-padded copy (XLA copies every
-  slice). At stride 1 each tap's 2D convolution runs on all depth slices and the three
-  outputs are summed shifted by one slice, zeros at the ends. One convolution, same
-  process, interleaved: at 48x64x128 with 32 channels forward 149 against 176 ms and forward
-  + backward 392 against 452 ms; at 12x128x256 with 16 channels 68 / 155 against 71 / 166 ms.
+  slice). At stride 1 one 2D convolution with 3 Cout outputs (the three depth taps) runs on
+  all depth slices, and its three parts are summed shifted by one slice, zeros at the ends.
+  (Three convolutions with Cout outputs, one per tap, came first; the one convolution shares
+  the input's transposes in the kernel gradient and runs wider matmuls.) Conv3dBN at
+  12x128x256, 16 channels, interleaved in one process, forward 53 against 65 ms, forward +
+  backward 213 against 238 ms; the level-2 aggregation of the reference-equivalent model
+  (12x128x256, 16 channels, 3 hourglasses) 811 against 1030 ms and 3.30 against 3.59 s; the
+  paper's level 1 (48x64x128, 32 channels) 1.85 against 2.08 s, with the backward 7.40
+  against 7.17 s (medians 7.61 and 7.69 s).
   At stride 2 output slice i takes input slices 2i - 1, 2i and 2i + 1: the even slices go
   through tap 1 and the odd ones through taps 0 and 2 at once (one 2D convolution with
   2 Cout outputs), the tap-0 output shifted by one slice. At 48x64x128, 32 -> 64 channels:
@@ -183,7 +188,8 @@ def conv3d_erp(x, kernel, *, stride=1, impl=None):
       return y.reshape((b, v.shape[1]) + y.shape[1:])
 
     if stride == 1:
-      z0, z1, z2 = (conv(xp, kernel[t]) for t in range(3))
+      z = conv(xp, jnp.concatenate([kernel[0], kernel[1], kernel[2]], axis=-1))
+      z0, z1, z2 = z[..., :cout], z[..., cout: 2 * cout], z[..., 2 * cout:]
       return z1 + pad_depth(z0[:, :-1], 1, 0) + pad_depth(z2[:, 1:], 0, 1)
     out_d = (d + 1) // 2
     odd = conv(xp[:, 1::2], jnp.concatenate([kernel[0], kernel[2]], axis=-1))
