@@ -10,10 +10,11 @@ per depth tap ("taps"), which is the default there when YNNPACK runs the 2D conv
 (`panojax.xla_defaults`); without it, an im2col over the (kh, kw) taps feeding one matmul whose
 outputs are the kd depth taps, summed over shifted depth slices ("matmul"), is faster from 32
 channels (see `default_impl`). `conv3d_erp` (the padded "same" convolution the networks use)
-sums the depth taps' outputs shifted instead of slicing a padded copy, and one-channel outputs
-(the regression heads) take `conv3d_tap_outputs`. The x2 transposed convolution is its
-sub-pixel (phase) decomposition. All equal the plain `lax.conv_general_dilated` form (tests
-check values and gradients); on GPU/TPU the plain form is used.
+runs one 2D convolution whose 3 Cout outputs are the three depth taps and sums them shifted,
+instead of slicing a padded copy per tap; one-channel outputs (the regression heads) take
+`conv3d_tap_outputs`. The x2 transposed convolution is its sub-pixel (phase) decomposition.
+All equal the plain `lax.conv_general_dilated` form (tests check values and gradients); on
+GPU/TPU the plain form is used. PSMNet's SPP pools by reshape and mean (`avg_pool`).
 """
 
 import functools
