@@ -135,6 +135,13 @@ def test_avg_pool_equals_a_numpy_window_mean(kh, kw, h, w):
   np.testing.assert_allclose(g, want, rtol=1e-6, atol=1e-7)
 
 
+def test_avg_pool_rejects_windows_larger_than_the_map():
+  with pytest.raises(ValueError, match="window"):
+    layers.avg_pool(jnp.zeros((1, 4, 8, 3)), 8, 8)
+  with pytest.raises(ValueError, match="window"):
+    layers.avg_pool(jnp.zeros((1, 4, 8, 3)), 0, 2)
+
+
 @pytest.mark.parametrize("k,h,w", [(3, 10, 18), (3, 11, 17), (1, 8, 16), (7, 13, 20)])
 def test_stride2_space_to_depth_conv_equals_the_strided_conv(k, h, w):
   x = jnp.asarray(RNG.normal(size=(2, h, w, 3)), jnp.float32)

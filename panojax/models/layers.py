@@ -445,6 +445,9 @@ def avg_pool(x, kh, kw):
   `lax.reduce_window` is a window sum over a padded, dilated cotangent: PSMNet's four SPP pools
   (64 to 8 pixels on a [2, 64, 128, 128] map) took 655 ms forward + backward that way against
   18 ms, a tenth of the reference-equivalent model's training step."""
+  if x.ndim != 4 or not (1 <= kh <= x.shape[1] and 1 <= kw <= x.shape[2]):
+    raise ValueError(f"avg_pool: expected x [B, H, W, C] and a window of 1..H x 1..W, got x "
+                     f"{x.shape}, window {kh}x{kw}")
   b, h, w, c = x.shape
   oh, ow = h // kh, w // kw
   return x[:, : oh * kh, : ow * kw].reshape(b, oh, kh, ow, kw, c).mean(axis=(2, 4))
