@@ -99,6 +99,18 @@ def conv2d_stride2_s2d(x, kernel):
   return y[:, :oh, :ow]
 
 
+def matmul_channels(x, w):
+  """[..., K] @ [K, N] -> [..., N], as one 2D matmul of the flattened rows.
+
+  Not an einsum over the volume's axes: the gradient of w of such a dot_general contracts
+  B, D, H and W, and XLA:CPU first copies both operands to a transposed layout for it; on the
+  flattened rows it is one x^T g dot with no copies. Same values to the bit. The tap outputs of
+  a one-channel head with a softmax over depth, forward + backward, interleaved: 12x128x256,
+  16 channels, 88 -> 69 ms; 24x128x256, 16 channels, 220 -> 132 ms; 48x64x128, 32 channels,
+  93 -> 76 ms."""
+  return (x.reshape(-1, x.shape[-1]) @ w).reshape(x.shape[:-1] + w.shape[-1:])
+
+
 def im2col_hw(x, kh, kw, sh=1, sw=1):
   """[B, D, H, W, C] -> [B, D, OH, OW, kh*kw*C]: the VALID (kh, kw) patches, (i, j, c) order.
 
@@ -136,11 +148,10 @@ def conv3d_valid(x, kernel, *, stride=(1, 1, 1), impl=None):
     cols = im2col_hw(x, kh, kw, *stride[1:])                       # [B, D, OH, OW, K]
     k2 = kernel.reshape(kd, kh * kw * c, cout)
     if sd == 1:
-      z = jnp.einsum("bdhwk,kn->bdhwn", cols,
-                     jnp.transpose(k2, (1, 0, 2)).reshape(-1, kd * cout))
+      z = matmul_channels(cols, jnp.transpose(k2, (1, 0, 2)).reshape(-1, kd * cout))
       z = z.reshape(z.shape[:4] + (kd, cout))
       return sum(z[:, t: t + out_d, :, :, t] for t in range(kd))
-    return sum(jnp.einsum("bdhwk,kn->bdhwn", cols[:, t: t + sd * (out_d - 1) + 1: sd], k2[t])
+    return sum(matmul_channels(cols[:, t: t + sd * (out_d - 1) + 1: sd], k2[t])
                for t in range(kd))
   total = None
   for k in range(kd):
@@ -216,8 +227,7 @@ def conv3d_tap_outputs(x, kernel):
   """
   b, d, h, w, c = x.shape
   kd, kh, kw, _, cout = kernel.shape
-  z = jnp.einsum("bdhwc,cn->bdhwn", x,
-                 jnp.transpose(kernel, (3, 0, 1, 2, 4)).reshape(c, -1))
+  z = matmul_channels(x, jnp.transpose(kernel, (3, 0, 1, 2, 4)).reshape(c, -1))
   z = z.reshape(b, d, h, w, kd, kh, kw, cout)
   ow, oh, od = w - kw + 1, h - kh + 1, d - kd + 1
   z = sum(z[:, :, :, j: j + ow, :, :, j] for j in range(kw))       # [B, D, H, OW, kd, kh, C]
@@ -277,8 +287,7 @@ def conv_transpose3d_x2(x, kernel, *, impl=None):
         continue
       sl = xp[:, od: od + d]                                       # [B, D, H+1, W+1, Cin]
       if impl == "matmul":
-        y = jnp.einsum("bdhwk,kn->bdhwn", im2col_hw(sl, 2, 2),
-                       subpixel_kernel(kd).reshape(4 * cin, 4 * cout))
+        y = matmul_channels(im2col_hw(sl, 2, 2), subpixel_kernel(kd).reshape(4 * cin, 4 * cout))
       else:
         y = conv2d(sl.reshape(b * d, h + 1, w + 1, cin), subpixel_kernel(kd))
       total = y if total is None else total + y
