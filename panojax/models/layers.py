@@ -71,7 +71,15 @@ def conv2d(x, kernel, *, stride=1, dilation=1):
   On CPU with YNNPACK a stride-2 convolution is computed as a stride-1 one on the
   space-to-depth input (`conv2d_stride2_s2d`): XLA:CPU's gradient of a strided convolution is
   an input-dilated convolution that YNNPACK does not take, about a quarter of the 3D
-  aggregation's backward in a profile."""
+  aggregation's backward in a profile. On CPU a 1x1 convolution is `matmul_channels` (of the
+  strided pixels): XLA:CPU's kernel gradient of the convolution copies the input to a
+  transposed layout first. Backward (input and kernel gradients), interleaved: the CoordNet's
+  ASPP fuse (64x128, 1280 -> 64 channels) 34 against 79 ms; 2x64x128, 128 -> 32, 5.9 against
+  9.6 ms; PSMNet's stride-2 projection (2x128x256, 32 -> 64) 4.0 against 23.6 ms (forward 1.0
+  against 6.4 ms by space-to-depth). Without YNNPACK: 62 against 109, 2.9 against 12.6 and
+  3.2 against 14.1 ms."""
+  if kernel.shape[:2] == (1, 1) and jax.default_backend() == "cpu":
+    return matmul_channels(x[:, ::stride, ::stride], kernel[0, 0])
   if (stride == 2 and dilation == 1 and jax.default_backend() == "cpu"
       and xla_defaults.ynn_requested()):
     return conv2d_stride2_s2d(x, kernel)
