@@ -14,7 +14,10 @@ runs one 2D convolution whose 3 Cout outputs are the three depth taps and sums t
 instead of slicing a padded copy per tap; one-channel outputs (the regression heads) take
 `conv3d_tap_outputs`. The x2 transposed convolution is its sub-pixel (phase) decomposition.
 All equal the plain `lax.conv_general_dilated` form (tests check values and gradients); on
-GPU/TPU the plain form is used. PSMNet's SPP pools by reshape and mean (`avg_pool`).
+GPU/TPU the plain form is used. PSMNet's SPP pools by reshape and mean (`avg_pool`). On CPU
+a 1x1 convolution, and the matmuls of the tap outputs and im2col forms, run as 2D matmuls of
+the flattened pixels (`matmul_channels`): XLA:CPU's kernel gradient of a convolution, or of a
+dot_general over the volume's axes, copies its operands to a transposed layout first.
 """
 
 import functools
