@@ -1,5 +1,7 @@
 """Benchmark helpers and suites behind `bin/bench.py` (wall time after warm-up, compile time,
-XLA's FLOP count and memory estimate). Times are medians; compare ratios within one run."""
+XLA's FLOP count and memory estimate). Times are medians, with the fastest call next to them
+(on a shared machine the same call varies by up to 1.5x within minutes, and the fastest is
+the closest to what the code itself costs); compare ratios within one run."""
 
 import dataclasses
 import json
@@ -22,6 +24,7 @@ class Result:
   peak_mb: float | None = None    # XLA memory analysis: arguments + outputs + temporaries
   extra: dict = dataclasses.field(default_factory=dict)
   matmul_gflops: float | None = None   # the practical peak, timed right after this row
+  min_ms: float | None = None     # the fastest of the timed calls
 
   @property
   def gflops(self):
@@ -65,7 +68,8 @@ def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, vs_matmul=Tru
     _block(compiled(*args))
     times.append(time.perf_counter() - t)
   rate = matmul_rate() if gflop and vs_matmul else None
-  return Result(name, 1e3 * float(np.median(times)), compile_s, gflop, peak, extra, rate)
+  return Result(name, 1e3 * float(np.median(times)), compile_s, gflop, peak, extra, rate,
+                1e3 * min(times))
 
 
 _MATMUL = {}
@@ -177,11 +181,14 @@ def models_suite(configs=("reference-equivalent", "paper")):
       return jax.grad(loss)(state)
 
     # Seconds to minutes per call on a CPU: one warm-up call (the first call also pays for
-    # first-touch page faults of its buffers), then the median of two.
+    # first-touch page faults of its buffers), then the median and the fastest of a few (the
+    # reference-equivalent rows carry the issue's targets: 5 and 3 calls, 2 s and 10 s each).
+    fwd_calls, step_calls = (5, 3) if name == "reference-equivalent" else (3, 2)
     out.append(time_jitted(f"PanoDepth {name} fwd 256x512 b1", forward, state, images,
-                           repeat=2, warmup=1, min_time=0, params=panodepth.num_params(model)))
+                           repeat=fwd_calls, warmup=1, min_time=0,
+                           params=panodepth.num_params(model)))
     out.append(time_jitted(f"PanoDepth {name} fwd+bwd 256x512 b1", grad_step, state, images,
-                           gt, repeat=2, warmup=1, min_time=0))
+                           gt, repeat=step_calls, warmup=1, min_time=0))
   # The 3D aggregation of level 1 (paper: D = 48 at 64x128, 32 channels, 3 hourglasses).
   agg = stereo.Aggregation(32, 32, 3, rngs=nnx.Rngs(0))
   gd, st = nnx.split(agg)
@@ -358,7 +365,7 @@ def inference_suite():
     model_in = jnp.asarray(image[None])
     peak = compiled_peak_mb(pred.fn.lower(pred.params, model_in).compile())
     out.append(Result(f"predictor quickstart model {h}x{2 * h}", 1e3 * float(np.median(times)),
-                      compile_s=first, peak_mb=peak,
+                      compile_s=first, peak_mb=peak, min_ms=1e3 * min(times),
                       extra={"first_call_s": round(first, 2), "images_per_s_16": round(rate, 2),
                              "process_peak_rss_mb": round(process_peak_rss_mb())}))
   return out
@@ -381,11 +388,13 @@ def _fmt(x, spec):
 
 def to_markdown(results, env):
   lines = [f"Environment: {json.dumps(env)}", "",
-           "| benchmark | ms | compile s | GFLOP | GFLOP/s | % of matmul | peak MB | notes |",
-           "|---|---:|---:|---:|---:|---:|---:|---|"]
+           "| benchmark | ms | fastest ms | compile s | GFLOP | GFLOP/s | % of matmul | peak MB "
+           "| notes |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
   for r in results:
     notes = ", ".join(f"{k}={v}" for k, v in r.extra.items())
-    lines.append(f"| {r.name} | {r.ms:.1f} | {_fmt(r.compile_s, '.2f')} | {_fmt(r.gflop, '.2f')} "
+    lines.append(f"| {r.name} | {r.ms:.1f} | {_fmt(r.min_ms, '.1f')} "
+                 f"| {_fmt(r.compile_s, '.2f')} | {_fmt(r.gflop, '.2f')} "
                  f"| {_fmt(r.gflops, '.1f')} | {_fmt(r.pct_of_matmul, '.0f')} "
                  f"| {_fmt(r.peak_mb, '.0f')} | {notes} |")
   return "\n".join(lines) + "\n"

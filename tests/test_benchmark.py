@@ -9,6 +9,7 @@ def test_rows_carry_the_matmul_rate_of_their_moment():
   a = jnp.ones((64, 64), jnp.float32)
   r = benchmark.time_jitted("small matmul", lambda x: x @ x, a, repeat=2, min_time=0)
   assert r.gflop > 0 and r.ms > 0
+  assert 0 < r.min_ms <= r.ms
   assert r.matmul_gflops > 0
   assert abs(r.pct_of_matmul - 100.0 * r.gflops / r.matmul_gflops) < 1e-9
   no_flops = benchmark.Result("no flops", 1.0)
@@ -16,5 +17,6 @@ def test_rows_carry_the_matmul_rate_of_their_moment():
   table = benchmark.to_markdown([r, no_flops], benchmark.environment())
   assert "| % of matmul |" in table
   assert f"| {r.pct_of_matmul:.0f} |" in table
+  assert f"| {r.ms:.1f} | {r.min_ms:.1f} |" in table and "| 1.0 |  |" in table
   row = json.loads(benchmark.to_json([r], {}))["results"][0]
-  assert row["pct_of_matmul"] == r.pct_of_matmul
+  assert row["pct_of_matmul"] == r.pct_of_matmul and row["min_ms"] == r.min_ms
