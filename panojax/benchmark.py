@@ -181,8 +181,9 @@ def models_suite(configs=("reference-equivalent", "paper")):
       return jax.grad(loss)(state)
 
     # Seconds to minutes per call on a CPU: one warm-up call (the first call also pays for
-    # first-touch page faults of its buffers), then the median and the fastest of a few (the
-    # reference-equivalent rows carry the targets: 5 and 3 calls, 2 s and 10 s each).
+    # first-touch page faults of its buffers), then the median and the fastest of a few: 5
+    # forward and 3 step calls (about 2-3 s and 8-14 s each) for the reference-equivalent
+    # config, whose rows carry the speed targets, 3 and 2 for the paper's.
     fwd_calls, step_calls = (5, 3) if name == "reference-equivalent" else (3, 2)
     out.append(time_jitted(f"PanoDepth {name} fwd 256x512 b1", forward, state, images,
                            repeat=fwd_calls, warmup=1, min_time=0,
