@@ -81,10 +81,10 @@ def conv2d(x, kernel, *, stride=1, dilation=1):
   9.6 ms; PSMNet's stride-2 projection (2x128x256, 32 -> 64) 4.0 against 23.6 ms (forward 1.0
   against 6.4 ms by space-to-depth). Without YNNPACK: 62 against 109, 2.9 against 12.6 and
   3.2 against 14.1 ms."""
-  if kernel.shape[:2] == (1, 1) and jax.default_backend() == "cpu":
+  on_cpu = jax.default_backend() == "cpu"
+  if on_cpu and kernel.shape[:2] == (1, 1):
     return matmul_channels(x[:, ::stride, ::stride], kernel[0, 0])
-  if (stride == 2 and dilation == 1 and jax.default_backend() == "cpu"
-      and xla_defaults.ynn_requested()):
+  if on_cpu and stride == 2 and dilation == 1 and xla_defaults.ynn_requested():
     return conv2d_stride2_s2d(x, kernel)
   return jax.lax.conv_general_dilated(x, kernel, (stride, stride), "VALID",
                                       rhs_dilation=(dilation, dilation),
