@@ -69,7 +69,7 @@ def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, vs_matmul=Tru
     times.append(time.perf_counter() - t)
   rate = matmul_rate() if gflop and vs_matmul else None
   return Result(name, 1e3 * float(np.median(times)), compile_s, gflop, peak, extra, rate,
-                1e3 * min(times))
+                min_ms=1e3 * min(times))
 
 
 _MATMUL = {}
