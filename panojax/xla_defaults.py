@@ -18,11 +18,24 @@ it (an unknown flag aborts XLA).
 afresh and frees it at the end; glibc hands large freed blocks back to the kernel, so every
 call page-faults its whole working set in again. The reference-equivalent training step at
 256x512 (3.1 GiB of temporaries) took about 830,000 page faults and 7-28 s of system time per
-call on this 2-core machine. `keep_freed_memory` asks glibc for one malloc arena, no mmap'ed
-blocks and no trimming. Measured, three calls each: 27-29 s per step by default and 12.0-12.5 s
-with the same settings from the environment at process start (`MALLOC_ARENA_MAX=1
-MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=68719476736`), back to back; 11.6-12.0 s in a later
-run with `import panojax` setting them (under 4,000 page faults per call after the first).
+call on this 2-core machine. `keep_freed_memory` asks glibc for no mmap'ed blocks, no trimming
+and at most two malloc arenas. Measured, three calls each: 27-29 s per step by default and
+12.0-12.5 s with one arena and the same settings from the environment at process start
+(`MALLOC_ARENA_MAX=1 MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=68719476736`), back to back
+(under 4,000 page faults per call after the first). With more arenas than two the faults came
+back (655,000 per step with glibc's default of 8 per core).
+
+Two arenas, not one: every convolution runs through Eigen's contraction with oneDNN's sgemm,
+and each sgemm call posix_memaligns a 64-128 KiB workspace (133,000 calls per training step
+of the reference-equivalent model). In one arena shared with XLA's buffers the heap became
+143,000 free fragments (2.25 of 5.5 GB, from malloc_info), and each of those calls walked
+glibc's sorted large bins: 64 us per call, 8.5 s of CPU time per step (an LD_PRELOAD counter).
+With a second arena (glibc gives it to the first new thread that allocates and shares the two
+among the rest) the same calls took 0.6 s per step in all. Alternating processes, four steps
+each after one warm-up, medians: 12.0, 19.8 and 13.0 s with one arena, 8.4, 9.2 and 10.7 s with
+two; one of those calls with two arenas took 660,000 page faults (the second heap growing),
+the others under 7,000.
+
 The price: the process keeps its peak heap until it exits. It must run before jax's threads
 start (arenas are per thread); `import panojax` does it. `PANOJAX_KEEP_FREED_MEMORY=0` (or
 `PANOJAX_XLA_DEFAULTS=0`, which turns off both defaults) leaves the allocator alone.
@@ -81,7 +94,7 @@ def _glibc():
 
 
 def keep_freed_memory(environ=None, libc=None):
-  """One malloc arena, no mmap'ed blocks, no trimming (see the module docstring). Returns
+  """Two malloc arenas, no mmap'ed blocks, no trimming (see the module docstring). Returns
   whether glibc took all three."""
   env = os.environ if environ is None else environ
   if _turned_off(env, "PANOJAX_KEEP_FREED_MEMORY"):
@@ -89,7 +102,7 @@ def keep_freed_memory(environ=None, libc=None):
   libc = libc or _glibc()
   if libc is None:
     return False
-  return all([libc.mallopt(_M_ARENA_MAX, 1) == 1, libc.mallopt(_M_MMAP_MAX, 0) == 1,
+  return all([libc.mallopt(_M_ARENA_MAX, 2) == 1, libc.mallopt(_M_MMAP_MAX, 0) == 1,
               libc.mallopt(_M_TRIM_THRESHOLD, -1) == 1])   # -1: never trim (mallopt(3))
 
 

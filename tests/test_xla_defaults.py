@@ -73,7 +73,7 @@ def test_keep_freed_memory_asks_glibc_and_respects_the_switch():
       return 1
 
   assert xla_defaults.keep_freed_memory({}, FakeLibc())
-  assert calls == [(-8, 1), (-4, 0), (-1, -1)]          # M_ARENA_MAX, M_MMAP_MAX, M_TRIM_THRESHOLD
+  assert calls == [(-8, 2), (-4, 0), (-1, -1)]          # M_ARENA_MAX, M_MMAP_MAX, M_TRIM_THRESHOLD
   calls.clear()
   for switch in ("PANOJAX_XLA_DEFAULTS", "PANOJAX_KEEP_FREED_MEMORY"):
     assert not xla_defaults.keep_freed_memory({switch: "0"}, FakeLibc())
