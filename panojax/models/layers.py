@@ -4,20 +4,21 @@ Padding follows the sphere: horizontally the panorama wraps around the seam (cir
 padding), vertically it does not (zeros). 3D convolutions on cost volumes [B, D, H, W, C] wrap
 in W too, and zero-pad D and H.
 
-3D convolutions dispatch to the fastest exact formulation for the backend (DESIGN.md section 6).
-On CPU, XLA's native 3D convolutions are several times slower than summing one 2D convolution
-per depth tap ("taps"), which is the default there when YNNPACK runs the 2D convolutions
-(`panojax.xla_defaults`); without it, an im2col over the (kh, kw) taps feeding one matmul whose
-outputs are the kd depth taps, summed over shifted depth slices ("matmul"), is faster from 32
-channels (see `default_impl`). `conv3d_erp` (the padded "same" convolution the networks use)
-runs one 2D convolution whose 3 Cout outputs are the three depth taps and sums them shifted,
-instead of slicing a padded copy per tap; one-channel outputs (the regression heads) take
-`conv3d_tap_outputs`. The x2 transposed convolution is its sub-pixel (phase) decomposition.
-All equal the plain `lax.conv_general_dilated` form (tests check values and gradients); on
-GPU/TPU the plain form is used. PSMNet's SPP pools by reshape and mean (`avg_pool`). On CPU
-a 1x1 convolution, and the matmuls of the tap outputs and im2col forms, run as 2D matmuls of
-the flattened pixels (`matmul_channels`): XLA:CPU's kernel gradient of a convolution, or of a
-dot_general over the volume's axes, copies its operands to a transposed layout first.
+3D convolutions dispatch to the fastest exact formulation for the backend (DESIGN.md section
+6). On CPU, XLA's native 3D convolutions are several times slower than summing one 2D
+convolution per depth tap ("taps"), which is the default there with panojax's XLA:CPU defaults
+(YNNPACK for the dots, Eigen for the 2D convolutions, `panojax.xla_defaults`); without them, an
+im2col over the (kh, kw) taps feeding one matmul whose outputs are the kd depth taps, summed
+over shifted depth slices ("matmul"), is faster from 32 channels (see `default_impl`).
+`conv3d_erp` (the padded "same" convolution the networks use) runs one 2D convolution whose 3
+Cout outputs are the three depth taps and sums them shifted, instead of slicing a padded copy
+per tap; one-channel outputs (the regression heads) take `conv3d_tap_outputs`. The x2
+transposed convolution is its sub-pixel (phase) decomposition. All equal the plain
+`lax.conv_general_dilated` form (tests check values and gradients); on GPU/TPU the plain form
+is used. PSMNet's SPP pools by reshape and mean (`avg_pool`). On CPU a 1x1 convolution, and the
+matmuls of the tap outputs and im2col forms, run as 2D matmuls of the flattened pixels
+(`matmul_channels`): XLA:CPU's kernel gradient of a convolution, or of a dot_general over the
+volume's axes, copies its operands to a transposed layout first.
 """
 
 import functools
@@ -38,13 +39,14 @@ IMPLS = ("matmul", "taps", "xla")
 
 def default_impl(channels=None):
   """The 3D-conv form for `channels` input channels: "xla" (native ops) off CPU. On CPU with
-  YNNPACK's dot fusion (panojax's default, `panojax.xla_defaults`) "taps" (2D convolutions)
-  for every width: the paper's 32-channel level-1 aggregation ran forward 3.5 s with "taps"
-  against 4.8 s with "matmul", forward + backward 16.0 s against 24.9 s. Without it, "matmul"
-  (im2col + matmul) from 32 channels and "taps" below: there the 32-channel aggregation ran
-  2.9x faster forward and 1.5x with its gradient with "matmul", but whole-model gradients at
-  256x512 ran 1.5-2.2x slower with "matmul" for every layer (the 9x im2col copies of the wide,
-  shallow 16- and 8-channel volumes of levels 2-3), so those stay on "taps"."""
+  YNNPACK's dot fusion (panojax's default, `panojax.xla_defaults`: the 2D convolutions run on
+  Eigen) "taps" (2D convolutions) for every width: the paper's 32-channel level-1 aggregation
+  ran forward 3.5 s with "taps" against 4.8 s with "matmul", forward + backward 16.0 s against
+  24.9 s. Without it, "matmul" (im2col + matmul) from 32 channels and "taps" below: there the
+  32-channel aggregation ran 2.9x faster forward and 1.5x with its gradient with "matmul", but
+  whole-model gradients at 256x512 ran 1.5-2.2x slower with "matmul" for every layer (the 9x
+  im2col copies of the wide, shallow 16- and 8-channel volumes of levels 2-3), so those stay on
+  "taps"."""
   if jax.default_backend() != "cpu":
     return "xla"
   if xla_defaults.ynn_requested():
@@ -71,16 +73,16 @@ def pad_depth(x, before, after):
 def conv2d(x, kernel, *, stride=1, dilation=1):
   """VALID 2D convolution of [B, H, W, Cin] with [kh, kw, Cin, Cout].
 
-  On CPU with YNNPACK a stride-2 convolution is computed as a stride-1 one on the
-  space-to-depth input (`conv2d_stride2_s2d`): XLA:CPU's gradient of a strided convolution is
-  an input-dilated convolution that YNNPACK does not take, about a quarter of the 3D
+  On CPU with panojax's XLA defaults a stride-2 convolution is computed as a stride-1 one on
+  the space-to-depth input (`conv2d_stride2_s2d`): XLA:CPU's gradient of a strided convolution
+  is an input-dilated convolution, which it runs far slower, about a quarter of the 3D
   aggregation's backward in a profile. On CPU a 1x1 convolution is `matmul_channels` (of the
   strided pixels): XLA:CPU's kernel gradient of the convolution copies the input to a
   transposed layout first. Backward (input and kernel gradients), interleaved: the CoordNet's
   ASPP fuse (64x128, 1280 -> 64 channels) 34 against 79 ms; 2x64x128, 128 -> 32, 5.9 against
   9.6 ms; PSMNet's stride-2 projection (2x128x256, 32 -> 64) 4.0 against 23.6 ms (forward 1.0
-  against 6.4 ms by space-to-depth). Without YNNPACK: 62 against 109, 2.9 against 12.6 and
-  3.2 against 14.1 ms."""
+  against 6.4 ms by space-to-depth). Without those defaults: 62 against 109, 2.9 against 12.6
+  and 3.2 against 14.1 ms."""
   on_cpu = jax.default_backend() == "cpu"
   if on_cpu and kernel.shape[:2] == (1, 1):
     return matmul_channels(x[:, ::stride, ::stride], kernel[0, 0])
