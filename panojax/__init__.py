@@ -5,4 +5,5 @@ from panojax import xla_defaults as _xla_defaults
 __version__ = "0.1.0"
 
 _xla_defaults.apply()
-_xla_defaults.keep_freed_memory()
+if _xla_defaults.keep_freed_memory():
+  _xla_defaults.dispatch_on_calling_thread()

@@ -1,9 +1,13 @@
 """XLA:CPU options panojax turns on by default (before the jax backend starts).
 
-1. YNNPACK convolutions.
+1. YNNPACK for the dots, Eigen for the convolutions.
 
-XLA:CPU's YNNPACK dot fusion (`--xla_cpu_experimental_ynn_fusion_type=dot`, off by default in
-jaxlib 0.10) runs the convolutions through YNNPACK. Measured here, 2 cores, jaxlib 0.10.2:
+`--xla_cpu_experimental_ynn_fusion_type=dot` replaces XLA:CPU's default list of YNNPACK fusion
+types, which in jaxlib 0.10.2 sends every 2D convolution to YNNPACK (the compiled HLO has a
+ynn fusion per convolution, and perf shows YNNPACK's dot kernels). With `dot` the convolutions
+run on Eigen's spatial convolution (a contraction of image patches with oneDNN's sgemm, seen in
+perf) and the dots on YNNPACK: a 16->48 3x3 convolution on 12x128x256, forward + backward,
+592 ms by default against 160-205 ms with `dot`. Measured here, 2 cores, jaxlib 0.10.2:
 64->64 3x3 convolution forward + backward 92 -> 30 ms; the paper's feature extractor on 4 views
 at 256x512, forward + backward, 21.6 -> 8.1 s; the paper's level-1 3D aggregation (depth taps
 of 2D convolutions), forward 13.3 -> 3.5 s and forward + backward 50.9 -> 16.0 s. The
@@ -33,12 +37,27 @@ glibc's sorted large bins: 64 us per call, 8.5 s of CPU time per step (an LD_PRE
 With a second arena (glibc gives it to the first new thread that allocates and shares the two
 among the rest) the same calls took 0.6 s per step in all. Alternating processes, four steps
 each after one warm-up, medians: 12.0, 19.8 and 13.0 s with one arena, 8.4, 9.2 and 10.7 s with
-two; one of those calls with two arenas took 660,000 page faults (the second heap growing),
-the others under 7,000.
+two; one of those calls with two arenas took 660,000 page faults (see 3.), the others under
+7,000.
+
+3. Computations run on the calling thread (`jax_cpu_enable_async_dispatch=False`), with two
+arenas only. glibc's second arena grows in heaps of at most 64 MiB; a larger block asked for by
+a thread on that arena is mmap'ed whatever M_MMAP_MAX says, and unmapped when freed. With async
+dispatch XLA allocates a call's buffers on one of PJRT's worker threads, which glibc spreads
+over both arenas. In 8 of 17 processes some or all training steps then took their 2.5 GB of
+temporaries from mmap (perf on mmap: one 2.5 GB block per call, from a worker thread): 656,000
+page faults and 6-8 s of system time per step, 11-14 s against 7-8 s. The forward's 0.25 GB
+took 54,000-116,000 faults per call in 4 of 10 processes. The calling (main) thread always
+allocates from the main arena: inline, none of 6 processes did this (under 7,000 faults per
+step, 3,400 per forward). The Python thread now waits for each computation (as
+`block_until_ready` did); a computation over several devices is still dispatched
+asynchronously.
 
 The price: the process keeps its peak heap until it exits. It must run before jax's threads
 start (arenas are per thread); `import panojax` does it. `PANOJAX_KEEP_FREED_MEMORY=0` (or
-`PANOJAX_XLA_DEFAULTS=0`, which turns off both defaults) leaves the allocator alone.
+`PANOJAX_XLA_DEFAULTS=0`, which turns off all the defaults) leaves the allocator and the
+dispatch alone; `jax.config.update("jax_cpu_enable_async_dispatch", True)` after
+`import panojax` and before the first computation brings back async dispatch alone.
 """
 
 import ctypes
@@ -106,9 +125,24 @@ def keep_freed_memory(environ=None, libc=None):
               libc.mallopt(_M_TRIM_THRESHOLD, -1) == 1])   # -1: never trim (mallopt(3))
 
 
+def dispatch_on_calling_thread(environ=None, config=None):
+  """Turns off jax's asynchronous CPU dispatch (see the module docstring, 3.) unless the
+  defaults are off; call it after `keep_freed_memory` took effect, before the backend starts.
+  `config` is jax.config. Returns whether it did."""
+  env = os.environ if environ is None else environ
+  if _turned_off(env, "PANOJAX_KEEP_FREED_MEMORY"):
+    return False
+  if config is None:
+    import jax  # importing jax does not start the backend
+    config = jax.config
+  config.update("jax_cpu_enable_async_dispatch", False)
+  return True
+
+
 def ynn_requested(environ=None):
-  """Whether XLA_FLAGS asks for YNNPACK dot fusion (which makes per-tap 2D convolutions the
-  fastest 3D convolution on CPU, see `panojax.models.layers.default_impl`)."""
+  """Whether XLA_FLAGS asks for YNNPACK dot fusion, so the 2D convolutions run on Eigen (which
+  makes per-tap 2D convolutions the fastest 3D convolution on CPU, see
+  `panojax.models.layers.default_impl`)."""
   env = os.environ if environ is None else environ
   for item in env.get("XLA_FLAGS", "").split():
     if item.startswith(YNN_FLAG + "="):

@@ -78,3 +78,28 @@ def test_keep_freed_memory_asks_glibc_and_respects_the_switch():
   for switch in ("PANOJAX_XLA_DEFAULTS", "PANOJAX_KEEP_FREED_MEMORY"):
     assert not xla_defaults.keep_freed_memory({switch: "0"}, FakeLibc())
   assert calls == []
+
+
+def test_import_runs_computations_on_the_calling_thread():
+  import jax
+  if xla_defaults._turned_off(os.environ, "PANOJAX_KEEP_FREED_MEMORY") or (
+      xla_defaults._glibc() is None):
+    pytest.skip("panojax's process defaults are off here")
+  assert jax.config.values["jax_cpu_enable_async_dispatch"] is False
+
+
+def test_dispatch_on_calling_thread_respects_the_switches():
+  class FakeConfig:
+    def __init__(self):
+      self.values = {}
+
+    def update(self, name, value):
+      self.values[name] = value
+
+  config = FakeConfig()
+  assert xla_defaults.dispatch_on_calling_thread({}, config)
+  assert config.values == {"jax_cpu_enable_async_dispatch": False}
+  for switch in ("PANOJAX_XLA_DEFAULTS", "PANOJAX_KEEP_FREED_MEMORY"):
+    config = FakeConfig()
+    assert not xla_defaults.dispatch_on_calling_thread({switch: "0"}, config)
+    assert config.values == {}
