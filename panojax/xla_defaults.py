@@ -49,9 +49,9 @@ temporaries from mmap (perf on mmap: one 2.5 GB block per call, from a worker th
 page faults and 6-8 s of system time per step, 11-14 s against 7-8 s. The forward's 0.25 GB
 took 54,000-116,000 faults per call in 4 of 10 processes. The calling (main) thread always
 allocates from the main arena: inline, no training step of 4 processes did this (under 7,000
-faults per step). One forward process of 7 inline still took 71,700 faults per call (not
-traced; Eigen's threads, when on the second arena, also mmap their contraction blocks over 64
-MiB). The Python thread now waits for each computation (as `block_until_ready` did); a
+faults per step). Two forward processes of 11 inline still took 57,000-71,700 faults per call
+(not traced; Eigen's threads, when on the second arena, also mmap their contraction blocks over
+64 MiB). The Python thread now waits for each computation (as `block_until_ready` did); a
 computation over several devices is still dispatched asynchronously.
 
 The price: the process keeps its peak heap until it exits. It must run before jax's threads
