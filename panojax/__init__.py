@@ -5,5 +5,4 @@ from panojax import xla_defaults as _xla_defaults
 __version__ = "0.1.0"
 
 _xla_defaults.apply()
-if _xla_defaults.keep_freed_memory():
-  _xla_defaults.dispatch_on_calling_thread()
+_xla_defaults.keep_freed_memory()

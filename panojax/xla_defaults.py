@@ -113,31 +113,24 @@ def _glibc():
   return libc if hasattr(libc, "gnu_get_libc_version") else None
 
 
-def keep_freed_memory(environ=None, libc=None):
-  """Two malloc arenas, no mmap'ed blocks, no trimming (see the module docstring). Returns
-  whether glibc took all three."""
+def keep_freed_memory(environ=None, libc=None, config=None):
+  """Two malloc arenas, no mmap'ed blocks, no trimming (see the module docstring, 2.) and, once
+  glibc took all three, computations on the calling thread (3.; `config` is jax.config).
+  Returns whether glibc took all three."""
   env = os.environ if environ is None else environ
   if _turned_off(env, "PANOJAX_KEEP_FREED_MEMORY"):
     return False
   libc = libc or _glibc()
   if libc is None:
     return False
-  return all([libc.mallopt(_M_ARENA_MAX, 2) == 1, libc.mallopt(_M_MMAP_MAX, 0) == 1,
+  took = all([libc.mallopt(_M_ARENA_MAX, 2) == 1, libc.mallopt(_M_MMAP_MAX, 0) == 1,
               libc.mallopt(_M_TRIM_THRESHOLD, -1) == 1])   # -1: never trim (mallopt(3))
-
-
-def dispatch_on_calling_thread(environ=None, config=None):
-  """Turns off jax's asynchronous CPU dispatch (see the module docstring, 3.) unless the
-  defaults are off; call it after `keep_freed_memory` took effect, before the backend starts.
-  `config` is jax.config. Returns whether it did."""
-  env = os.environ if environ is None else environ
-  if _turned_off(env, "PANOJAX_KEEP_FREED_MEMORY"):
-    return False
-  if config is None:
-    import jax  # importing jax does not start the backend
-    config = jax.config
-  config.update("jax_cpu_enable_async_dispatch", False)
-  return True
+  if took:
+    if config is None:
+      import jax  # importing jax does not start the backend
+      config = jax.config
+    config.update("jax_cpu_enable_async_dispatch", False)
+  return took
 
 
 def ynn_requested(environ=None):

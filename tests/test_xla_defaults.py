@@ -64,6 +64,14 @@ def test_import_keeps_freed_memory_so_a_second_large_buffer_does_not_fault_again
   assert faults < n // 4096 // 10, faults      # glibc's default: one fault per 4 KiB page
 
 
+class _FakeConfig:
+  def __init__(self):
+    self.values = {}
+
+  def update(self, name, value):
+    self.values[name] = value
+
+
 def test_keep_freed_memory_asks_glibc_and_respects_the_switch():
   calls = []
 
@@ -72,11 +80,11 @@ def test_keep_freed_memory_asks_glibc_and_respects_the_switch():
       calls.append((param, value))
       return 1
 
-  assert xla_defaults.keep_freed_memory({}, FakeLibc())
+  assert xla_defaults.keep_freed_memory({}, FakeLibc(), _FakeConfig())
   assert calls == [(-8, 2), (-4, 0), (-1, -1)]          # M_ARENA_MAX, M_MMAP_MAX, M_TRIM_THRESHOLD
   calls.clear()
   for switch in ("PANOJAX_XLA_DEFAULTS", "PANOJAX_KEEP_FREED_MEMORY"):
-    assert not xla_defaults.keep_freed_memory({switch: "0"}, FakeLibc())
+    assert not xla_defaults.keep_freed_memory({switch: "0"}, FakeLibc(), _FakeConfig())
   assert calls == []
 
 
@@ -88,18 +96,21 @@ def test_import_runs_computations_on_the_calling_thread():
   assert jax.config.values["jax_cpu_enable_async_dispatch"] is False
 
 
-def test_dispatch_on_calling_thread_respects_the_switches():
-  class FakeConfig:
-    def __init__(self):
-      self.values = {}
+def test_keep_freed_memory_dispatches_on_the_calling_thread_with_two_arenas_only():
+  class FakeLibc:
+    def __init__(self, took):
+      self.took = took
 
-    def update(self, name, value):
-      self.values[name] = value
+    def mallopt(self, param, value):
+      return int(self.took)
 
-  config = FakeConfig()
-  assert xla_defaults.dispatch_on_calling_thread({}, config)
+  config = _FakeConfig()
+  assert xla_defaults.keep_freed_memory({}, FakeLibc(True), config)
   assert config.values == {"jax_cpu_enable_async_dispatch": False}
   for switch in ("PANOJAX_XLA_DEFAULTS", "PANOJAX_KEEP_FREED_MEMORY"):
-    config = FakeConfig()
-    assert not xla_defaults.dispatch_on_calling_thread({switch: "0"}, config)
+    config = _FakeConfig()
+    assert not xla_defaults.keep_freed_memory({switch: "0"}, FakeLibc(True), config)
     assert config.values == {}
+  config = _FakeConfig()                               # glibc refused: async dispatch stays
+  assert not xla_defaults.keep_freed_memory({}, FakeLibc(False), config)
+  assert config.values == {}
