@@ -156,14 +156,14 @@ def test_stride2_space_to_depth_conv_equals_the_strided_conv(k, h, w):
     np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("k,stride,dilation,h,w", [(1, 1, 1, 7, 12), (1, 2, 1, 7, 13),
-                                                    (3, 1, 1, 8, 16), (3, 1, 2, 9, 14),
-                                                    (3, 2, 1, 9, 14)])
-def test_conv2d_dispatch_equals_the_plain_convolution(k, stride, dilation, h, w):
-  # conv2d's own forms (1x1 as a matmul of the strided pixels, stride 2 by space-to-depth)
-  # against lax.conv_general_dilated: values and gradients.
+@pytest.mark.parametrize("k,stride,dilation,h,w,cout", [
+    (1, 1, 1, 7, 12, 3), (1, 2, 1, 7, 13, 3), (3, 1, 1, 8, 16, 3), (3, 1, 2, 9, 14, 3),
+    (3, 2, 1, 9, 14, 3), (7, 1, 1, 10, 16, 1), (3, 2, 1, 9, 14, 1), (3, 1, 2, 9, 14, 1)])
+def test_conv2d_dispatch_equals_the_plain_convolution(k, stride, dilation, h, w, cout):
+  # conv2d's own forms (1x1 as a matmul of the strided pixels, stride 2 by space-to-depth,
+  # one output channel as tap outputs) against lax.conv_general_dilated: values and gradients.
   x = jnp.asarray(RNG.normal(size=(2, h, w, 5)), jnp.float32)
-  kern = jnp.asarray(RNG.normal(size=(k, k, 5, 3)), jnp.float32)
+  kern = jnp.asarray(RNG.normal(size=(k, k, 5, cout)), jnp.float32)
   plain = lambda a, b: jax.lax.conv_general_dilated(
       a, b, (stride, stride), "VALID", rhs_dilation=(dilation, dilation),
       dimension_numbers=("NHWC", "HWIO", "NHWC"))

@@ -12,13 +12,13 @@ im2col over the (kh, kw) taps feeding one matmul whose outputs are the kd depth 
 over shifted depth slices ("matmul"), is faster from 32 channels (see `default_impl`).
 `conv3d_erp` (the padded "same" convolution the networks use) runs one 2D convolution whose 3
 Cout outputs are the three depth taps and sums them shifted, instead of slicing a padded copy
-per tap; one-channel outputs (the regression heads) take `conv3d_tap_outputs`. The x2
-transposed convolution is its sub-pixel (phase) decomposition. All equal the plain
-`lax.conv_general_dilated` form (tests check values and gradients); on GPU/TPU the plain form
-is used. PSMNet's SPP pools by reshape and mean (`avg_pool`). On CPU a 1x1 convolution, and the
-matmuls of the tap outputs and im2col forms, run as 2D matmuls of the flattened pixels
-(`matmul_channels`): XLA:CPU's kernel gradient of a convolution, or of a dot_general over the
-volume's axes, copies its operands to a transposed layout first.
+per tap; one-channel outputs (the regression heads, 3D and the CoordNet's 2D one) take
+`conv3d_tap_outputs`. The x2 transposed convolution is its sub-pixel (phase) decomposition.
+All equal the plain `lax.conv_general_dilated` form (tests check values and gradients); on
+GPU/TPU the plain form is used. PSMNet's SPP pools by reshape and mean (`avg_pool`). On CPU a
+1x1 convolution, and the matmuls of the tap outputs and im2col forms, run as 2D matmuls of the
+flattened pixels (`matmul_channels`): XLA:CPU's kernel gradient of a convolution, or of a
+dot_general over the volume's axes, copies its operands to a transposed layout first.
 """
 
 import functools
@@ -82,10 +82,14 @@ def conv2d(x, kernel, *, stride=1, dilation=1):
   ASPP fuse (64x128, 1280 -> 64 channels) 34 against 79 ms; 2x64x128, 128 -> 32, 5.9 against
   9.6 ms; PSMNet's stride-2 projection (2x128x256, 32 -> 64) 4.0 against 23.6 ms (forward 1.0
   against 6.4 ms by space-to-depth). Without those defaults: 62 against 109, 2.9 against 12.6
-  and 3.2 against 14.1 ms."""
+  and 3.2 against 14.1 ms. On CPU a one-channel output at stride 1 (the CoordNet's 7x7 head,
+  18 -> 1 at 256x512) is `conv3d_tap_outputs` of a one-slice volume: forward 8.9 against
+  20.8 ms (159 ms without the defaults), its VJP 11.1 against 29.6 ms."""
   on_cpu = jax.default_backend() == "cpu"
   if on_cpu and kernel.shape[:2] == (1, 1):
     return matmul_channels(x[:, ::stride, ::stride], kernel[0, 0])
+  if on_cpu and kernel.shape[-1] == 1 and stride == 1 and dilation == 1:
+    return conv3d_tap_outputs(x[:, None], kernel[None])[:, 0]
   if on_cpu and stride == 2 and dilation == 1 and xla_defaults.ynn_requested():
     return conv2d_stride2_s2d(x, kernel)
   return jax.lax.conv_general_dilated(x, kernel, (stride, stride), "VALID",
