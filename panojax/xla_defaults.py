@@ -49,10 +49,22 @@ temporaries from mmap (perf on mmap: one 2.5 GB block per call, from a worker th
 page faults and 6-8 s of system time per step, 11-14 s against 7-8 s. The forward's 0.25 GB
 took 54,000-116,000 faults per call in 4 of 10 processes. The calling (main) thread always
 allocates from the main arena: inline, no training step of 4 processes did this (under 7,000
-faults per step). Two forward processes of 11 inline still took 57,000-71,700 faults per call
-(not traced; Eigen's threads, when on the second arena, also mmap their contraction blocks over
-64 MiB). The Python thread now waits for each computation (as `block_until_ready` did); a
-computation over several devices is still dispatched asynchronously.
+faults per step). The Python thread now waits for each computation (as `block_until_ready`
+did); a computation over several devices is still dispatched asynchronously.
+
+4. The second arena keeps its heaps (M_TOP_PAD = 64 MiB). Eigen's two pool threads allocate
+their contraction blocks themselves (48-216 MB each in the reference-equivalent forward, logged
+by an LD_PRELOAD hook); glibc often puts one of them on the second arena. Blocks over 64 MiB are
+mmap'ed there regardless. A smaller block that needs a new heap gets it by mmap, and glibc
+deletes a heap as soon as it is empty, trim threshold or not, unless the top pad covers a whole
+heap. In a C test on this glibc (2.36), a thread on the second arena that keeps 40 MB and
+allocates, touches and frees 48 MB four times took 12,289 page faults every time, and with the
+top pad 12,290 the first time and none after. Inline, without the pad, 2 forward processes of
+11 took 57,000-71,700 faults per call, and 1 of 6 logged ones 30,000-50,700, with two 48 MB
+blocks on the second arena (2.06-2.31 s per call; the others 1.96-2.65 s). Six processes each way
+afterwards, with the pad and without, all stayed under 3,200 faults per call: the pad is not
+shown to help the forward, it removes the mechanism the C test shows. It costs address space
+only (the main arena grows by the pad beyond each request, untouched).
 
 The price: the process keeps its peak heap until it exits. It must run before jax's threads
 start (arenas are per thread); `import panojax` does it. `PANOJAX_KEEP_FREED_MEMORY=0` (or
@@ -99,7 +111,8 @@ def apply(environ=None):
 
 
 # glibc's mallopt parameters (malloc.h) and the documented values that disable each behaviour.
-_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -2, -4, -8
+_HEAP_MAX = 64 << 20            # glibc's heap size for non-main arenas on 64-bit (arena.c)
 
 
 def _glibc():
@@ -114,9 +127,9 @@ def _glibc():
 
 
 def keep_freed_memory(environ=None, libc=None, config=None):
-  """Two malloc arenas, no mmap'ed blocks, no trimming (see the module docstring, 2.) and, once
-  glibc took all three, computations on the calling thread (3.; `config` is jax.config).
-  Returns whether glibc took all three."""
+  """Two malloc arenas, no mmap'ed blocks, no trimming (see the module docstring, 2.), a top
+  pad of one heap (4.) and, once glibc took all four, computations on the calling thread (3.;
+  `config` is jax.config). Returns whether glibc took all four."""
   env = os.environ if environ is None else environ
   if _turned_off(env, "PANOJAX_KEEP_FREED_MEMORY"):
     return False
@@ -124,7 +137,8 @@ def keep_freed_memory(environ=None, libc=None, config=None):
   if libc is None:
     return False
   took = all([libc.mallopt(_M_ARENA_MAX, 2) == 1, libc.mallopt(_M_MMAP_MAX, 0) == 1,
-              libc.mallopt(_M_TRIM_THRESHOLD, -1) == 1])   # -1: never trim (mallopt(3))
+              libc.mallopt(_M_TRIM_THRESHOLD, -1) == 1,    # -1: never trim (mallopt(3))
+              libc.mallopt(_M_TOP_PAD, _HEAP_MAX) == 1])
   if took:
     if config is None:
       import jax  # importing jax does not start the backend

@@ -81,7 +81,8 @@ def test_keep_freed_memory_asks_glibc_and_respects_the_switch():
       return 1
 
   assert xla_defaults.keep_freed_memory({}, FakeLibc(), _FakeConfig())
-  assert calls == [(-8, 2), (-4, 0), (-1, -1)]          # M_ARENA_MAX, M_MMAP_MAX, M_TRIM_THRESHOLD
+  # M_ARENA_MAX, M_MMAP_MAX, M_TRIM_THRESHOLD, M_TOP_PAD
+  assert calls == [(-8, 2), (-4, 0), (-1, -1), (-2, 64 << 20)]
   calls.clear()
   for switch in ("PANOJAX_XLA_DEFAULTS", "PANOJAX_KEEP_FREED_MEMORY"):
     assert not xla_defaults.keep_freed_memory({switch: "0"}, FakeLibc(), _FakeConfig())
