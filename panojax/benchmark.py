@@ -1,7 +1,8 @@
 """Benchmark helpers and suites behind `bin/bench.py` (wall time after warm-up, compile time,
 XLA's FLOP count and memory estimate). Times are medians, with the fastest call next to them
 (on a shared machine the same call varies by up to 1.5x within minutes, and the fastest is
-the closest to what the code itself costs); compare ratios within one run."""
+the closest to what the code itself costs); compare ratios within one run. Each timed row
+notes the process's page faults and CPU seconds per call."""
 
 import dataclasses
 import json
@@ -25,6 +26,10 @@ class Result:
   extra: dict = dataclasses.field(default_factory=dict)
   matmul_gflops: float | None = None   # the practical peak, timed right after this row
   min_ms: float | None = None     # the fastest of the timed calls
+  # The process's minor page faults and user + system CPU seconds per timed call: many faults
+  # point at the allocator, more CPU for the same work at the machine.
+  faults_per_call: float | None = None
+  cpu_s_per_call: float | None = None
 
   @property
   def gflops(self):
@@ -62,14 +67,19 @@ def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, vs_matmul=Tru
   for _ in range(warmup):
     _block(compiled(*args))
   times = []
+  before = resource.getrusage(resource.RUSAGE_SELF)
   start = time.perf_counter()
   while len(times) < repeat or (time.perf_counter() - start < min_time and len(times) < 100):
     t = time.perf_counter()
     _block(compiled(*args))
     times.append(time.perf_counter() - t)
+  after = resource.getrusage(resource.RUSAGE_SELF)
   rate = matmul_rate() if gflop and vs_matmul else None
+  cpu_s = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
   return Result(name, 1e3 * float(np.median(times)), compile_s, gflop, peak, extra, rate,
-                min_ms=1e3 * min(times))
+                min_ms=1e3 * min(times),
+                faults_per_call=(after.ru_minflt - before.ru_minflt) / len(times),
+                cpu_s_per_call=cpu_s / len(times))
 
 
 _MATMUL = {}
@@ -393,7 +403,10 @@ def to_markdown(results, env):
            "| notes |",
            "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
   for r in results:
-    notes = ", ".join(f"{k}={v}" for k, v in r.extra.items())
+    notes = [f"{k}={v}" for k, v in r.extra.items()]
+    if r.faults_per_call is not None:
+      notes += [f"faults/call={r.faults_per_call:.0f}", f"CPU s/call={r.cpu_s_per_call:.2f}"]
+    notes = ", ".join(notes)
     lines.append(f"| {r.name} | {r.ms:.1f} | {_fmt(r.min_ms, '.1f')} "
                  f"| {_fmt(r.compile_s, '.2f')} | {_fmt(r.gflop, '.2f')} "
                  f"| {_fmt(r.gflops, '.1f')} | {_fmt(r.pct_of_matmul, '.0f')} "

@@ -18,5 +18,8 @@ def test_rows_carry_the_matmul_rate_of_their_moment():
   assert "| % of matmul |" in table
   assert f"| {r.pct_of_matmul:.0f} |" in table
   assert f"| {r.ms:.1f} | {r.min_ms:.1f} |" in table and "| 1.0 |  |" in table
+  assert r.faults_per_call >= 0 and r.cpu_s_per_call >= 0
+  assert f"faults/call={r.faults_per_call:.0f}, CPU s/call={r.cpu_s_per_call:.2f}" in table
   row = json.loads(benchmark.to_json([r], {}))["results"][0]
   assert row["pct_of_matmul"] == r.pct_of_matmul and row["min_ms"] == r.min_ms
+  assert row["faults_per_call"] == r.faults_per_call
