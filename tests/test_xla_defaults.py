@@ -85,7 +85,9 @@ def test_keep_freed_memory_asks_glibc_and_respects_the_switch():
   assert calls == [(-8, 2), (-4, 0), (-1, -1), (-2, 64 << 20)]
   calls.clear()
   for switch in ("PANOJAX_XLA_DEFAULTS", "PANOJAX_KEEP_FREED_MEMORY"):
-    assert not xla_defaults.keep_freed_memory({switch: "0"}, FakeLibc(), _FakeConfig())
+    config = _FakeConfig()
+    assert not xla_defaults.keep_freed_memory({switch: "0"}, FakeLibc(), config)
+    assert config.values == {}                         # dispatch left alone too
   assert calls == []
 
 
@@ -108,10 +110,6 @@ def test_keep_freed_memory_dispatches_on_the_calling_thread_with_two_arenas_only
   config = _FakeConfig()
   assert xla_defaults.keep_freed_memory({}, FakeLibc(True), config)
   assert config.values == {"jax_cpu_enable_async_dispatch": False}
-  for switch in ("PANOJAX_XLA_DEFAULTS", "PANOJAX_KEEP_FREED_MEMORY"):
-    config = _FakeConfig()
-    assert not xla_defaults.keep_freed_memory({switch: "0"}, FakeLibc(True), config)
-    assert config.values == {}
   config = _FakeConfig()                               # glibc refused: async dispatch stays
   assert not xla_defaults.keep_freed_memory({}, FakeLibc(False), config)
   assert config.values == {}
