@@ -383,8 +383,11 @@ class BatchNorm(nnx.BatchNorm):
       return jax.nn.relu(y) if relu else y
     y, mean, var = batch_norm(x, self.scale[...], self.bias[...], self.epsilon, relu)
     m = self.momentum
-    self.mean[...] = jax.lax.stop_gradient(m * self.mean[...] + (1 - m) * mean)
-    self.var[...] = jax.lax.stop_gradient(m * self.var[...] + (1 - m) * var)
+    # set_value, not `[...] =`: flax's indexed set compares the tracers' shardings, and each
+    # such getattr on a tracer builds an error message that walks the whole jaxpr so far
+    # (quadratic in the model's size): the tiny model's train step traced in 5.5 s, now 3.8 s.
+    self.mean.set_value(jax.lax.stop_gradient(m * self.mean[...] + (1 - m) * mean))
+    self.var.set_value(jax.lax.stop_gradient(m * self.var[...] + (1 - m) * var))
     return y
 
 
