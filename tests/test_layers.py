@@ -86,6 +86,28 @@ def test_conv_transpose_is_the_transpose_of_a_strided_conv():
                              rtol=1e-4, atol=1e-3)
 
 
+def test_he_normal_has_flax_statistics_and_the_same_numbers_under_jit_and_vmap():
+  key = jax.random.key(3)
+  shape = (3, 3, 3, 16, 32)
+  raw = layers.he_normal(key, shape)
+  x = np.asarray(raw, np.float64)
+  ref = np.asarray(jax.nn.initializers.he_normal()(key, shape), np.float64)
+  # The same distribution as flax's (truncated at 2 sigma, variance 2 / fan_in), other numbers.
+  std = np.sqrt(2.0 / (27 * 16))
+  assert raw.shape == shape and raw.dtype == jnp.float32
+  np.testing.assert_allclose([x.mean(), x.std()], [0.0, std], atol=0.02 * std)
+  np.testing.assert_allclose(x.std(), ref.std(), rtol=0.03)
+  np.testing.assert_allclose(np.abs(x).max(), np.abs(ref).max(), rtol=0.05)
+  assert np.abs(x).max() <= 2 * std / 0.87962566103423978
+  assert not np.array_equal(x, layers.he_normal(jax.random.key(4), shape))
+  np.testing.assert_array_equal(jax.jit(layers.he_normal, static_argnums=1)(key, shape), x)
+  keys = jax.random.split(key, 3)
+  batched = jax.vmap(lambda k: layers.he_normal(k, (5, 4)))(keys)
+  for k, b in zip(keys, batched, strict=True):
+    np.testing.assert_array_equal(b, layers.he_normal(k, (5, 4)))
+  assert jax.eval_shape(lambda k: layers.he_normal(k, (5, 4)), key).shape == (5, 4)
+
+
 def test_erp_padding_wraps_horizontally_only():
   x = jnp.arange(2 * 4 * 1, dtype=jnp.float32).reshape(1, 2, 4, 1)
   p = layers.pad_erp(x, 1, 1)[0, ..., 0]

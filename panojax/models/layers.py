@@ -22,14 +22,40 @@ dot_general over the volume's axes, copies its operands to a transposed layout f
 """
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from panojax import xla_defaults
 
-_HE = jax.nn.initializers.he_normal()
+
+def he_normal(key, shape, dtype=jnp.float32):
+  """He initialisation as flax's `he_normal`: a normal truncated at two standard deviations,
+  scaled to variance 2 / fan_in (fan_in = the product of all axes but the last), drawn by numpy
+  from the key's bits in a `pure_callback`, so the numbers are the same eagerly, under jit and
+  under vmap (one draw per key). XLA:CPU takes 0.5-1.2 s to compile a threefry draw for every
+  new kernel shape: 19 of the paper model's 24 s construction and 29 of the tiny model's 34 s,
+  in a fresh process; a callback compiles in about 15 ms."""
+  if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+    key = jax.random.key_data(key)
+  shape = tuple(shape)
+  std = math.sqrt(2.0 / math.prod(shape[:-1])) / 0.87962566103423978  # flax's correction
+
+  def draw(bits):
+    rng = np.random.default_rng(np.asarray(bits, np.uint32).ravel())
+    x = rng.standard_normal(shape)
+    while (out := np.abs(x) > 2).any():
+      x[out] = rng.standard_normal(int(out.sum()))
+    return (x * std).astype(dtype)
+
+  return jax.pure_callback(draw, jax.ShapeDtypeStruct(shape, dtype), key,
+                           vmap_method="sequential")
+
+
+_HE = he_normal
 _DN2 = ("NHWC", "HWIO", "NHWC")
 _DN3 = ("NDHWC", "DHWIO", "NDHWC")
 
