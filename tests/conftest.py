@@ -8,10 +8,13 @@ import jax
 import numpy as np
 import pytest
 
-jax.config.update("jax_compilation_cache_dir",
-                  os.environ.get("PANOJAX_JAX_CACHE",
-                                 str(pathlib.Path.home() / ".cache" / "panojax-jax")))
+_CACHE = os.environ.get("PANOJAX_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "panojax-jax"))
+jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# The CLI tests' subprocesses share the cache too (a predict.py run on the tiny model: 46-50 s
+# without it, 13-23 s with it).
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 hypothesis.settings.register_profile("panojax", deadline=None, max_examples=25,
                                      derandomize=True, print_blob=True)

@@ -34,7 +34,7 @@ def test_output_shapes_and_dtypes(batch, mode):
   images, _ = batch
   model = panodepth.PanoDepth(panodepth.tiny_config(mode), rngs=nnx.Rngs(0))
   views = jnp.repeat(images[:, None], 3, axis=1) if mode == "stereo" else None
-  out = model(images, views)
+  out = nnx.jit(lambda m, x, v: m(x, v))(model, images, views)   # eager: ~45 s of compiles
   assert out["depth"].shape == (2, H, W) and out["depth"].dtype == jnp.float32
   assert np.all(np.isfinite(np.asarray(out["depth"]))) and np.all(np.asarray(out["depth"]) > 0)
   if mode != "stereo":
@@ -50,7 +50,7 @@ def test_output_shapes_and_dtypes(batch, mode):
 def test_coarse_accepts_any_erp_size_and_rejects_others():
   net = coordnet.CoordNet(panodepth.tiny_config().coarse, rngs=nnx.Rngs(0))
   for h in (32, 48, 64):
-    assert net(jnp.zeros((1, h, 2 * h, 3))).shape == (1, h, 2 * h)
+    assert nnx.jit(lambda m, x: m(x))(net, jnp.zeros((1, h, 2 * h, 3))).shape == (1, h, 2 * h)
   for shape in [(1, 30, 60, 3), (1, 32, 48, 3)]:
     with pytest.raises(ValueError, match="image.*W == 2H"):
       net(jnp.zeros(shape))
@@ -87,15 +87,16 @@ def test_yaw_roll_of_input_rolls_output(batch):
   net = coordnet.CoordNet(c.coarse, rngs=nnx.Rngs(1))
   net.head.kernel[...] = net.head.kernel[...] * 300.0          # a non-flat output
   net = nnx.view(net, use_running_average=True)
-  a, b = np.asarray(net(images)), np.asarray(net(jnp.roll(images, 32, axis=2)))
+  fwd = nnx.jit(lambda m, *x: m(*x))
+  a, b = np.asarray(fwd(net, images)), np.asarray(fwd(net, jnp.roll(images, 32, axis=2)))
   assert np.std(a) > 1e-2
   np.testing.assert_allclose(np.roll(a, 32, axis=2), b, rtol=1e-4, atol=1e-4 * np.abs(a).max())
 
   st = nnx.view(stereo.SphericalStereo(c.stereo, rngs=nnx.Rngs(2)), use_running_average=True)
   src = jnp.stack([images * 0.9, jnp.flip(images, 1)], axis=1)
   base = jnp.array([-0.24, 0.24])
-  out = st(images, src, base)
-  rolled = st(jnp.roll(images, 32, axis=2), jnp.roll(src, 32, axis=3), base)
+  out = fwd(st, images, src, base)
+  rolled = fwd(st, jnp.roll(images, 32, axis=2), jnp.roll(src, 32, axis=3), base)
   for lvl, lvl_rolled in zip(out["levels"], rolled["levels"], strict=True):
     assert np.std(np.asarray(lvl)) > 1e-4
     np.testing.assert_allclose(np.roll(lvl, 32, axis=2), lvl_rolled, rtol=1e-4, atol=1e-5)
@@ -121,7 +122,7 @@ def test_dibr_of_coarse_depth_is_differentiable_in_depth():
   rng = np.random.default_rng(0)
   im = jnp.asarray(rng.uniform(size=(16, 32, 3)), jnp.float32)
   d = jnp.asarray(rng.uniform(1, 3, (16, 32)), jnp.float32)
-  g = jax.grad(lambda dd: jnp.sum(dibr.render_view(im, dd, jnp.array([0, 0.2, 0.]))[0]))(d)
+  g = jax.jit(jax.grad(lambda dd: jnp.sum(dibr.render_view(im, dd, jnp.array([0, 0.2, 0.]))[0])))(d)
   assert float(jnp.abs(g).sum()) > 0
 
 
