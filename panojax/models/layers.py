@@ -55,7 +55,6 @@ def he_normal(key, shape, dtype=jnp.float32):
                            vmap_method="sequential")
 
 
-_HE = he_normal
 _DN2 = ("NHWC", "HWIO", "NHWC")
 _DN3 = ("NDHWC", "DHWIO", "NDHWC")
 
@@ -421,7 +420,7 @@ class Conv2d(nnx.Module):
   """2D convolution with ERP padding ("same" output size, divided by the stride)."""
 
   def __init__(self, cin, cout, kernel=3, *, stride=1, dilation=1, use_bias=False,
-               kernel_init=_HE, rngs: nnx.Rngs):
+               kernel_init=he_normal, rngs: nnx.Rngs):
     self.kernel = nnx.Param(kernel_init(rngs.params(), (kernel, kernel, cin, cout)))
     self.bias = nnx.Param(jnp.zeros((cout,))) if use_bias else None
     self.stride, self.dilation = stride, dilation
@@ -449,7 +448,7 @@ class Conv3d(nnx.Module):
   """3x3x3 convolution of cost volumes [B, D, H, W, C], stride 1 or 2, ERP padding."""
 
   def __init__(self, cin, cout, *, stride=1, use_bias=False, impl=None, rngs: nnx.Rngs):
-    self.kernel = nnx.Param(_HE(rngs.params(), (3, 3, 3, cin, cout)))
+    self.kernel = nnx.Param(he_normal(rngs.params(), (3, 3, 3, cin, cout)))
     self.bias = nnx.Param(jnp.zeros((cout,))) if use_bias else None
     self.stride, self.impl = stride, impl
 
@@ -462,7 +461,7 @@ class ConvTranspose3d(nnx.Module):
   """x2 transposed 3x3x3 convolution of cost volumes (PSMNet's hourglass decoder)."""
 
   def __init__(self, cin, cout, *, impl=None, rngs: nnx.Rngs):
-    self.kernel = nnx.Param(_HE(rngs.params(), (3, 3, 3, cin, cout)))
+    self.kernel = nnx.Param(he_normal(rngs.params(), (3, 3, 3, cin, cout)))
     self.impl = impl
 
   def __call__(self, x):
