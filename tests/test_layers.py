@@ -106,6 +106,9 @@ def test_he_normal_has_flax_statistics_and_the_same_numbers_under_jit_and_vmap()
   for k, b in zip(keys, batched, strict=True):
     np.testing.assert_array_equal(b, layers.he_normal(k, (5, 4)))
   assert jax.eval_shape(lambda k: layers.he_normal(k, (5, 4)), key).shape == (5, 4)
+  for bad in [(3, 3, 0, 8), (3, 3, 4, 0), (8,)]:
+    with pytest.raises(ValueError, match=r"he_normal: expected a kernel shape"):
+      layers.he_normal(key, bad)
 
 
 def test_erp_padding_wraps_horizontally_only():

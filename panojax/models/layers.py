@@ -42,7 +42,11 @@ def he_normal(key, shape, dtype=jnp.float32):
   if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
     key = jax.random.key_data(key)
   shape = tuple(shape)
-  std = math.sqrt(2.0 / math.prod(shape[:-1])) / 0.87962566103423978  # flax's correction
+  fan_in = math.prod(shape[:-1])
+  if len(shape) < 2 or fan_in < 1 or shape[-1] < 1:
+    raise ValueError(f"he_normal: expected a kernel shape [..., Cin, Cout] with no empty axis, "
+                     f"got {shape}")
+  std = math.sqrt(2.0 / fan_in) / 0.87962566103423978  # flax's correction
 
   def draw(bits):
     rng = np.random.default_rng(np.asarray(bits, np.uint32).ravel())
