@@ -210,7 +210,8 @@ def _batch_norm_ref(x, scale, bias, eps, relu):
 
 
 @pytest.mark.parametrize("relu", [False, True])
-@pytest.mark.parametrize("shape", [(2, 3, 5, 7, 4), (3, 6, 10, 8)])
+# Rows (all axes but the last two) 30, 18 and 16: halved to 15 and 9 then summed; to one.
+@pytest.mark.parametrize("shape", [(2, 3, 5, 7, 4), (3, 6, 10, 8), (1, 16, 6, 3)])
 def test_fused_batch_norm_matches_numpy_and_its_gradient_checks(shape, relu):
   x = jnp.asarray(RNG.normal(1.5, 2.0, size=shape), jnp.float32)
   scale = jnp.asarray(RNG.uniform(0.5, 1.5, size=shape[-1:]), jnp.float32)

@@ -344,13 +344,24 @@ def conv_transpose3d_x2(x, kernel, *, impl=None):
 
 
 def _channel_sum(a):
-  """Sum of [..., W, C] over all axes but the last: first over rows of W*C values, then over W.
+  """Sum of [..., W, C] over all axes but the last: rows of W*C values added pairwise (the
+  two halves of the rows while their number is even), then the rest, then over W.
 
-  XLA:CPU makes a reduction of [N, C] to [C] a reduce-window chain; rows of W*C are summed
-  with vector adds. A training-mode BatchNorm with ReLU on a [12, 128, 256, 16] volume ran
-  forward + backward in 16 ms this way against 52 ms for nnx.BatchNorm."""
+  XLA:CPU rewrites a long reduction into a 32-wide reduce-window and a reduce, which it does
+  not vectorise; the halving adds are vector adds that fuse with the producer. A
+  training-mode BatchNorm with ReLU (statistics and normalisation) of [1, 64, 128, 256] took
+  5.5 ms with one sum over the rows against 1.8 ms, [1, 64, 128, 64] 1.5 against 0.6 ms. The
+  reference-equivalent model, interleaved in one process: forward 2217 against 2060 ms and
+  2142 against 1997 ms (medians of 7 and 9), training step 7.79 against 7.37 s (medians of
+  4); its compile takes a few seconds longer (tiny step about 31 against 34 s). (Before the
+  row sums, nnx.BatchNorm's reduction of a [12, 128, 256, 16] volume took 52 ms forward +
+  backward, against 16 ms.)"""
   c = a.shape[-1]
-  return a.reshape(-1, a.shape[-2] * c).sum(axis=0).reshape(-1, c).sum(axis=0)
+  rows = a.reshape(-1, a.shape[-2] * c)
+  while rows.shape[0] > 1 and rows.shape[0] % 2 == 0:
+    half = rows.shape[0] // 2
+    rows = rows[:half] + rows[half:]
+  return rows.sum(axis=0).reshape(-1, c).sum(axis=0)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
