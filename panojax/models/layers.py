@@ -353,7 +353,7 @@ def _channel_sum(a):
   5.5 ms with one sum over the rows against 1.8 ms, [1, 64, 128, 64] 1.5 against 0.6 ms. The
   reference-equivalent model, interleaved in one process: forward 2217 against 2060 ms and
   2142 against 1997 ms (medians of 7 and 9), training step 7.79 against 7.37 s (medians of
-  4); its compile takes a few seconds longer (tiny step about 31 against 34 s). (Before the
+  4); it compiles a few seconds longer (the tiny model's step 31 against 35 s). (Before the
   row sums, nnx.BatchNorm's reduction of a [12, 128, 256, 16] volume took 52 ms forward +
   backward, against 16 ms.)"""
   c = a.shape[-1]
