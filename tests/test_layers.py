@@ -210,7 +210,8 @@ def _batch_norm_ref(x, scale, bias, eps, relu):
 
 
 @pytest.mark.parametrize("relu", [False, True])
-# Rows (all axes but the last two) 30, 18 and 16: halved to 15 and 9 then summed; to one.
+# Rows (the product of all axes but the last two): 30 and 18, halved once to 15 and 9, then
+# summed; 16, halved down to one row.
 @pytest.mark.parametrize("shape", [(2, 3, 5, 7, 4), (3, 6, 10, 8), (1, 16, 6, 3)])
 def test_fused_batch_norm_matches_numpy_and_its_gradient_checks(shape, relu):
   x = jnp.asarray(RNG.normal(1.5, 2.0, size=shape), jnp.float32)
