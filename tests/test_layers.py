@@ -210,9 +210,11 @@ def _batch_norm_ref(x, scale, bias, eps, relu):
 
 
 @pytest.mark.parametrize("relu", [False, True])
-# Rows (the product of all axes but the last two): 30 and 18, halved once to 15 and 9, then
-# summed; 16, halved down to one row.
-@pytest.mark.parametrize("shape", [(2, 3, 5, 7, 4), (3, 6, 10, 8), (1, 16, 6, 3)])
+# The channel sums of arrays of 2^18 values or more halve their rows (the product of all axes
+# but the last two) while the count is even: 128 rows to one, 3 * 2^13 to 3 then summed.
+# Smaller arrays take one sum.
+@pytest.mark.parametrize("shape", [(2, 3, 5, 7, 4), (3, 6, 10, 8), (2, 64, 64, 32),
+                                   (3, 8, 1024, 4, 3)])
 def test_fused_batch_norm_matches_numpy_and_its_gradient_checks(shape, relu):
   x = jnp.asarray(RNG.normal(1.5, 2.0, size=shape), jnp.float32)
   scale = jnp.asarray(RNG.uniform(0.5, 1.5, size=shape[-1:]), jnp.float32)

@@ -343,6 +343,9 @@ def conv_transpose3d_x2(x, kernel, *, impl=None):
   return y.reshape(b, 2 * d, 2 * h, 2 * w, cout)
 
 
+_HALVING_MIN_SIZE = 1 << 18
+
+
 def _channel_sum(a):
   """Sum of [..., W, C] over all axes but the last: rows of W*C values added pairwise (the
   two halves of the rows while their number is even), then the rest, then over W.
@@ -353,12 +356,14 @@ def _channel_sum(a):
   5.5 ms with one sum over the rows against 1.8 ms, [1, 64, 128, 64] 1.5 against 0.6 ms. The
   reference-equivalent model, interleaved in one process: forward 2217 against 2060 ms and
   2142 against 1997 ms (medians of 7 and 9), training step 7.79 against 7.37 s (medians of
-  4); it compiles a few seconds longer (the tiny model's step 31 against 35 s). (Before the
-  row sums, nnx.BatchNorm's reduction of a [12, 128, 256, 16] volume took 52 ms forward +
+  4). Arrays of fewer than 2^18 values keep the one sum: there the reduce-window costs little,
+  and the halving adds' fused loops compile longer (the tiny model's train step, all halved,
+  35 against 31 s, means of five; the default tests 16 min 46 s from an empty cache). (Before
+  the row sums, nnx.BatchNorm's reduction of a [12, 128, 256, 16] volume took 52 ms forward +
   backward, against 16 ms.)"""
   c = a.shape[-1]
   rows = a.reshape(-1, a.shape[-2] * c)
-  while rows.shape[0] > 1 and rows.shape[0] % 2 == 0:
+  while a.size >= _HALVING_MIN_SIZE and rows.shape[0] > 1 and rows.shape[0] % 2 == 0:
     half = rows.shape[0] // 2
     rows = rows[:half] + rows[half:]
   return rows.sum(axis=0).reshape(-1, c).sum(axis=0)
