@@ -363,9 +363,10 @@ def _channel_sum(a):
   backward, against 16 ms.)"""
   c = a.shape[-1]
   rows = a.reshape(-1, a.shape[-2] * c)
-  while a.size >= _HALVING_MIN_SIZE and rows.shape[0] > 1 and rows.shape[0] % 2 == 0:
-    half = rows.shape[0] // 2
-    rows = rows[:half] + rows[half:]
+  if a.size >= _HALVING_MIN_SIZE:
+    while rows.shape[0] > 1 and rows.shape[0] % 2 == 0:
+      half = rows.shape[0] // 2
+      rows = rows[:half] + rows[half:]
   return rows.sum(axis=0).reshape(-1, c).sum(axis=0)
 
 
