@@ -24,7 +24,7 @@ class Result:
   gflop: float | None = None      # XLA cost analysis
   peak_mb: float | None = None    # XLA memory analysis: arguments + outputs + temporaries
   extra: dict = dataclasses.field(default_factory=dict)
-  matmul_gflops: float | None = None   # the practical peak, timed right after this row
+  matmul_gflops: float | None = None   # the practical peak, timed between this row's calls
   min_ms: float | None = None     # the fastest of the timed calls
   # The process's minor page faults and user + system CPU seconds per timed call: many faults
   # point at the allocator, more CPU for the same work at the machine.
@@ -37,9 +37,9 @@ class Result:
 
   @property
   def pct_of_matmul(self):
-    """Achieved GFLOP/s as a percentage of the matmul rate measured right after this row (the
-    machine's speed drifts by up to 2x within minutes, so a rate from the start of the run
-    would not be comparable)."""
+    """Achieved GFLOP/s as a percentage of the matmul rate timed between this row's calls (the
+    machine's speed drifts by up to 2x within minutes, so a rate from another moment of the
+    run would not be comparable)."""
     if self.gflops is None or not self.matmul_gflops:
       return None
     return 100.0 * self.gflops / self.matmul_gflops
@@ -50,8 +50,9 @@ def _block(x):
 
 
 def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, vs_matmul=True, **extra):
-  """Compiles `jax.jit(fn)` for `args`, then times it; returns a `Result` (with the matmul
-  rate of the moment where `vs_matmul` and XLA counts FLOPs)."""
+  """Compiles `jax.jit(fn)` for `args`, then times it; returns a `Result`. Where `vs_matmul`
+  and XLA counts FLOPs, one matmul call follows each timed call (outside its time and its
+  page-fault and CPU counts), and the row's matmul rate is theirs: the same minutes."""
   jitted = jax.jit(fn)
   t0 = time.perf_counter()
   compiled = jitted.lower(*args).compile()
@@ -64,40 +65,48 @@ def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, vs_matmul=Tru
   except Exception:  # noqa: BLE001 - cost analysis is best effort on some backends
     pass
   peak = compiled_peak_mb(compiled)
+  matmul = _Matmul() if gflop and vs_matmul else None
   for _ in range(warmup):
     _block(compiled(*args))
-  times = []
-  before = resource.getrusage(resource.RUSAGE_SELF)
+  times, faults, cpu_s = [], 0, 0.0
   start = time.perf_counter()
   while len(times) < repeat or (time.perf_counter() - start < min_time and len(times) < 100):
+    before = resource.getrusage(resource.RUSAGE_SELF)
     t = time.perf_counter()
     _block(compiled(*args))
     times.append(time.perf_counter() - t)
-  after = resource.getrusage(resource.RUSAGE_SELF)
-  rate = matmul_rate() if gflop and vs_matmul else None
-  cpu_s = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
-  return Result(name, 1e3 * float(np.median(times)), compile_s, gflop, peak, extra, rate,
-                min_ms=1e3 * min(times),
-                faults_per_call=(after.ru_minflt - before.ru_minflt) / len(times),
-                cpu_s_per_call=cpu_s / len(times))
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    faults += after.ru_minflt - before.ru_minflt
+    cpu_s += (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+    if matmul is not None:
+      matmul.call()
+  return Result(name, 1e3 * float(np.median(times)), compile_s, gflop, peak, extra,
+                matmul.rate() if matmul is not None else None, min_ms=1e3 * min(times),
+                faults_per_call=faults / len(times), cpu_s_per_call=cpu_s / len(times))
 
 
-_MATMUL = {}
+class _Matmul:
+  """An n x n float32 matmul, compiled and warmed up once per n; `call()` times one call,
+  `rate()` is the GFLOP/s of the median call so far."""
 
+  _compiled = {}
 
-def matmul_rate(n=2048, calls=5):
-  """GFLOP/s of an n x n float32 matmul now: the median of `calls` calls after a warm-up."""
-  if n not in _MATMUL:
-    a = jnp.ones((n, n), jnp.float32)
-    _MATMUL[n] = (jax.jit(lambda x, y: x @ y).lower(a, a).compile(), a)
-  f, a = _MATMUL[n]
-  _block(f(a, a))
-  times = []
-  for _ in range(calls):
+  def __init__(self, n=2048):
+    self.n, self.times = n, []
+    if n not in self._compiled:
+      a = jnp.ones((n, n), jnp.float32)
+      f = jax.jit(lambda x, y: x @ y).lower(a, a).compile()
+      _block(f(a, a))
+      self._compiled[n] = (f, a)
+
+  def call(self):
+    f, a = self._compiled[self.n]
     t = time.perf_counter()
     _block(f(a, a))
-    times.append(time.perf_counter() - t)
-  return 2 * n**3 / 1e9 / float(np.median(times))
+    self.times.append(time.perf_counter() - t)
+
+  def rate(self):
+    return 2 * self.n**3 / 1e9 / float(np.median(self.times))
 
 
 def compiled_peak_mb(compiled):
@@ -205,11 +214,12 @@ def models_suite(configs=("reference-equivalent", "paper")):
   gd, st = nnx.split(agg)
   vol = jnp.asarray(rng.normal(size=(1, 48, 64, 128, 32)), jnp.float32)
   fwd = lambda st, v: nnx.merge(gd, st)(v)[-1]
-  out.append(time_jitted("3D aggregation L1 (48x64x128x32, 3 HG) fwd", fwd, st, vol, repeat=2,
+  # 5 forward calls (about 2 s each) and 3 of the backward (6-8 s): they carry two targets.
+  out.append(time_jitted("3D aggregation L1 (48x64x128x32, 3 HG) fwd", fwd, st, vol, repeat=5,
                          min_time=0, impl=layers.default_impl(32)))
   bwd = lambda st, v: jax.grad(lambda s, vv: jnp.sum(nnx.merge(gd, s)(vv)[-1]),
                                argnums=(0, 1))(st, v)
-  out.append(time_jitted("3D aggregation L1 fwd+bwd", bwd, st, vol, repeat=2, min_time=0))
+  out.append(time_jitted("3D aggregation L1 fwd+bwd", bwd, st, vol, repeat=3, min_time=0))
   return out
 
 
