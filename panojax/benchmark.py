@@ -24,7 +24,7 @@ class Result:
   gflop: float | None = None      # XLA cost analysis
   peak_mb: float | None = None    # XLA memory analysis: arguments + outputs + temporaries
   extra: dict = dataclasses.field(default_factory=dict)
-  matmul_gflops: float | None = None   # the practical peak, timed between this row's calls
+  matmul_gflops: float | None = None   # the practical peak, timed with this row's calls
   min_ms: float | None = None     # the fastest of the timed calls
   # The process's minor page faults and user + system CPU seconds per timed call: many faults
   # point at the allocator, more CPU for the same work at the machine.
@@ -37,9 +37,9 @@ class Result:
 
   @property
   def pct_of_matmul(self):
-    """Achieved GFLOP/s as a percentage of the matmul rate timed between this row's calls (the
-    machine's speed drifts by up to 2x within minutes, so a rate from another moment of the
-    run would not be comparable)."""
+    """Achieved GFLOP/s as a percentage of the matmul rate timed with this row's calls (see
+    `time_jitted`; the machine's speed drifts by up to 2x within minutes, so a rate from
+    another moment of the run would not be comparable)."""
     if self.gflops is None or not self.matmul_gflops:
       return None
     return 100.0 * self.gflops / self.matmul_gflops
@@ -49,10 +49,15 @@ def _block(x):
   return jax.tree.map(lambda a: a.block_until_ready() if hasattr(a, "block_until_ready") else a, x)
 
 
+_INTERLEAVE_S = 0.25
+
+
 def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, vs_matmul=True, **extra):
   """Compiles `jax.jit(fn)` for `args`, then times it; returns a `Result`. Where `vs_matmul`
-  and XLA counts FLOPs, one matmul call follows each timed call (outside its time and its
-  page-fault and CPU counts), and the row's matmul rate is theirs: the same minutes."""
+  and XLA counts FLOPs, the row gets the matmul rate of its own minutes: one matmul call after
+  each timed call of `_INTERLEAVE_S` or more (outside its time, page faults and CPU seconds),
+  or, for faster rows, 5 calls right after the row (the 2048² matmul's 48 MB would evict the
+  next call's inputs from the caches; for such rows the drift within the row is small)."""
   jitted = jax.jit(fn)
   t0 = time.perf_counter()
   compiled = jitted.lower(*args).compile()
@@ -78,7 +83,10 @@ def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, vs_matmul=Tru
     after = resource.getrusage(resource.RUSAGE_SELF)
     faults += after.ru_minflt - before.ru_minflt
     cpu_s += (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
-    if matmul is not None:
+    if matmul is not None and times[-1] >= _INTERLEAVE_S:
+      matmul.call()
+  if matmul is not None and not matmul.times:
+    for _ in range(5):
       matmul.call()
   return Result(name, 1e3 * float(np.median(times)), compile_s, gflop, peak, extra,
                 matmul.rate() if matmul is not None else None, min_ms=1e3 * min(times),

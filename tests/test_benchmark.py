@@ -23,3 +23,17 @@ def test_rows_carry_the_matmul_rate_of_their_moment():
   row = json.loads(benchmark.to_json([r], {}))["results"][0]
   assert row["pct_of_matmul"] == r.pct_of_matmul and row["min_ms"] == r.min_ms
   assert row["faults_per_call"] == r.faults_per_call
+
+
+def test_slow_rows_time_the_matmul_between_their_calls_fast_rows_after_them(monkeypatch):
+  calls = []
+  real = benchmark._Matmul.call
+  monkeypatch.setattr(benchmark._Matmul, "call", lambda self: (calls.append(1), real(self))[1])
+  a = jnp.ones((64, 64), jnp.float32)
+  monkeypatch.setattr(benchmark, "_INTERLEAVE_S", 0.0)      # every call counts as slow
+  r = benchmark.time_jitted("interleaved", lambda x: x @ x, a, repeat=3, min_time=0)
+  assert len(calls) == 3 and r.matmul_gflops > 0
+  calls.clear()
+  monkeypatch.setattr(benchmark, "_INTERLEAVE_S", 1e9)      # every call counts as fast
+  r = benchmark.time_jitted("after", lambda x: x @ x, a, repeat=3, min_time=0)
+  assert len(calls) == 5 and r.matmul_gflops > 0
