@@ -358,9 +358,9 @@ def _channel_sum(a):
   2142 against 1997 ms (medians of 7 and 9), training step 7.79 against 7.37 s (medians of
   4). Arrays of fewer than 2^18 values keep the one sum: there the reduce-window costs little,
   and the halving adds' fused loops compile longer (the tiny model's train step, all halved,
-  35 against 31 s, means of five; the default tests 16 min 46 s from an empty cache). (Before
-  the row sums, nnx.BatchNorm's reduction of a [12, 128, 256, 16] volume took 52 ms forward +
-  backward, against 16 ms.)"""
+  35 against 31 s, means of five; the default tests from an empty cache 16 min 46 s, and
+  16 min 26 s with the threshold). (Before the row sums, nnx.BatchNorm's reduction of a
+  [12, 128, 256, 16] volume took 52 ms forward + backward, against 16 ms.)"""
   c = a.shape[-1]
   rows = a.reshape(-1, a.shape[-2] * c)
   if a.size >= _HALVING_MIN_SIZE:
