@@ -4,15 +4,74 @@ A checkpoint holds the whole train state (model + optimizer + step, one pytree) 
 iterator's state (JSON), so a resumed run continues exactly. "Best" is by validation AbsRel;
 `best_fn` makes orbax persist each checkpoint's metrics, so "best" survives a restart. Saves
 are asynchronous; `close()` waits for them.
+
+The state is saved packed: one flat array per dtype (item "state") and, as JSON, each leaf's
+path, shape and dtype in order (item "layout"). orbax and tensorstore spend about 1.5 ms of CPU
+per array they write, whatever its size: per save, the tiny model's 670 arrays took 1.1 s
+and the paper model's 1794 arrays 4.8 s, against 0.04 s and 0.6 s packed. Restoring checks the
+layout against the model's and names the first leaf that differs. The state is replicated
+(data parallelism), so every process holds all of it. Checkpoints written before the packing
+(no "layout" item) are restored leaf by leaf as before.
 """
 
+import math
 import pathlib
 
+import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 
 class CheckpointError(RuntimeError):
   """A checkpoint that exists but cannot be restored (corrupt, partial or incompatible)."""
+
+
+def pack(state):
+  """({dtype name: 1-D numpy array}, layout) of a pytree of arrays: the leaves in tree order,
+  flattened and concatenated per dtype (dtypes with no values left out); layout lists
+  [path, shape, dtype name] per leaf."""
+  flat = jax.tree_util.tree_flatten_with_path(state)[0]
+  for path, leaf in flat:
+    if jax.dtypes.issubdtype(getattr(leaf, "dtype", None), jax.dtypes.prng_key):
+      raise TypeError(f"checkpoint: {jax.tree_util.keystr(path)} is a typed PRNG key array; "
+                      "store its jax.random.key_data instead")
+  groups, layout = {}, []
+  for (path, _), value in zip(flat, jax.device_get([leaf for _, leaf in flat]), strict=True):
+    value = np.asarray(value)
+    groups.setdefault(value.dtype.name, []).append(value.ravel())
+    layout.append([jax.tree_util.keystr(path), list(value.shape), value.dtype.name])
+  packed = {k: np.concatenate(v) for k, v in groups.items()}
+  return {k: v for k, v in packed.items() if v.size}, layout   # orbax refuses empty arrays
+
+
+def unpack(packed, layout, abstract_state):
+  """The pytree of `abstract_state` (arrays or ShapeDtypeStructs) from `pack`'s output; raises
+  ValueError naming the first leaf whose path, shape or dtype differs from the layout's."""
+  flat, treedef = jax.tree_util.tree_flatten_with_path(abstract_state)
+  want = [[jax.tree_util.keystr(p), list(x.shape), np.dtype(x.dtype).name] for p, x in flat]
+  for i, (w, have) in enumerate(zip(want, layout, strict=False)):
+    if list(have) != w:
+      raise ValueError(f"leaf {i}: the model has {w[0]} {tuple(w[1])} {w[2]}, the checkpoint "
+                       f"{have[0]} {tuple(have[1])} {have[2]}")
+  if len(want) != len(layout):
+    raise ValueError(f"the model has {len(want)} state arrays, the checkpoint {len(layout)}")
+  need = {}
+  for _, shape, dtype in layout:
+    need[dtype] = need.get(dtype, 0) + math.prod(shape)
+  have = {k: int(np.size(v)) for k, v in packed.items()}
+  if {k: n for k, n in need.items() if n} != {k: n for k, n in have.items() if n}:
+    raise ValueError(f"the packed arrays hold {have} values, the layout {need}")
+  offsets = dict.fromkeys(need, 0)
+  values = []
+  for _, shape, dtype in layout:
+    start, n = offsets[dtype], math.prod(shape)
+    flat_values = packed[dtype] if n else np.zeros((0,), dtype)
+    values.append(np.asarray(flat_values[start: start + n]).reshape(shape))
+    offsets[dtype] = start + n
+  shardings = [getattr(x, "sharding", None) for _, x in flat]
+  leaves = [jax.device_put(v, s) if s is not None else jax.numpy.asarray(v)
+            for v, s in zip(values, shardings, strict=True)]
+  return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 class Checkpoints:
@@ -30,7 +89,7 @@ class Checkpoints:
         best_fn=lambda m: m[metric], best_mode="min",
         enable_async_checkpointing=async_save, create=True)
     self.manager = ocp.CheckpointManager(self.directory, options=options,
-                                         item_names=("state", "data"))
+                                         item_names=("state", "data", "layout"))
 
   def steps(self):
     return list(self.manager.all_steps())
@@ -43,8 +102,12 @@ class Checkpoints:
 
   def save(self, step, state, data_state, *, metrics=None, force=False):
     """Saves if the interval policy (or `force`) says so; returns whether it saved."""
-    args = ocp.args.Composite(state=ocp.args.StandardSave(state),
-                              data=ocp.args.JsonSave(data_state))
+    if not (force or self.manager.should_save(step)):
+      return False
+    packed, layout = pack(state)
+    args = ocp.args.Composite(state=ocp.args.StandardSave(packed),
+                              data=ocp.args.JsonSave(data_state),
+                              layout=ocp.args.JsonSave(layout))
     return self.manager.save(step, args=args, metrics=metrics, force=force)
 
   def restore(self, step, abstract_state):
@@ -52,15 +115,22 @@ class Checkpoints:
     self.manager.wait_until_finished()
     path = self.directory / str(step)
     try:
-      out = self.manager.restore(step, args=ocp.args.Composite(
-          state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore()))
+      if (path / "layout").exists():
+        out = self.manager.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(), data=ocp.args.JsonRestore(),
+            layout=ocp.args.JsonRestore()))
+        state = unpack(out["state"], out["layout"], abstract_state)
+      else:           # written before the packing: one orbax array per leaf
+        out = self.manager.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore()))
+        state = out["state"]
     except Exception as e:  # noqa: BLE001 - orbax raises many types; all mean "unusable"
       others = [s for s in self.steps() if s != step]
       raise CheckpointError(
           f"checkpoint at step {step} ({path}) cannot be restored: {type(e).__name__}: "
           f"{str(e)[:300]}. Other checkpoints: {others or 'none'}. Delete the broken "
           f"folder to resume from an earlier one, or use a new workdir.") from e
-    return out["state"], out["data"]
+    return state, out["data"]
 
   def wait(self):
     self.manager.wait_until_finished()

@@ -1,0 +1,104 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+from panojax import checkpoint
+
+
+def state_tree():
+  rng = np.random.default_rng(0)
+  return {"params": {"w": jnp.asarray(rng.normal(size=(3, 4)), jnp.float32),
+                     "b": jnp.zeros((4,), jnp.float32), "empty": jnp.zeros((0, 2), jnp.float32)},
+          "opt": [jnp.asarray(7, jnp.int32), jnp.asarray(rng.normal(size=(5,)), jnp.float32)],
+          "step": jnp.asarray(12, jnp.uint32), "host": np.arange(3, dtype=np.float32)}
+
+
+def abstract(tree):
+  return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), tree)
+
+
+def assert_same(a, b):
+  assert jax.tree.structure(a) == jax.tree.structure(b)
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+    assert x.shape == y.shape and x.dtype == y.dtype
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_pack_unpack_round_trip():
+  tree = state_tree()
+  packed, layout = checkpoint.pack(tree)
+  assert sorted(packed) == ["float32", "int32", "uint32"]
+  assert packed["float32"].size == 12 + 4 + 0 + 5 + 3
+  only_empty = {"e": jnp.zeros((0,), jnp.int32), "x": jnp.ones((2,), jnp.float32)}
+  packed_e, layout_e = checkpoint.pack(only_empty)
+  assert sorted(packed_e) == ["float32"]
+  assert_same(checkpoint.unpack(packed_e, layout_e, abstract(only_empty)), only_empty)
+  assert [row[0] for row in layout] == [jax.tree_util.keystr(p) for p, _ in
+                                        jax.tree_util.tree_flatten_with_path(tree)[0]]
+  back = checkpoint.unpack(packed, layout, abstract(tree))
+  assert_same(back, tree)
+  assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(back))
+
+
+def test_unpack_names_the_leaf_that_differs():
+  tree = state_tree()
+  packed, layout = checkpoint.pack(tree)
+  other = dict(tree, params=dict(tree["params"], w=jnp.zeros((3, 5), jnp.float32)))
+  with pytest.raises(ValueError, match=r"\['params'\]\['w'\] \(3, 5\) float32.*\(3, 4\)"):
+    checkpoint.unpack(packed, layout, abstract(other))
+  with pytest.raises(ValueError, match="int32.*float32|float32.*int32"):
+    checkpoint.unpack(packed, layout, abstract(dict(tree, opt=[tree["opt"][1], tree["opt"][1]])))
+  fewer = {k: v for k, v in tree.items() if k != "step"}
+  with pytest.raises(ValueError, match="the model has 6 state arrays, the checkpoint 7"):
+    checkpoint.unpack(packed, layout, abstract(fewer))
+  short = dict(packed, float32=packed["float32"][:-1])
+  with pytest.raises(ValueError, match="packed arrays hold"):
+    checkpoint.unpack(short, layout, abstract(tree))
+
+
+def test_pack_rejects_typed_prng_keys():
+  with pytest.raises(TypeError, match=r"\['rng'\] is a typed PRNG key"):
+    checkpoint.pack({"rng": jax.random.key(0)})
+
+
+@pytest.mark.parametrize("async_save", [True, False])
+def test_save_restore_and_the_interval(tmp_path, async_save):
+  tree = state_tree()
+  ck = checkpoint.Checkpoints(tmp_path, save_every=2, async_save=async_save)
+  assert not ck.save(1, tree, {"pos": 1})                 # not on the interval: nothing written
+  assert ck.save(2, tree, {"pos": 2})
+  assert ck.save(3, tree, {"pos": 3}, force=True)
+  ck.wait()
+  assert sorted(ck.steps()) == [2, 3]
+  assert (tmp_path / "2" / "layout").exists()
+  state, data = ck.restore(2, abstract(tree))
+  assert data == {"pos": 2}
+  assert_same(state, tree)
+  ck.close()
+
+
+def test_restore_of_another_model_is_a_checkpoint_error(tmp_path):
+  tree = state_tree()
+  ck = checkpoint.Checkpoints(tmp_path, save_every=1)
+  ck.save(1, tree, {})
+  other = dict(tree, params=dict(tree["params"], b=jnp.zeros((8,), jnp.float32)))
+  with pytest.raises(checkpoint.CheckpointError,
+                     match=r"step 1 .*cannot be restored.*\['params'\]\['b'\] \(8,\)"):
+    ck.restore(1, abstract(other))
+  ck.close()
+
+
+def test_checkpoints_from_before_the_packing_still_restore(tmp_path):
+  tree = state_tree()
+  del tree["params"]["empty"]             # orbax refuses to save empty arrays
+  ck = checkpoint.Checkpoints(tmp_path, save_every=1)
+  ck.manager.save(1, args=ocp.args.Composite(state=ocp.args.StandardSave(tree),
+                                             data=ocp.args.JsonSave({"pos": 5})))
+  ck.wait()
+  assert not (tmp_path / "1" / "layout").exists()
+  state, data = ck.restore(1, abstract(tree))
+  assert data == {"pos": 5}
+  assert_same(state, tree)
+  ck.close()
