@@ -7,11 +7,11 @@ are asynchronous; `close()` waits for them.
 
 The state is saved packed: one flat array per dtype (item "state") and, as JSON, each leaf's
 path, shape and dtype in order (item "layout"). orbax and tensorstore spend about 1.5 ms of CPU
-per array they write, whatever its size: per save, the tiny model's 670 arrays took 1.1 s
-and the paper model's 1794 arrays 4.8 s, against 0.04 s and 0.6 s packed. Restoring checks the
-layout against the model's and names the first leaf that differs. The state is replicated
-(data parallelism), so every process holds all of it. Checkpoints written before the packing
-(no "layout" item) are restored leaf by leaf as before.
+per array they write, whatever its size: per save, the tiny model's 670 arrays took 1.1 s and
+the paper model's 1794 arrays 4.8 s; packed, 0.06 s and 0.33-0.46 s (1.9 s for the first save
+of a process). Restoring checks the layout against the model's and names the first leaf that
+differs. The state is replicated (data parallelism), so every process holds all of it.
+Checkpoints written before the packing (no "layout" item) are restored leaf by leaf as before.
 """
 
 import math
