@@ -223,6 +223,30 @@ def make_eval_step(graphdef, config):
   return jax.jit(eval_step)
 
 
+_JITTED_STEPS = {}    # what the steps compile from (JSON) -> ({coarse_only: step}, eval_step)
+_JITTED_STEPS_KEPT = 4
+
+
+def jitted_steps(graphdef, config):
+  """({coarse_only: train_step}, eval_step) for `config` (`graphdef` from its `create_state`).
+
+  The same functions for every call in this process whose model, optimizer, loss and eval
+  depth range are the same (the steps depend on nothing else; batch shapes are jit's own
+  cache key): a repeated `train` call, as in a notebook or a resume, neither traces the steps
+  nor looks them up in the compilation cache again, about 18 s of a tiny-config call on 2
+  cores. The last few configurations are kept."""
+  key = json.dumps({"model": config.model.to_dict(), "optim": config.optim.to_dict(),
+                    "loss": config.loss.to_dict(),
+                    "eval_range": [config.eval.d_min, config.eval.d_max]},
+                   sort_keys=True, default=repr)
+  if key not in _JITTED_STEPS:
+    while len(_JITTED_STEPS) >= _JITTED_STEPS_KEPT:
+      del _JITTED_STEPS[next(iter(_JITTED_STEPS))]
+    _JITTED_STEPS[key] = ({only: make_train_step(graphdef, config, coarse_only=only)
+                           for only in (False, True)}, make_eval_step(graphdef, config))
+  return _JITTED_STEPS[key]
+
+
 def pad_batch(batch, size):
   """Pads every array of a (last, short) batch to `size` along axis 0; returns (batch, n)."""
   n = len(next(iter(batch.values())))
@@ -311,12 +335,9 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True):
     print(f"init_from: {copied} of {n} state arrays from {tc.init_from} (step {source_step})",
           flush=True)
   state = replicate(state, mesh)
-  steps = {False: make_train_step(graphdef, config, coarse_only=False)}
+  steps, eval_step = jitted_steps(graphdef, config)
   coarse_steps = tc.get("coarse_only_steps", 0) if config.model.mode in ("two_stage",
                                                                          "refine") else 0
-  if coarse_steps:
-    steps[True] = make_train_step(graphdef, config, coarse_only=True)
-  eval_step = make_eval_step(graphdef, config)
   total = tc.num_steps if max_steps is None else min(tc.num_steps, max_steps)
   history, skipped, last_eval = [], 0, {}
   log = (workdir / "metrics.jsonl").open("a")

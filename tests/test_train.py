@@ -66,6 +66,21 @@ def test_resume_continues_exactly(tmp_path):
     np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
 
 
+def test_runs_with_the_same_steps_share_their_jitted_functions():
+  a, b = tiny(6), tiny(30)
+  b.train.checkpoint_every, b.eval.every, b.seed = 2, 3, 5    # the steps do not depend on these
+  graphdef, _ = train.create_state(a)
+  steps_a, eval_a = train.jitted_steps(graphdef, a)
+  steps_b, eval_b = train.jitted_steps(graphdef, b)
+  assert steps_a is steps_b and eval_a is eval_b
+  c = tiny(6)
+  c.optim.lr_coarse *= 2
+  assert train.jitted_steps(graphdef, c)[0][False] is not steps_a[False]
+  d = tiny(6)
+  d.eval.d_max = 5.0
+  assert train.jitted_steps(graphdef, d)[1] is not eval_a
+
+
 @pytest.mark.slow
 def test_corrupt_checkpoint_is_a_clear_error_and_newer_good_one_resumes(tmp_path):
   c = tiny(4)
