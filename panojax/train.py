@@ -233,8 +233,9 @@ def jitted_steps(graphdef, config):
   The same functions for every call in this process whose model, optimizer, loss and eval
   depth range are the same (the steps depend on nothing else; batch shapes are jit's own
   cache key): a repeated `train` call, as in a notebook or a resume, neither traces the steps
-  nor looks them up in the compilation cache again, about 18 s of a tiny-config call on 2
-  cores. The last few configurations are kept."""
+  nor looks them up in the compilation cache again. Three tiny-config runs of 6 steps in one
+  process on 2 cores, compiled programs cached on disk: 27.1 s for the first, 9.4 and 8.1 s
+  for the others. The last few configurations are kept."""
   key = json.dumps({"model": config.model.to_dict(), "optim": config.optim.to_dict(),
                     "loss": config.loss.to_dict(),
                     "eval_range": [config.eval.d_min, config.eval.d_max]},
