@@ -35,8 +35,16 @@ def pack(state):
     if jax.dtypes.issubdtype(getattr(leaf, "dtype", None), jax.dtypes.prng_key):
       raise TypeError(f"checkpoint: {jax.tree_util.keystr(path)} is a typed PRNG key array; "
                       "store its jax.random.key_data instead")
+  local = []
+  for path, leaf in flat:
+    if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
+      if not leaf.is_fully_replicated:
+        raise ValueError(f"checkpoint: {jax.tree_util.keystr(path)} is sharded across "
+                         "processes; the train state is expected replicated")
+      leaf = leaf.addressable_data(0)      # this process's copy
+    local.append(leaf)
   groups, layout = {}, []
-  for (path, _), value in zip(flat, jax.device_get([leaf for _, leaf in flat]), strict=True):
+  for (path, _), value in zip(flat, jax.device_get(local), strict=True):
     value = np.asarray(value)
     groups.setdefault(value.dtype.name, []).append(value.ravel())
     layout.append([jax.tree_util.keystr(path), list(value.shape), value.dtype.name])
