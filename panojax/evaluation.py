@@ -42,7 +42,7 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
   mesh = train.make_mesh()
   state = train.replicate(state, mesh)
   source = sources.make_source(config.data, split)
-  eval_step = train.make_eval_step(graphdef, config)
+  eval_step = train.jitted_steps(graphdef, config)[1]    # the training run's, if in this process
   ds = pipeline.eval_dataset(source, batch_size=bs)
   acc = metrics.Accumulator()
   max_batches = None if max_images is None else -(-max_images // bs)
