@@ -18,6 +18,7 @@ import math
 import pathlib
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -31,12 +32,12 @@ def pack(state):
   flattened and concatenated per dtype (dtypes with no values left out); layout lists
   [path, shape, dtype name] per leaf."""
   flat = jax.tree_util.tree_flatten_with_path(state)[0]
-  for path, leaf in flat:
-    if jax.dtypes.issubdtype(getattr(leaf, "dtype", None), jax.dtypes.prng_key):
-      raise TypeError(f"checkpoint: {jax.tree_util.keystr(path)} is a typed PRNG key array; "
-                      "store its jax.random.key_data instead")
   local = []
   for path, leaf in flat:
+    dtype = getattr(leaf, "dtype", None)
+    if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
+      raise TypeError(f"checkpoint: {jax.tree_util.keystr(path)} is a typed PRNG key array; "
+                      "store its jax.random.key_data instead")
     if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
       if not leaf.is_fully_replicated:
         raise ValueError(f"checkpoint: {jax.tree_util.keystr(path)} is sharded across "
@@ -55,6 +56,7 @@ def pack(state):
 def unpack(packed, layout, abstract_state):
   """The pytree of `abstract_state` (arrays or ShapeDtypeStructs) from `pack`'s output; raises
   ValueError naming the first leaf whose path, shape or dtype differs from the layout's."""
+  packed = {k: np.asarray(v) for k, v in packed.items()}
   flat, treedef = jax.tree_util.tree_flatten_with_path(abstract_state)
   want = [[jax.tree_util.keystr(p), list(x.shape), np.dtype(x.dtype).name] for p, x in flat]
   for i, (w, have) in enumerate(zip(want, layout, strict=False)):
@@ -74,10 +76,10 @@ def unpack(packed, layout, abstract_state):
   for _, shape, dtype in layout:
     start, n = offsets[dtype], math.prod(shape)
     flat_values = packed[dtype] if n else np.zeros((0,), dtype)
-    values.append(np.asarray(flat_values[start: start + n]).reshape(shape))
+    values.append(flat_values[start: start + n].reshape(shape))
     offsets[dtype] = start + n
   shardings = [getattr(x, "sharding", None) for _, x in flat]
-  leaves = [jax.device_put(v, s) if s is not None else jax.numpy.asarray(v)
+  leaves = [jax.device_put(v, s) if s is not None else jnp.asarray(v)
             for v, s in zip(values, shardings, strict=True)]
   return jax.tree_util.tree_unflatten(treedef, leaves)
 
