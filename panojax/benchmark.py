@@ -282,7 +282,8 @@ def time_train_step(step, state, batch, *, repeat):
 
 
 def training_suite():
-  """Training throughput (examples/s) of the quickstart config, and the input pipeline."""
+  """Training throughput (examples/s) of the quickstart config, the input pipeline, and
+  checkpoint saves (the quickstart and the paper models' train states)."""
   import importlib
 
   from panojax import train
@@ -314,6 +315,54 @@ def training_suite():
   out.append(Result("train step quickstart (two-stage, 64x128, batch 4)", ms,
                     extra={"examples_per_s": round(qs.train.batch_size / (ms / 1e3), 2)}))
   out += data_parallel_speedup()
+  paper = importlib.import_module("configs.panodepth_3d60").get_config()
+  out += checkpoint_rows({"quickstart": qs, "paper": paper})
+  return out
+
+
+def checkpoint_rows(configs, repeat=3):
+  """Synchronous saves (median of `repeat`, after one) and a restore of each config's fresh
+  train state as `panojax.checkpoint` writes it (packed), and the saves with one orbax array
+  per leaf (orbax's StandardCheckpointHandler) for comparison."""
+  import pathlib
+  import tempfile
+
+  import orbax.checkpoint as ocp
+
+  from panojax import checkpoint, train
+
+  out = []
+  for name, config in configs.items():
+    _, state = train.create_state(config)
+    leaves = jax.tree.leaves(state)
+    size = {"arrays": len(leaves), "MB": round(sum(np.asarray(x).nbytes for x in leaves) / 1e6,
+                                                 1)}
+    with tempfile.TemporaryDirectory() as d:
+      d = pathlib.Path(d)
+      ck = checkpoint.Checkpoints(d / "packed", save_every=1, async_save=False)
+      times = []
+      for step in range(repeat + 1):
+        t = time.perf_counter()
+        ck.save(step, state, {})
+        times.append(time.perf_counter() - t)
+      t = time.perf_counter()
+      ck.restore(repeat, jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state))
+      restore_s = time.perf_counter() - t
+      ck.close()
+      out.append(Result(f"checkpoint save {name} state, packed", 1e3 * float(np.median(times[1:])),
+                        min_ms=1e3 * min(times[1:]),
+                        extra={**size, "first_save_s": round(times[0], 2),
+                               "restore_s": round(restore_s, 2)}))
+      per_leaf = ocp.Checkpointer(ocp.StandardCheckpointHandler())
+      times = []
+      for i in range(repeat + 1):
+        t = time.perf_counter()
+        per_leaf.save(d / f"per_leaf_{i}", args=ocp.args.StandardSave(state))
+        times.append(time.perf_counter() - t)
+      per_leaf.close()
+      out.append(Result(f"checkpoint save {name} state, one orbax array per leaf",
+                        1e3 * float(np.median(times[1:])), min_ms=1e3 * min(times[1:]),
+                        extra={**size, "first_save_s": round(times[0], 2)}))
   return out
 
 

@@ -37,3 +37,14 @@ def test_slow_rows_time_the_matmul_between_their_calls_fast_rows_after_them(monk
   monkeypatch.setattr(benchmark, "_INTERLEAVE_S", 1e9)      # every call counts as fast
   r = benchmark.time_jitted("after", lambda x: x @ x, a, repeat=3, min_time=0)
   assert len(calls) == 5 and r.matmul_gflops > 0
+
+
+def test_checkpoint_rows_time_packed_and_per_leaf_saves():
+  from configs.tiny import get_config
+
+  rows = benchmark.checkpoint_rows({"tiny": get_config()}, repeat=1)
+  assert [r.name for r in rows] == ["checkpoint save tiny state, packed",
+                                    "checkpoint save tiny state, one orbax array per leaf"]
+  for r in rows:
+    assert r.ms > 0 and r.extra["arrays"] > 100 and r.extra["MB"] > 0
+  assert rows[0].extra["restore_s"] > 0
