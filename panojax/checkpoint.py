@@ -9,9 +9,10 @@ The state is saved packed: one flat array per dtype (item "state") and, as JSON,
 path, shape and dtype in order (item "layout"). orbax and tensorstore spend about 1.5 ms of CPU
 per array they write, whatever its size: per save, the tiny model's 670 arrays took 1.1 s and
 the paper model's 1794 arrays 4.8 s; packed, 0.06 s and 0.33-0.46 s (1.9 s for the first save
-of a process). Restoring checks the layout against the model's and names the first leaf that
-differs. The state is replicated (data parallelism), so every process holds all of it.
-Checkpoints written before the packing (no "layout" item) are restored leaf by leaf as before.
+of a process; `bin/bench.py --suite training` times both forms). Restoring checks the layout
+against the model's and names the first leaf that differs. The state is replicated (data
+parallelism), so every process holds all of it. Checkpoints written before the packing (no
+"layout" item) are restored leaf by leaf as before.
 """
 
 import math
