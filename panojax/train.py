@@ -227,6 +227,11 @@ _JITTED_STEPS = {}    # what the steps compile from (JSON) -> ({coarse_only: ste
 _JITTED_STEPS_KEPT = 4
 
 
+def _json_value(x):
+  """A config value JSON cannot write: arrays in full (numpy's repr elides long ones)."""
+  return np.asarray(x).tolist() if hasattr(x, "__array__") else repr(x)
+
+
 def jitted_steps(graphdef, config):
   """({coarse_only: train_step}, eval_step) for `config` (`graphdef` from its `create_state`).
 
@@ -239,7 +244,7 @@ def jitted_steps(graphdef, config):
   key = json.dumps({"model": config.model.to_dict(), "optim": config.optim.to_dict(),
                     "loss": config.loss.to_dict(),
                     "eval_range": [config.eval.d_min, config.eval.d_max]},
-                   sort_keys=True, default=repr)
+                   sort_keys=True, default=_json_value)
   if key not in _JITTED_STEPS:
     while len(_JITTED_STEPS) >= _JITTED_STEPS_KEPT:
       del _JITTED_STEPS[next(iter(_JITTED_STEPS))]
