@@ -31,15 +31,16 @@ def test_pack_unpack_round_trip():
   packed, layout = checkpoint.pack(tree)
   assert sorted(packed) == ["float32", "int32", "uint32"]
   assert packed["float32"].size == 12 + 4 + 0 + 5 + 3
-  only_empty = {"e": jnp.zeros((0,), jnp.int32), "x": jnp.ones((2,), jnp.float32)}
-  packed_e, layout_e = checkpoint.pack(only_empty)
-  assert sorted(packed_e) == ["float32"]
-  assert_same(checkpoint.unpack(packed_e, layout_e, abstract(only_empty)), only_empty)
   assert [row[0] for row in layout] == [jax.tree_util.keystr(p) for p, _ in
                                         jax.tree_util.tree_flatten_with_path(tree)[0]]
   back = checkpoint.unpack(packed, layout, abstract(tree))
   assert_same(back, tree)
   assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(back))
+  # A dtype with only empty leaves has no packed array (orbax refuses empty ones).
+  only_empty = {"e": jnp.zeros((0,), jnp.int32), "x": jnp.ones((2,), jnp.float32)}
+  packed_e, layout_e = checkpoint.pack(only_empty)
+  assert sorted(packed_e) == ["float32"]
+  assert_same(checkpoint.unpack(packed_e, layout_e, abstract(only_empty)), only_empty)
 
 
 def test_unpack_names_the_leaf_that_differs():
