@@ -28,6 +28,7 @@ flags.DEFINE_boolean("resume", None, "resume from the workdir's latest checkpoin
 
 def main(argv):
   del argv
+  import jax
   from absl import logging
 
   from panojax import train
@@ -41,8 +42,9 @@ def main(argv):
     name = pathlib.Path(flags.FLAGS["config"].config_filename.split(":")[0]).stem
     workdir = str(_ROOT / "runs" / name)
   result = train.train(config, workdir, resume=flags.FLAGS.resume)
-  print((pathlib.Path(workdir) / "summary.md").read_text())
-  print(f"workdir: {workdir}")
+  if jax.process_index() == 0:      # process 0 writes the run's files
+    print((pathlib.Path(workdir) / "summary.md").read_text())
+    print(f"workdir: {workdir}")
   return 0 if result.final_eval else 1
 
 

@@ -262,9 +262,24 @@ def pad_batch(batch, size):
   return {k: pad(np.asarray(v)) for k, v in batch.items()}, n
 
 
+def process_rows(x):
+  """This process's rows of a global array sharded on axis 0 over the `data` axis (what it fed
+  `shard_batch`), as numpy; the whole array when one process holds all of it."""
+  if x.is_fully_addressable:
+    return np.asarray(x)
+  shards = {}
+  for shard in x.addressable_shards:    # replicas of a slice are the same rows: keep one
+    shards.setdefault(shard.index[0].indices(x.shape[0])[:2], shard.data)
+  return np.concatenate([np.asarray(shards[k]) for k in sorted(shards)])
+
+
 def evaluate(eval_step, state, source_ds, mesh, batch_size, *, max_batches=None,
              keep_first=False):
-  """Runs one pass; returns (averaged metrics, first batch's outputs and inputs or None)."""
+  """Runs one pass; returns (averaged metrics, first batch's outputs and inputs or None).
+
+  With several processes each one feeds the whole of `source_ds` as its part of the global
+  batch and reads back its own rows: every process evaluates every image (an evaluation is a
+  small part of a run) and gets the same metrics, with no gather."""
   acc = metrics.Accumulator()
   first = None
   for i, batch in enumerate(source_ds):
@@ -273,9 +288,10 @@ def evaluate(eval_step, state, source_ds, mesh, batch_size, *, max_batches=None,
     batch = {k: v for k, v in batch.items() if k in ("rgb", "depth", "mask", "views")}
     padded, n = pad_batch(batch, batch_size)
     out, per_image = eval_step(state, shard_batch(padded, mesh))
-    acc.add({k: np.asarray(v)[:n] for k, v in per_image.items()})
+    acc.add({k: process_rows(v)[:n] for k, v in per_image.items()})
     if keep_first and first is None:
-      first = ({k: np.asarray(v)[:n] for k, v in out.items()}, {k: v[:n] for k, v in batch.items()})
+      first = ({k: process_rows(v)[:n] for k, v in out.items()},
+               {k: v[:n] for k, v in batch.items()})
   return acc.result(), first
 
 
@@ -306,14 +322,15 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True):
 
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
-  (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
+  proc, nproc = jax.process_index(), jax.process_count()
+  if proc == 0:       # the files of the run are process 0's; checkpoints are orbax's
+    (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
   mesh = make_mesh()
   n_dev = jax.device_count()
   tc = config.train
   if tc.batch_size % n_dev:
     raise ValueError(f"train.batch_size {tc.batch_size} must be divisible by the "
                      f"{n_dev} devices")
-  proc, nproc = jax.process_index(), jax.process_count()
   local_batch = tc.batch_size // nproc
   train_src = sources.make_source(config.data, "train")
   val_src = sources.make_source(config.data, "val")
@@ -346,7 +363,7 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True):
                                                                          "refine") else 0
   total = tc.num_steps if max_steps is None else min(tc.num_steps, max_steps)
   history, skipped, last_eval = [], 0, {}
-  log = (workdir / "metrics.jsonl").open("a")
+  log = (workdir / "metrics.jsonl").open("a") if proc == 0 else open(os.devnull, "w")  # noqa: SIM115
 
   def run_eval(step):
     ds = pipeline.eval_dataset(val_src, batch_size=config.eval.batch_size)
@@ -409,7 +426,8 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True):
     log.close()
   if not last_eval and start >= total:
     last_eval = run_eval(total)
-  write_summary(workdir, config, last_eval, history, skipped)
+  if proc == 0:
+    write_summary(workdir, config, last_eval, history, skipped)
   return RunResult(total, last_eval, history, workdir, skipped)
 
 

@@ -162,6 +162,38 @@ def test_two_devices_equal_one_device():
   assert float(vals["PARAM_DIFF"]) <= 2 * 5e-4 + 1e-6
 
 
+@pytest.mark.slow
+def test_two_processes_train_stop_and_resume(tmp_path):
+  import socket
+
+  with socket.socket() as s:
+    s.bind(("localhost", 0))
+    port = str(s.getsockname()[1])
+  wd = tmp_path / "run"
+  procs = [subprocess.Popen([sys.executable, "tests/two_processes_train.py", str(i), port,
+                             str(wd)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+           for i in range(2)]
+  try:
+    outs = [p.communicate(timeout=900) for p in procs]
+  finally:
+    for p in procs:
+      p.kill()
+  for p, (_, err) in zip(procs, outs, strict=True):
+    assert p.returncode == 0, err[-3000:]
+  res = [json.loads(out.strip().splitlines()[-1]) for out, _ in outs]
+  assert [r["devices"] for r in res] == [2, 2]
+  assert [r["steps"] for r in res] == [[2, 4], [2, 4]]       # resumed at 2 on both
+  # Both processes evaluated every validation image and agree.
+  assert res[0]["abs_rel"] == res[1]["abs_rel"] and np.isfinite(res[0]["abs_rel"])
+  assert res[0]["num_images"] == res[1]["num_images"] == 4
+  # The run's files are written once (by process 0), not once per process.
+  records = [json.loads(line) for line in (wd / "metrics.jsonl").open()]
+  assert [(r["kind"], r["step"]) for r in records] == [("train", 2), ("eval", 2), ("train", 4),
+                                                        ("eval", 4)]
+  assert (wd / "summary.md").exists() and sorted(
+      int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit()) == [2, 4]
+
+
 def test_first_stage_leaves_the_stereo_optimizer_untouched():
   """The coarse-alone stage must not advance the stereo group's Adam count, moments or
   schedule, so the second stage starts it fresh; the coarse group does advance. (The
