@@ -54,9 +54,9 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
     batch = {k: v for k, v in batch.items() if k in ("rgb", "depth", "mask", "views")}
     padded, n = train.pad_batch(batch, bs)
     outputs, per_image = eval_step(state, train.shard_batch(padded, mesh))
-    acc.add({k: np.asarray(v)[:n] for k, v in per_image.items()})
+    acc.add({k: train.process_rows(v)[:n] for k, v in per_image.items()})
     if save_predictions:
-      outputs = jax.tree.map(np.asarray, outputs)
+      outputs = jax.tree.map(train.process_rows, outputs)
       for i in range(n):
         np.save(pred_dir / f"{count + i:05d}_depth.npy", outputs["depth"][i])
         single_in = {k: v[i:i + 1] for k, v in batch.items()}
