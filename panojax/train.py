@@ -363,7 +363,7 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True):
                                                                          "refine") else 0
   total = tc.num_steps if max_steps is None else min(tc.num_steps, max_steps)
   history, skipped, last_eval = [], 0, {}
-  log = (workdir / "metrics.jsonl").open("a") if proc == 0 else open(os.devnull, "w")  # noqa: SIM115
+  log = (workdir / "metrics.jsonl").open("a") if proc == 0 else open(os.devnull, "w")
 
   def run_eval(step):
     ds = pipeline.eval_dataset(val_src, batch_size=config.eval.batch_size)
