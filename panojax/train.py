@@ -10,7 +10,8 @@ Data parallelism: a `jax.sharding.Mesh` with a `data` axis over all devices; the
 sharded on it, the state replicated, so jit inserts the gradient all-reduce and BatchNorm sees
 the global batch. With several processes (`jax.distributed.initialize()` is called when the
 environment names a cluster), each host reads its own shard of the data and the global batch is
-assembled from the local ones.
+assembled from the local ones; every host evaluates the whole validation split, and process 0
+writes the run's files (config.json, metrics.jsonl, samples/, summary.md).
 """
 
 import dataclasses
