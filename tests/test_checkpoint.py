@@ -5,6 +5,7 @@ import orbax.checkpoint as ocp
 import pytest
 
 from panojax import checkpoint
+from tests import two_processes
 
 
 def state_tree():
@@ -106,26 +107,8 @@ def test_checkpoints_from_before_the_packing_still_restore(tmp_path):
 
 
 def test_two_processes_save_and_restore_a_replicated_state(tmp_path):
-  import json
-  import socket
-  import subprocess
-  import sys
-
-  with socket.socket() as s:
-    s.bind(("localhost", 0))
-    port = str(s.getsockname()[1])
-  cmd = [sys.executable, "tests/two_processes_checkpoint.py"]
-  procs = [subprocess.Popen(cmd + [str(i), port, str(tmp_path / "ck")], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True) for i in range(2)]
-  try:
-    outs = [p.communicate(timeout=300) for p in procs]
-  finally:
-    for p in procs:
-      p.kill()
-  for p, (_, err) in zip(procs, outs, strict=True):
-    assert p.returncode == 0, err[-3000:]
-  for i, (out, _) in enumerate(outs):
-    res = json.loads(out.strip().splitlines()[-1])
+  results = two_processes.run("tests/two_processes_checkpoint.py", tmp_path / "ck", timeout=300)
+  for i, res in enumerate(results):
     assert res["process"] == i and not res["fully_addressable"]   # the multi-process path
     assert res["w"] == [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]] and res["count"] == 3
     assert res["data"] == {"position": 7}

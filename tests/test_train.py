@@ -10,6 +10,7 @@ import pytest
 from configs.tiny import get_config
 from panojax import checkpoint, train
 from panojax.data import sources
+from tests import two_processes
 
 
 def tiny(num_steps=6, mode="two_stage"):
@@ -164,23 +165,8 @@ def test_two_devices_equal_one_device():
 
 @pytest.mark.slow
 def test_two_processes_train_stop_and_resume(tmp_path):
-  import socket
-
-  with socket.socket() as s:
-    s.bind(("localhost", 0))
-    port = str(s.getsockname()[1])
   wd = tmp_path / "run"
-  procs = [subprocess.Popen([sys.executable, "tests/two_processes_train.py", str(i), port,
-                             str(wd)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-           for i in range(2)]
-  try:
-    outs = [p.communicate(timeout=900) for p in procs]
-  finally:
-    for p in procs:
-      p.kill()
-  for p, (_, err) in zip(procs, outs, strict=True):
-    assert p.returncode == 0, err[-3000:]
-  res = [json.loads(out.strip().splitlines()[-1]) for out, _ in outs]
+  res = two_processes.run("tests/two_processes_train.py", wd, timeout=900)
   assert [r["devices"] for r in res] == [2, 2]
   assert [r["steps"] for r in res] == [[2, 4], [2, 4]]       # resumed at 2 on both
   # Both processes evaluated every validation image and agree.

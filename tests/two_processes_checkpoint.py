@@ -10,12 +10,12 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from tests import two_processes  # noqa: E402
+
+pid, (directory,) = two_processes.join()
+directory = pathlib.Path(directory)
+
 import jax  # noqa: E402
-
-jax.config.update("jax_cpu_collectives_implementation", "gloo")
-pid, port, directory = int(sys.argv[1]), sys.argv[2], pathlib.Path(sys.argv[3])
-jax.distributed.initialize(f"localhost:{port}", num_processes=2, process_id=pid)
-
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 

@@ -9,11 +9,11 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import jax  # noqa: E402
+from tests import two_processes  # noqa: E402
 
-jax.config.update("jax_cpu_collectives_implementation", "gloo")
-pid, port, workdir = int(sys.argv[1]), sys.argv[2], sys.argv[3]
-jax.distributed.initialize(f"localhost:{port}", num_processes=2, process_id=pid)
+pid, (workdir,) = two_processes.join()
+
+import jax  # noqa: E402
 
 from configs.tiny import get_config  # noqa: E402
 from panojax import train  # noqa: E402

@@ -1,0 +1,37 @@
+"""A 2-process CPU cluster (gloo collectives) for the multi-process tests: `run` starts a script
+as both processes and returns what each printed; the script calls `join` first."""
+
+import json
+import socket
+import subprocess
+import sys
+
+
+def run(script, *args, timeout):
+  """Runs `python script PROCESS_ID PORT *args` as processes 0 and 1 of one cluster; returns
+  the JSON object each printed on its last line (fails the test on a non-zero exit)."""
+  with socket.socket() as s:
+    s.bind(("localhost", 0))
+    port = str(s.getsockname()[1])
+  procs = [subprocess.Popen([sys.executable, str(script), str(i), port, *map(str, args)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+           for i in range(2)]
+  try:
+    outs = [p.communicate(timeout=timeout) for p in procs]
+  finally:
+    for p in procs:
+      p.kill()
+  for p, (_, err) in zip(procs, outs, strict=True):
+    assert p.returncode == 0, err[-3000:]
+  return [json.loads(out.strip().splitlines()[-1]) for out, _ in outs]
+
+
+def join():
+  """In the script: joins the cluster named by argv (PROCESS_ID PORT ...); returns
+  (process id, the remaining arguments)."""
+  import jax
+
+  jax.config.update("jax_cpu_collectives_implementation", "gloo")
+  pid, port = int(sys.argv[1]), sys.argv[2]
+  jax.distributed.initialize(f"localhost:{port}", num_processes=2, process_id=pid)
+  return pid, sys.argv[3:]
