@@ -324,46 +324,49 @@ def checkpoint_rows(configs, repeat=3):
   """Synchronous saves (median of `repeat`, after one) and a restore of each config's fresh
   train state as `panojax.checkpoint` writes it (packed), and the saves with one orbax array
   per leaf (orbax's StandardCheckpointHandler) for comparison."""
+  from panojax import train
+
+  return [r for name, config in configs.items()
+          for r in _checkpoint_rows(name, train.create_state(config)[1], repeat)]
+
+
+def _checkpoint_rows(name, state, repeat):
   import pathlib
   import tempfile
 
   import orbax.checkpoint as ocp
 
-  from panojax import checkpoint, train
+  from panojax import checkpoint
 
-  out = []
-  for name, config in configs.items():
-    _, state = train.create_state(config)
-    leaves = jax.tree.leaves(state)
-    size = {"arrays": len(leaves), "MB": round(sum(np.asarray(x).nbytes for x in leaves) / 1e6,
-                                                 1)}
-    with tempfile.TemporaryDirectory() as d:
-      d = pathlib.Path(d)
-      ck = checkpoint.Checkpoints(d / "packed", save_every=1, async_save=False)
-      times = []
-      for step in range(repeat + 1):
-        t = time.perf_counter()
-        ck.save(step, state, {})
-        times.append(time.perf_counter() - t)
+  def timed(save):          # seconds of each of the repeat + 1 calls save(i)
+    times = []
+    for i in range(repeat + 1):
       t = time.perf_counter()
-      ck.restore(repeat, jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state))
-      restore_s = time.perf_counter() - t
-      ck.close()
-      out.append(Result(f"checkpoint save {name} state, packed", 1e3 * float(np.median(times[1:])),
-                        min_ms=1e3 * min(times[1:]),
-                        extra={**size, "first_save_s": round(times[0], 2),
-                               "restore_s": round(restore_s, 2)}))
-      per_leaf = ocp.Checkpointer(ocp.StandardCheckpointHandler())
-      times = []
-      for i in range(repeat + 1):
-        t = time.perf_counter()
-        per_leaf.save(d / f"per_leaf_{i}", args=ocp.args.StandardSave(state))
-        times.append(time.perf_counter() - t)
-      per_leaf.close()
-      out.append(Result(f"checkpoint save {name} state, one orbax array per leaf",
-                        1e3 * float(np.median(times[1:])), min_ms=1e3 * min(times[1:]),
-                        extra={**size, "first_save_s": round(times[0], 2)}))
-  return out
+      save(i)
+      times.append(time.perf_counter() - t)
+    return times
+
+  leaves = jax.tree.leaves(state)
+  size = {"arrays": len(leaves), "MB": round(sum(np.asarray(x).nbytes for x in leaves) / 1e6, 1)}
+
+  def row(label, times, **extra):   # the median and fastest after the first call
+    return Result(label, 1e3 * float(np.median(times[1:])), min_ms=1e3 * min(times[1:]),
+                  extra={**size, "first_save_s": round(times[0], 2), **extra})
+
+  with tempfile.TemporaryDirectory() as d:
+    d = pathlib.Path(d)
+    ck = checkpoint.Checkpoints(d / "packed", save_every=1, async_save=False)
+    packed = timed(lambda i: ck.save(i, state, {}))
+    t = time.perf_counter()
+    ck.restore(repeat, jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state))
+    restore_s = time.perf_counter() - t
+    ck.close()
+    per_leaf = ocp.Checkpointer(ocp.StandardCheckpointHandler())
+    orbax_times = timed(lambda i: per_leaf.save(d / f"per_leaf_{i}",
+                                                args=ocp.args.StandardSave(state)))
+    per_leaf.close()
+  return [row(f"checkpoint save {name} state, packed", packed, restore_s=round(restore_s, 2)),
+          row(f"checkpoint save {name} state, one orbax array per leaf", orbax_times)]
 
 
 def data_parallel_speedup(devices=2):
