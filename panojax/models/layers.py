@@ -30,6 +30,7 @@ import numpy as np
 from flax import nnx
 
 from panojax import xla_defaults
+from panojax.models import winograd
 
 
 def he_normal(key, shape, dtype=jnp.float32):
@@ -113,12 +114,19 @@ def conv2d(x, kernel, *, stride=1, dilation=1):
   against 6.4 ms by space-to-depth). Without those defaults: 62 against 109, 2.9 against 12.6
   and 3.2 against 14.1 ms. On CPU a one-channel output at stride 1 (the CoordNet's 7x7 head,
   18 -> 1 at 256x512) is `conv3d_tap_outputs` of a one-slice volume: forward 8.9 against
-  20.8 ms (159 ms without the defaults), its VJP 11.1 against 29.6 ms."""
+  20.8 ms (159 ms without the defaults), its VJP 11.1 against 29.6 ms. On CPU with those
+  defaults a 3x3 stride-1 convolution from 128 x 128 channels (dilation 1 or 2) is Winograd's
+  F(4x4, 3x3) (`winograd`; `PANOJAX_WINOGRAD=0` turns it off): PSMNet's feature extractor on
+  2 views at 256x512, interleaved in one process, forward 1463 against 1290 ms, forward +
+  backward 4.41 against 3.98 s (medians)."""
   on_cpu = jax.default_backend() == "cpu"
   if on_cpu and kernel.shape[:2] == (1, 1):
     return matmul_channels(x[:, ::stride, ::stride], kernel[0, 0])
   if on_cpu and kernel.shape[-1] == 1 and stride == 1 and dilation == 1:
     return conv3d_tap_outputs(x[:, None], kernel[None])[:, 0]
+  if (on_cpu and xla_defaults.ynn_requested()
+      and winograd.applies(x.shape, kernel.shape, stride, dilation)):
+    return winograd.conv2d(x, kernel) if dilation == 1 else winograd.conv2d_dilated2(x, kernel)
   if on_cpu and stride == 2 and dilation == 1 and xla_defaults.ynn_requested():
     return conv2d_stride2_s2d(x, kernel)
   return jax.lax.conv_general_dilated(x, kernel, (stride, stride), "VALID",
