@@ -86,20 +86,35 @@ def test_winograd_rejects_other_kernels_and_small_images():
 
 
 def _uses_winograd(fn, *args):
-  jaxpr = str(jax.make_jaxpr(fn)(*args))
-  return "custom_vjp_call" in jaxpr      # winograd.conv2d; no other conv2d form has one
+  return "custom_vjp_call" in str(jax.make_jaxpr(fn)(*args))   # no other conv2d form has one
+
+
+@pytest.mark.parametrize("x_shape,kernel_shape,stride,dilation,expected", [
+    ((2, 66, 130, 128), (3, 3, 128, 128), 1, 1, True),     # PSMNet's layer3 on two views
+    ((2, 68, 132, 128), (3, 3, 128, 128), 1, 2, True),     # layer4
+    ((2, 66, 130, 320), (3, 3, 320, 128), 1, 1, True),     # last
+    ((1, 66, 130, 128), (3, 3, 128, 128), 1, 1, False),    # one image: 512 tiles
+    ((2, 66, 130, 64), (3, 3, 64, 64), 1, 1, False),       # layer2: 64 x 64 channels
+    ((2, 66, 130, 128), (3, 3, 128, 128), 2, 1, False),
+    ((2, 70, 134, 128), (3, 3, 128, 128), 1, 3, False),
+    ((2, 66, 130, 128), (5, 5, 128, 128), 1, 1, False)])
+def test_winograd_applies_to_wide_3x3_convolutions_of_enough_tiles(monkeypatch, x_shape,
+                                                                    kernel_shape, stride,
+                                                                    dilation, expected):
+  assert winograd.applies(x_shape, kernel_shape, stride, dilation) == expected
+  monkeypatch.setenv("PANOJAX_WINOGRAD", "0")
+  assert not winograd.applies(x_shape, kernel_shape, stride, dilation)
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU dispatch")
-@pytest.mark.parametrize("cin,cout,dilation,expected", [
-    (128, 128, 1, True), (128, 128, 2, True), (64, 64, 1, False), (128, 128, 3, False)])
-def test_conv2d_takes_winograd_from_128_x_128_channels(monkeypatch, cin, cout, dilation,
-                                                      expected):
+@pytest.mark.parametrize("dilation", [1, 2])
+def test_conv2d_dispatches_to_winograd_and_equals_the_reference(monkeypatch, dilation):
   monkeypatch.setattr(layers.xla_defaults, "ynn_requested", lambda environ=None: True)
-  x = jnp.asarray(RNG.normal(size=(1, 20, 24, cin)), jnp.float32)
-  k = jnp.asarray(RNG.normal(size=(3, 3, cin, cout)) / np.sqrt(9 * cin), jnp.float32)
+  monkeypatch.setattr(winograd, "MIN_TILES", 1)        # a small image
+  x = jnp.asarray(RNG.normal(size=(1, 20, 24, 128)), jnp.float32)
+  k = jnp.asarray(RNG.normal(size=(3, 3, 128, 128)) / np.sqrt(9 * 128), jnp.float32)
   conv = lambda a, b: layers.conv2d(a, b, dilation=dilation)
-  assert _uses_winograd(conv, x, k) == expected
+  assert _uses_winograd(conv, x, k)
   ref = _conv_ref(x, k, dilation)
   np.testing.assert_allclose(jax.jit(conv)(x, k), ref, rtol=0, atol=1e-5 * np.abs(ref).max())
   monkeypatch.setenv("PANOJAX_WINOGRAD", "0")     # read at trace time: a new function

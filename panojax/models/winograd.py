@@ -13,7 +13,11 @@ tests/test_winograd.py). The interpolation points 0, 1, -1, 2, -1/2 (and infinit
 On this 2-core CPU (XLA:CPU with YNNPACK's dots, Eigen's convolutions) it is faster from
 128 x 128 channels: at 2x64x128, 128 -> 128, forward 43.2 against 28.3 ms (medians of 15,
 interleaved); 64 -> 64 it is slower (12.5 against 15.0 ms): the small matmuls run at about half
-the rate of a large one. `layers.conv2d` uses it where Cin * Cout >= `MIN_CHANNEL_PRODUCT`.
+the rate of a large one, and at one 64x128 image, 128 -> 128, it was no faster (24.3 against
+26.0 ms; two images 42.2 against 32.8 ms). `layers.conv2d` uses it where Cin * Cout >=
+`MIN_CHANNEL_PRODUCT` and there are at least `MIN_TILES` output tiles (two 64x128 images): in
+the default models, PSMNet's 128-channel layers (`layer3`, `layer4`, `last`) on the M + 1
+views.
 
 The gradient is a custom VJP: the input gradient is the same Winograd convolution of the padded
 cotangent with the flipped, transposed kernel; the kernel gradient is XLA's (a transform of it
@@ -27,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 MIN_CHANNEL_PRODUCT = 128 * 128
+MIN_TILES = 1024
 POINTS = (0.0, 1.0, -1.0, 2.0, -0.5)    # the finite interpolation points (and infinity)
 OUT, TAPS = 4, 3                        # F(OUT, TAPS); tiles of OUT + TAPS - 1 = 6
 _DN2 = ("NHWC", "HWIO", "NHWC")
@@ -148,8 +153,11 @@ def conv2d_dilated2(x, kernel):
 
 
 def applies(x_shape, kernel_shape, stride, dilation):
-  """Whether `layers.conv2d` takes the Winograd form for these shapes (see the docstring)."""
+  """Whether `layers.conv2d` takes the Winograd form for a VALID convolution of x_shape
+  [B, H, W, Cin] with kernel_shape [kh, kw, Cin, Cout] (see the module docstring)."""
+  b, h, w, _ = x_shape
   kh, kw, cin, cout = kernel_shape
+  oh, ow = h - 2 * dilation, w - 2 * dilation
   return (enabled() and stride == 1 and dilation in (1, 2) and (kh, kw) == (TAPS, TAPS)
-          and cin * cout >= MIN_CHANNEL_PRODUCT
-          and min(x_shape[1:3]) >= 2 * dilation + 2 * OUT)
+          and cin * cout >= MIN_CHANNEL_PRODUCT and min(oh, ow) >= 2 * OUT
+          and b * -(-oh // OUT) * -(-ow // OUT) >= MIN_TILES)
