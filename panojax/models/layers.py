@@ -18,7 +18,10 @@ All equal the plain `lax.conv_general_dilated` form (tests check values and grad
 GPU/TPU the plain form is used. PSMNet's SPP pools by reshape and mean (`avg_pool`). On CPU a
 1x1 convolution, and the matmuls of the tap outputs and im2col forms, run as 2D matmuls of the
 flattened pixels (`matmul_channels`): XLA:CPU's kernel gradient of a convolution, or of a
-dot_general over the volume's axes, copies its operands to a transposed layout first.
+dot_general over the volume's axes, copies its operands to a transposed layout first. On CPU
+the 3x3 stride-1 convolutions from 128 x 128 channels (PSMNet's wide layers) are Winograd's
+F(4x4, 3x3) (`winograd`): fewer multiplies, ten times the float32 rounding error of the direct
+form, exact in exact arithmetic.
 """
 
 import functools
@@ -117,8 +120,8 @@ def conv2d(x, kernel, *, stride=1, dilation=1):
   20.8 ms (159 ms without the defaults), its VJP 11.1 against 29.6 ms. On CPU with those
   defaults a 3x3 stride-1 convolution from 128 x 128 channels (dilation 1 or 2) is Winograd's
   F(4x4, 3x3) (`winograd`; `PANOJAX_WINOGRAD=0` turns it off): PSMNet's feature extractor on
-  2 views at 256x512, interleaved in one process, forward 1463 against 1290 ms, forward +
-  backward 4.41 against 3.98 s (medians)."""
+  2 views at 256x512, interleaved in one process, forward 1541 against 1417 ms, forward +
+  backward 3.83 against 3.49 s (medians)."""
   on_cpu = jax.default_backend() == "cpu"
   if on_cpu and kernel.shape[:2] == (1, 1):
     return matmul_channels(x[:, ::stride, ::stride], kernel[0, 0])

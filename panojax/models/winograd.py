@@ -11,10 +11,10 @@ tests/test_winograd.py). The interpolation points 0, 1, -1, 2, -1/2 (and infinit
 2.4x less error than Lavin's 0, +-1, +-2 (6.0-8.5e-6 on the same inputs).
 
 On this 2-core CPU (XLA:CPU with YNNPACK's dots, Eigen's convolutions) it is faster from
-128 x 128 channels: at 2x64x128, 128 -> 128, forward 43.2 against 28.3 ms (medians of 15,
-interleaved); 64 -> 64 it is slower (12.5 against 15.0 ms): the small matmuls run at about half
-the rate of a large one, and at one 64x128 image, 128 -> 128, it was no faster (24.3 against
-26.0 ms; two images 42.2 against 32.8 ms). `layers.conv2d` uses it where Cin * Cout >=
+128 x 128 channels: at 2x64x128, 128 -> 128, forward 42.2 against 32.8 ms (medians of 15,
+interleaved); 64 -> 64 it is slower (12.4-14.3 against 14.2-17.2 ms): the small matmuls run at
+about half the rate of a large one, and at one 64x128 image, 128 -> 128, it was no faster (24.3
+against 26.0 ms). `layers.conv2d` uses it where Cin * Cout >=
 `MIN_CHANNEL_PRODUCT` and there are at least `MIN_TILES` output tiles (two 64x128 images): in
 the default models, PSMNet's 128-channel layers (`layer3`, `layer4`, `last`) on the M + 1
 views.
