@@ -127,10 +127,10 @@ def conv2d(x, kernel, *, stride=1, dilation=1):
     return matmul_channels(x[:, ::stride, ::stride], kernel[0, 0])
   if on_cpu and kernel.shape[-1] == 1 and stride == 1 and dilation == 1:
     return conv3d_tap_outputs(x[:, None], kernel[None])[:, 0]
-  if (on_cpu and xla_defaults.ynn_requested()
-      and winograd.applies(x.shape, kernel.shape, stride, dilation)):
+  eigen_convs = on_cpu and xla_defaults.ynn_requested()     # panojax's XLA:CPU defaults
+  if eigen_convs and winograd.applies(x.shape, kernel.shape, stride, dilation):
     return winograd.conv2d(x, kernel) if dilation == 1 else winograd.conv2d_dilated2(x, kernel)
-  if on_cpu and stride == 2 and dilation == 1 and xla_defaults.ynn_requested():
+  if eigen_convs and stride == 2 and dilation == 1:
     return conv2d_stride2_s2d(x, kernel)
   return jax.lax.conv_general_dilated(x, kernel, (stride, stride), "VALID",
                                       rhs_dilation=(dilation, dilation),
