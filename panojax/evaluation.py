@@ -1,10 +1,8 @@
 """Evaluation of a trained workdir on any split / dataset, and simple baselines."""
 
-import itertools
 import json
 import pathlib
 
-import jax
 import numpy as np
 
 from panojax import io, metrics, run, train, viz
@@ -43,23 +41,19 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
   state = train.replicate(state, mesh)
   source = sources.make_source(config.data, split)
   eval_step = train.jitted_steps(graphdef, config)[1]    # the training run's, if in this process
-  ds = pipeline.eval_dataset(source, batch_size=bs)
+  ds = pipeline.eval_dataset(source, batch_size=bs, max_images=max_images)
   acc = metrics.Accumulator()
-  max_batches = None if max_images is None else -(-max_images // bs)
   pred_dir = out / "predictions"
   if save_predictions:
     pred_dir.mkdir(parents=True, exist_ok=True)
   count = 0
-  for batch in itertools.islice(ds, max_batches):
-    batch = {k: v for k, v in batch.items() if k in ("rgb", "depth", "mask", "views")}
-    padded, n = train.pad_batch(batch, bs)
-    outputs, per_image = eval_step(state, train.shard_batch(padded, mesh))
-    acc.add({k: train.process_rows(v)[:n] for k, v in per_image.items()})
+  for inputs, outputs, per_image in train.eval_batches(eval_step, state, ds, mesh, bs):
+    acc.add(per_image)
+    n = len(outputs["depth"])
     if save_predictions:
-      outputs = jax.tree.map(train.process_rows, outputs)
       for i in range(n):
         np.save(pred_dir / f"{count + i:05d}_depth.npy", outputs["depth"][i])
-        single_in = {k: v[i:i + 1] for k, v in batch.items()}
+        single_in = {k: v[i:i + 1] for k, v in inputs.items()}
         single_out = {k: v[i:i + 1] for k, v in outputs.items()}
         io.write_image(pred_dir / f"{count + i:05d}_panel.png",
                        viz.training_panel(single_in, single_out, d_max=config.model.d_max))

@@ -15,6 +15,7 @@ writes the run's files (config.json, metrics.jsonl, samples/, summary.md).
 """
 
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -274,25 +275,40 @@ def process_rows(x):
   return np.concatenate([np.asarray(shards[k]) for k in sorted(shards)])
 
 
-def evaluate(eval_step, state, source_ds, mesh, batch_size, *, max_batches=None,
-             keep_first=False):
-  """Runs one pass; returns (averaged metrics, first batch's outputs and inputs or None).
+MODEL_INPUTS = ("rgb", "depth", "mask", "views")
+
+
+def model_inputs(batch):
+  """The arrays of a loader batch that the steps take (the loader adds others, e.g. names)."""
+  return {k: v for k, v in batch.items() if k in MODEL_INPUTS}
+
+
+def eval_batches(eval_step, state, source_ds, mesh, batch_size, *, max_batches=None):
+  """Runs `eval_step` over `source_ds`; yields (inputs, outputs, per_image) of each batch as
+  numpy, this process's rows, a short last batch padded for the step and cut back after it.
 
   With several processes each one feeds the whole of `source_ds` as its part of the global
   batch and reads back its own rows: every process evaluates every image (an evaluation is a
   small part of a run) and gets the same metrics, with no gather."""
+  for batch in itertools.islice(source_ds, max_batches):
+    inputs = model_inputs(batch)
+    padded, n = pad_batch(inputs, batch_size)
+    result = eval_step(state, shard_batch(padded, mesh))
+    out, per_image = jax.tree.map(lambda v, n=n: process_rows(v)[:n], result)
+    yield inputs, out, per_image
+
+
+def evaluate(eval_step, state, source_ds, mesh, batch_size, *, max_batches=None,
+             keep_first=False):
+  """One pass of `eval_batches`; returns (averaged metrics, (outputs, inputs) of the first
+  batch, or None)."""
   acc = metrics.Accumulator()
   first = None
-  for i, batch in enumerate(source_ds):
-    if max_batches is not None and i >= max_batches:
-      break
-    batch = {k: v for k, v in batch.items() if k in ("rgb", "depth", "mask", "views")}
-    padded, n = pad_batch(batch, batch_size)
-    out, per_image = eval_step(state, shard_batch(padded, mesh))
-    acc.add({k: process_rows(v)[:n] for k, v in per_image.items()})
+  for inputs, out, per_image in eval_batches(eval_step, state, source_ds, mesh, batch_size,
+                                             max_batches=max_batches):
+    acc.add(per_image)
     if keep_first and first is None:
-      first = ({k: process_rows(v)[:n] for k, v in out.items()},
-               {k: v[:n] for k, v in batch.items()})
+      first = (out, inputs)
   return acc.result(), first
 
 
@@ -389,7 +405,7 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True):
   try:
     for step in range(start, total):
       batch = next(it)
-      batch = {k: v for k, v in batch.items() if k in ("rgb", "depth", "mask", "views")}
+      batch = model_inputs(batch)
       fn = steps[step < coarse_steps]
       state, m = fn(state, shard_batch(batch, mesh))
       if int(m["skipped"]):

@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -5,7 +6,8 @@ import numpy as np
 import pytest
 
 from configs.tiny import get_config
-from panojax import inference, io, train
+from panojax import evaluation, inference, io, train
+from panojax.data import sources
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +41,30 @@ def test_single_batch_uint8_and_compile_once(predictor):
   predictor(images)
   assert predictor.trace_count == traces + 1       # the single-image shape traced once, no more
   assert np.all(batch >= predictor.d_min) and np.all(batch <= predictor.d_max)
+
+
+def test_evaluate_workdir_matches_the_predictor_and_writes_its_files(workdir, predictor,
+                                                                     tmp_path):
+  # 3 images in batches of 2: the short last batch is padded for the step and cut back.
+  res = evaluation.evaluate_workdir(workdir, max_images=3, save_predictions=True,
+                                    baseline="constant", out=tmp_path)
+  assert res["num_images"] == 3 and res["constant"]["num_images"] == 3
+  c = get_config()
+  val = sources.make_source(c.data, "val")
+  exs = [val[i] for i in range(3)]
+  pred = predictor(np.stack([ex["rgb"] for ex in exs]))
+  abs_rel = []
+  for i, ex in enumerate(exs):
+    np.testing.assert_allclose(np.load(tmp_path / "predictions" / f"{i:05d}_depth.npy"),
+                               pred[i], rtol=1e-4, atol=1e-4)
+    assert (tmp_path / "predictions" / f"{i:05d}_panel.png").is_file()
+    gt = ex["depth"].astype(np.float64)
+    valid = (gt > c.eval.d_min) & (gt <= c.eval.d_max) & ex["mask"].astype(bool)
+    abs_rel.append(np.mean(np.abs(pred[i][valid] - gt[valid]) / gt[valid]))
+  np.testing.assert_allclose(res["metric/abs_rel"], np.mean(abs_rel), rtol=1e-4)
+  saved = json.loads((tmp_path / "eval_val.json").read_text())
+  assert saved["metric/abs_rel"] == res["metric/abs_rel"] and "table" in saved
+  assert "constant" in res["table"] and res["constant"]["value_m"] > 0
 
 
 def test_other_resolutions_in_and_out(predictor):

@@ -47,7 +47,7 @@ def scenes():
                                  translations=np.asarray(c.model.views))
   exs = [ds[i] for i in range(n)]
   stack = lambda idx: {k: jnp.asarray(np.stack([exs[i][k] for i in idx]))
-                       for k in ("rgb", "depth", "mask", "views")}
+                       for k in train.MODEL_INPUTS}
   return [stack([i, i + 1]) for i in range(0, NUM_TRAIN, 2)], stack(range(NUM_TRAIN, n))
 
 

@@ -89,9 +89,12 @@ def train_dataset(source, *, batch_size, seed, augment=None, shard_index=0, shar
   return ds.batch(batch_size, drop_remainder=True)
 
 
-def eval_dataset(source, *, batch_size, shard_index=0, shard_count=1):
-  """One ordered pass (the last batch may be smaller)."""
+def eval_dataset(source, *, batch_size, max_images=None, shard_index=0, shard_count=1):
+  """One ordered pass over the first `max_images` (default all); the last batch may be
+  smaller."""
   ds = grain.MapDataset.source(source)
+  if max_images is not None:
+    ds = ds[:max_images]
   if shard_count > 1:
     ds = ds[shard_index::shard_count]
   return ds.batch(batch_size, drop_remainder=False)
