@@ -47,6 +47,24 @@ def test_output_shapes_and_dtypes(batch, mode):
     assert out["synth"].shape == (2, 3, H, W, 3) and out["synth_masks"].shape == (2, 3, H, W)
 
 
+def test_float32_model_with_x64_enabled(batch):
+  # jax_enable_x64 (on in many scientific notebooks) makes jnp's default dtype float64: the
+  # model must still initialise the same float32 parameters and trace a float32 forward (with
+  # float64 biases it raised a dtype error in the first convolution), float64 images included.
+  images, _ = batch
+  c = panodepth.tiny_config("two_stage")
+  want = jax.tree.leaves(nnx.state(panodepth.PanoDepth(c, rngs=nnx.Rngs(0))))
+  with jax.enable_x64(True):
+    model = panodepth.PanoDepth(c, rngs=nnx.Rngs(0))
+    for a, b in zip(want, jax.tree.leaves(nnx.state(model)), strict=True):
+      assert a.dtype == b.dtype and np.array_equal(a, b)
+    graphdef, state = nnx.split(model)
+    out = jax.eval_shape(lambda s, x: nnx.merge(graphdef, s)(x), state,
+                         images.astype(jnp.float64))
+  floats = [o for o in jax.tree.leaves(out) if jnp.issubdtype(o.dtype, jnp.floating)]
+  assert floats and all(o.dtype == jnp.float32 for o in floats)
+
+
 def test_coarse_accepts_any_erp_size_and_rejects_others():
   net = coordnet.CoordNet(panodepth.tiny_config().coarse, rngs=nnx.Rngs(0))
   for h in (32, 48, 64):

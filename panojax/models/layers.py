@@ -453,8 +453,8 @@ class Conv2d(nnx.Module):
 
   def __init__(self, cin, cout, kernel=3, *, stride=1, dilation=1, use_bias=False,
                kernel_init=he_normal, rngs: nnx.Rngs):
-    self.kernel = nnx.Param(kernel_init(rngs.params(), (kernel, kernel, cin, cout)))
-    self.bias = nnx.Param(jnp.zeros((cout,))) if use_bias else None
+    self.kernel = nnx.Param(kernel_init(rngs.params(), (kernel, kernel, cin, cout), jnp.float32))
+    self.bias = nnx.Param(jnp.zeros((cout,), jnp.float32)) if use_bias else None
     self.stride, self.dilation = stride, dilation
     self.pad = dilation * (kernel - 1) // 2
 
@@ -481,7 +481,7 @@ class Conv3d(nnx.Module):
 
   def __init__(self, cin, cout, *, stride=1, use_bias=False, impl=None, rngs: nnx.Rngs):
     self.kernel = nnx.Param(he_normal(rngs.params(), (3, 3, 3, cin, cout)))
-    self.bias = nnx.Param(jnp.zeros((cout,))) if use_bias else None
+    self.bias = nnx.Param(jnp.zeros((cout,), jnp.float32)) if use_bias else None
     self.stride, self.impl = stride, impl
 
   def __call__(self, x):

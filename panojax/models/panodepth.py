@@ -70,7 +70,8 @@ class PanoDepth(nnx.Module):
                          "stereo-only mode has none (use level1='sweep')")
 
   def __call__(self, images, views=None, *, coarse_only=False):
-    """images [B, H, W, 3] in [0, 1]; views [B, M, H, W, 3] (stereo mode only).
+    """images [B, H, W, 3] in [0, 1]; views [B, M, H, W, 3] (stereo mode only). They are
+    cast to the parameters' dtype (float32; float64 inputs appear with x64 enabled).
 
     `coarse_only` runs the first stage alone (the paper's first training stage).
 
@@ -80,6 +81,9 @@ class PanoDepth(nnx.Module):
     """
     if images.ndim != 4 or images.shape[-1] != 3:
       raise ValueError(f"images: expected [B, H, W, 3], got {images.shape}")
+    dtype = jax.tree.leaves(nnx.state(self, nnx.Param))[0].dtype
+    images = jnp.asarray(images, dtype)
+    views = None if views is None else jnp.asarray(views, dtype)
     out = {}
     if self.mode != "stereo":
       coarse = self.coarse(images)
