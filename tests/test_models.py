@@ -50,7 +50,7 @@ def test_output_shapes_and_dtypes(batch, mode):
 def test_float32_model_with_x64_enabled(batch):
   # jax_enable_x64 (on in many scientific notebooks) makes jnp's default dtype float64: the
   # model must still initialise the same float32 parameters and trace a float32 forward (with
-  # float64 biases it raised a dtype error in the first convolution), float64 images included.
+  # float64 biases a convolution raised a dtype error), float64 images included.
   images, _ = batch
   c = panodepth.tiny_config("two_stage")
   want = jax.tree.leaves(nnx.state(panodepth.PanoDepth(c, rngs=nnx.Rngs(0))))
