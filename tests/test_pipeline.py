@@ -96,3 +96,14 @@ def test_bad_batch_size(source):
     pipeline.train_dataset(source, batch_size=0, seed=0)
   with pytest.raises(ValueError, match="fewer than batch_size"):
     pipeline.train_dataset(source, batch_size=7, seed=0)
+
+
+def test_eval_dataset_takes_the_first_max_images_in_order(source):
+  sizes = [len(b["rgb"]) for b in pipeline.eval_dataset(source, batch_size=4, max_images=5)]
+  assert sizes == [4, 1]
+  last = list(pipeline.eval_dataset(source, batch_size=4, max_images=5))[-1]
+  np.testing.assert_array_equal(last["rgb"][0], source[4]["rgb"])
+  assert [len(b["rgb"]) for b in pipeline.eval_dataset(source, batch_size=4)] == [4, 2]
+  for bad in (0, -1):
+    with pytest.raises(ValueError, match="max_images"):
+      pipeline.eval_dataset(source, batch_size=4, max_images=bad)
