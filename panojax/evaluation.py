@@ -30,13 +30,25 @@ def constant_metrics(source, value, ev, max_images=None):
 
 def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, batch_size=None,
                      max_images=None, save_predictions=False, baseline=None, out=None):
+  """Evaluates a checkpoint of `workdir` on `split` under both protocols (`bin/evaluate.py`).
+
+  step: None (latest), "best" or a step number. data_overrides: keys of the run's config.data
+  to change (e.g. another dataset's name and root). max_images: the first that many images.
+  save_predictions: each image's depth (.npy) and panel (.png) in out/predictions/. baseline
+  "constant": also the constant predictor. Writes out/eval_{split}.json (out: the workdir by
+  default); returns its dict, with "table" (Markdown) and "path".
+  """
   config, graphdef, state, step = run.load_state(workdir, step)
   if data_overrides:
+    unknown = sorted(set(data_overrides) - set(config.data.keys()))
+    if unknown:       # ConfigDict.update would add them, and a misspelt key would do nothing
+      raise ValueError(f"data overrides: unknown keys {unknown}; config.data has "
+                       f"{sorted(config.data.keys())}")
     config.data.update(data_overrides)
   workdir = run.find_workdir(workdir)
   out = pathlib.Path(out) if out else workdir
   out.mkdir(parents=True, exist_ok=True)
-  bs = batch_size or config.eval.batch_size
+  bs = config.eval.batch_size if batch_size is None else batch_size
   mesh = train.make_mesh()
   state = train.replicate(state, mesh)
   source = sources.make_source(config.data, split)

@@ -65,6 +65,11 @@ def test_evaluate_workdir_matches_the_predictor_and_writes_its_files(workdir, pr
   saved = json.loads((tmp_path / "eval_val.json").read_text())
   assert saved["metric/abs_rel"] == res["metric/abs_rel"] and "table" in saved
   assert "constant" in res["table"] and res["constant"]["value_m"] > 0
+  with pytest.raises(ValueError, match="unknown keys"):      # a misspelt key did nothing
+    evaluation.evaluate_workdir(workdir, data_overrides={"nmae": "stanford2d3d"}, out=tmp_path)
+  for bad in ({"batch_size": 0}, {"max_images": 0}):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+      evaluation.evaluate_workdir(workdir, out=tmp_path, **bad)
 
 
 def test_other_resolutions_in_and_out(predictor):

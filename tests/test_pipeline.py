@@ -107,3 +107,5 @@ def test_eval_dataset_takes_the_first_max_images_in_order(source):
   for bad in (0, -1):
     with pytest.raises(ValueError, match="max_images"):
       pipeline.eval_dataset(source, batch_size=4, max_images=bad)
+  with pytest.raises(ValueError, match="batch_size"):
+    pipeline.eval_dataset(source, batch_size=0)

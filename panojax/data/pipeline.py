@@ -92,6 +92,8 @@ def train_dataset(source, *, batch_size, seed, augment=None, shard_index=0, shar
 def eval_dataset(source, *, batch_size, max_images=None, shard_index=0, shard_count=1):
   """One ordered pass over the first `max_images` (default all); the last batch may be
   smaller."""
+  if batch_size < 1:
+    raise ValueError(f"batch_size: need >= 1, got {batch_size}")
   if max_images is not None and max_images < 1:
     raise ValueError(f"max_images: need >= 1 (or None for all), got {max_images}")
   ds = grain.MapDataset.source(source)
