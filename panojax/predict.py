@@ -13,9 +13,10 @@ FORMATS = ("npy", "png16", "exr", "color", "ply", "views", "panel")
 
 
 def collect_inputs(inputs):
-  """Files, globs and folders (their images, sorted) -> a de-duplicated list of paths."""
+  """Files, globs and folders (str or Path; a folder gives its images, sorted) -> a
+  de-duplicated list of paths."""
   paths = []
-  for item in inputs:
+  for item in map(str, inputs):
     p = pathlib.Path(item)
     if p.is_dir():
       paths += sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
@@ -130,7 +131,10 @@ def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
         report["skipped_existing"].append(str(path))
         continue
       image = fit_to_erp(io.read_image(path), opts.allow_resize)
-      result = predictor(image, outputs=tuple(dict.fromkeys(want)))
+      outputs = tuple(dict.fromkeys(want))
+      result = predictor(image, outputs=outputs)
+      if outputs == ("depth",):     # the predictor gives the depth map itself for depth alone
+        result = {"depth": result}
       report["written"] += [str(p) for p in write_prediction(path.stem, image, result, out_dir,
                                                               opts)]
     except (OSError, ValueError) as e:

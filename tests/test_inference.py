@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from configs.tiny import get_config
-from panojax import evaluation, inference, io, train
+from panojax import evaluation, inference, io, predict, train
 from panojax.data import sources
 
 
@@ -116,6 +116,19 @@ def test_ply_and_depth_file_round_trips(tmp_path):
   np.testing.assert_array_equal(io.read_depth(tmp_path / "d.exr"), d)
   io.write_depth_png(tmp_path / "d.png", d)
   np.testing.assert_allclose(io.read_depth(tmp_path / "d.png"), d, atol=5e-4)
+
+
+def test_predict_files_with_the_default_formats(predictor, tmp_path):
+  # Depth alone (npy + color, the CLI's default): the predictor returns the map itself, not a
+  # dict; this crashed with an IndexError on every image.
+  io.write_image(tmp_path / "pano.png", _images(1)[0])
+  report = predict.predict_files(predictor, [tmp_path / "pano.png"], tmp_path / "out",
+                                 predict.Options(), progress=False)
+  assert report["failed"] == [] and len(report["written"]) == 2
+  np.testing.assert_allclose(np.load(tmp_path / "out" / "pano_depth.npy"),
+                             predictor(io.read_image(tmp_path / "pano.png")), rtol=1e-5,
+                             atol=1e-5)
+  assert (tmp_path / "out" / "pano_depth_color.png").is_file()
 
 
 def test_predict_cli_end_to_end(workdir, tmp_path):
