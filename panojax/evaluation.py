@@ -38,14 +38,16 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
   "constant": also the constant predictor. Writes out/eval_{split}.json (out: the workdir by
   default); returns its dict, with "table" (Markdown) and "path".
   """
-  config, graphdef, state, step = run.load_state(workdir, step)
-  if data_overrides:
-    unknown = sorted(set(data_overrides) - set(config.data.keys()))
+  workdir = run.find_workdir(workdir)
+  if data_overrides:    # checked before the checkpoint is restored
+    known = run.load_config(workdir).data.keys()
+    unknown = sorted(set(data_overrides) - set(known))
     if unknown:       # ConfigDict.update would add them, and a misspelt key would do nothing
       raise ValueError(f"data overrides: unknown keys {unknown}; config.data has "
-                       f"{sorted(config.data.keys())}")
+                       f"{sorted(known)}")
+  config, graphdef, state, step = run.load_state(workdir, step)
+  if data_overrides:
     config.data.update(data_overrides)
-  workdir = run.find_workdir(workdir)
   out = pathlib.Path(out) if out else workdir
   out.mkdir(parents=True, exist_ok=True)
   bs = config.eval.batch_size if batch_size is None else batch_size
@@ -61,8 +63,9 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
   count = 0
   for inputs, outputs, per_image in train.eval_batches(eval_step, state, ds, mesh, bs):
     acc.add(per_image)
-    n = len(outputs["depth"])
+    n = len(inputs["rgb"])
     if save_predictions:
+      outputs = outputs()
       for i in range(n):
         np.save(pred_dir / f"{count + i:05d}_depth.npy", outputs["depth"][i])
         single_in = {k: v[i:i + 1] for k, v in inputs.items()}

@@ -117,6 +117,7 @@ def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
     want.append("synth")
   if "panel" in opts.formats:
     want += ["coarse", "confidence"]
+  outputs = tuple(want)
   report = {"written": [], "failed": [], "skipped_existing": []}
   it = paths
   if progress:
@@ -131,7 +132,6 @@ def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
         report["skipped_existing"].append(str(path))
         continue
       image = fit_to_erp(io.read_image(path), opts.allow_resize)
-      outputs = tuple(dict.fromkeys(want))
       result = predictor(image, outputs=outputs)
       if outputs == ("depth",):     # the predictor gives the depth map itself for depth alone
         result = {"depth": result}

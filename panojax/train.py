@@ -15,6 +15,7 @@ writes the run's files (config.json, metrics.jsonl, samples/, summary.md).
 """
 
 import dataclasses
+import functools
 import itertools
 import json
 import math
@@ -284,8 +285,10 @@ def model_inputs(batch):
 
 
 def eval_batches(eval_step, state, source_ds, mesh, batch_size, *, max_batches=None):
-  """Runs `eval_step` over `source_ds`; yields (inputs, outputs, per_image) of each batch as
-  numpy, this process's rows, a short last batch padded for the step and cut back after it.
+  """Runs `eval_step` over `source_ds`; yields (inputs, outputs, per_image) of each batch:
+  the loader's arrays, a function giving the model's outputs, and the per-image metrics, as
+  numpy, this process's rows (a short last batch is padded for the step and cut back after
+  it). The outputs are maps, copied to the host only by the callers that call for them.
 
   With several processes each one feeds the whole of `source_ds` as its part of the global
   batch and reads back its own rows: every process evaluates every image (an evaluation is a
@@ -293,9 +296,9 @@ def eval_batches(eval_step, state, source_ds, mesh, batch_size, *, max_batches=N
   for batch in itertools.islice(source_ds, max_batches):
     inputs = model_inputs(batch)
     padded, n = pad_batch(inputs, batch_size)
-    result = eval_step(state, shard_batch(padded, mesh))
-    out, per_image = jax.tree.map(lambda v, n=n: process_rows(v)[:n], result)
-    yield inputs, out, per_image
+    out, per_image = eval_step(state, shard_batch(padded, mesh))
+    rows = functools.partial(jax.tree.map, lambda v, n=n: process_rows(v)[:n])
+    yield inputs, functools.partial(rows, out), rows(per_image)
 
 
 def evaluate(eval_step, state, source_ds, mesh, batch_size, *, max_batches=None,
@@ -308,7 +311,7 @@ def evaluate(eval_step, state, source_ds, mesh, batch_size, *, max_batches=None,
                                              max_batches=max_batches):
     acc.add(per_image)
     if keep_first and first is None:
-      first = (out, inputs)
+      first = (out(), inputs)
   return acc.result(), first
 
 
