@@ -18,13 +18,25 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 
+def json_object(text):
+  """--data: a JSON object, e.g. '{"name": "stanford2d3d", "root": "/data/s2d3d"}'."""
+  try:
+    value = json.loads(text)
+  except json.JSONDecodeError as e:
+    raise argparse.ArgumentTypeError(f"not valid JSON ({e}): {text}") from None
+  if not isinstance(value, dict):
+    raise argparse.ArgumentTypeError(f"need a JSON object of config.data keys, got {text}")
+  return value
+
+
 def main():
   p = argparse.ArgumentParser(description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("workdir")
   p.add_argument("--split", default="val", choices=["train", "val", "test"])
   p.add_argument("--step", default=None, help="latest (default), best, or a step number")
-  p.add_argument("--data", default=None, help="JSON overrides of config.data (another dataset)")
+  p.add_argument("--data", type=json_object, default=None,
+                 help="JSON overrides of config.data (another dataset)")
   p.add_argument("--batch-size", type=int, default=None)
   p.add_argument("--max-images", type=int, default=None)
   p.add_argument("--save-predictions", action="store_true")
@@ -37,10 +49,8 @@ def main():
   logging.set_verbosity(logging.WARNING)
   from panojax import evaluation
 
-  step = args.step if args.step in (None, "best") else int(args.step)
-  data = json.loads(args.data) if args.data else None
   result = evaluation.evaluate_workdir(
-      args.workdir, split=args.split, step=step, data_overrides=data,
+      args.workdir, split=args.split, step=args.step, data_overrides=args.data,
       batch_size=args.batch_size, max_images=args.max_images,
       save_predictions=args.save_predictions, baseline=args.baseline, out=args.out)
   print(result["table"])

@@ -25,7 +25,7 @@ def main():
   p.add_argument("inputs", nargs="+")
   p.add_argument("--checkpoint", required=True, help="a bin/train.py workdir")
   p.add_argument("--out", required=True)
-  p.add_argument("--step", default=None, help="latest (default), best or a step number")
+  p.add_argument("--step", default=None, help="latest (default), best, or a step number")
   p.add_argument("--resolution", type=int, default=None, help="model input height")
   p.add_argument("--formats", nargs="+", default=["npy", "color"])
   p.add_argument("--ply-stride", type=int, default=2)
@@ -39,8 +39,7 @@ def main():
   logging.set_verbosity(logging.WARNING)
   from panojax import inference, predict
 
-  step = args.step if args.step in (None, "best") else int(args.step)
-  predictor = inference.load_predictor(args.checkpoint, step=step, resolution=args.resolution)
+  predictor = inference.load_predictor(args.checkpoint, step=args.step, resolution=args.resolution)
   opts = predict.Options(formats=tuple(args.formats), overwrite=args.overwrite,
                          allow_resize=args.allow_resize, ply_stride=args.ply_stride,
                          ply_max_depth=args.ply_max_depth)

@@ -74,7 +74,8 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
                        viz.training_panel(single_in, single_out, d_max=config.model.d_max))
     count += n
   res = {"step": step, "split": split, "dataset": config.data.name, **acc.result()}
-  tables = [f"{config.data.name} {split}, step {step}, {res['num_images']} images", "",
+  num = res["num_images"]
+  tables = [f"{config.data.name} {split}, step {step}, {num} image{'s' * (num != 1)}", "",
             "final depth:", metrics.table(res)]
   if "coarse/metric/abs_rel" in res:
     tables += ["", "coarse depth:", metrics.table(res, prefix="coarse/")]

@@ -4,6 +4,7 @@ import json
 import pathlib
 
 import ml_collections
+import numpy as np
 
 from panojax import checkpoint, train
 
@@ -22,8 +23,24 @@ def load_config(workdir):
   return ml_collections.ConfigDict(json.loads((pathlib.Path(workdir) / "config.json").read_text()))
 
 
+def _step_choice(step):
+  """None or "latest" -> None; "best" -> "best"; an int or its digits -> the int."""
+  if step is None or step == "latest":
+    return None
+  if step == "best":
+    return step
+  if isinstance(step, (int, np.integer)) or (isinstance(step, str) and step.isdigit()):
+    return int(step)
+  raise ValueError(f"step: expected 'latest', 'best' or a step number, got {step!r}")
+
+
 def load_state(path, step=None):
-  """(config, graphdef, state, step) of a workdir's checkpoint: latest (None), "best" or an int."""
+  """(config, graphdef, state, step) of a workdir's checkpoint.
+
+  step: None or "latest", "best" (best validation AbsRel; the latest when none was recorded), or
+  a step number (an int, or its digits as a string, as a command line gives it).
+  """
+  step = _step_choice(step)
   workdir = find_workdir(path)
   config = load_config(workdir)
   ck = checkpoint.Checkpoints(workdir / "checkpoints", save_every=1)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from configs.tiny import get_config
-from panojax import evaluation, inference, io, predict, train
+from panojax import evaluation, inference, io, predict, run, train
 from panojax.data import sources
 
 
@@ -101,6 +101,23 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
     inference.load_predictor(tmp_path)
 
 
+def test_checkpoint_step_choices_are_checked(workdir, predictor):
+  assert predictor.step == 2                   # the latest
+  for bad, match in (("abc", "expected 'latest', 'best' or a step number, got 'abc'"),
+                     (999, r"999 is not among the checkpoints \[2\]"),
+                     ("999", r"999 is not among the checkpoints \[2\]"), (1.5, "got 1.5")):
+    with pytest.raises(ValueError, match=match):
+      run.load_state(workdir, bad)
+
+
+def test_evaluate_cli_rejects_bad_data_overrides_before_loading(workdir):
+  for data, msg in (("{bad", "argument --data: not valid JSON"),
+                    ("[1]", "argument --data: need a JSON object")):
+    res = subprocess.run([sys.executable, "bin/evaluate.py", str(workdir), "--data", data],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and msg in res.stderr, res.stderr[-2000:]
+
+
 def test_ply_and_depth_file_round_trips(tmp_path):
   rng = np.random.default_rng(1)
   pts = rng.normal(size=(50, 3)).astype(np.float32)
@@ -158,6 +175,21 @@ def test_predict_cli_end_to_end(workdir, tmp_path):
   res = subprocess.run(cmd + ["--allow-resize"], capture_output=True, text=True, timeout=600)
   assert (out / "good0_depth.npy").stat().st_mtime_ns == before
   assert (out / "square_depth.npy").exists() and "1 failed" in res.stdout
+
+
+@pytest.mark.slow
+def test_evaluate_cli_end_to_end(workdir, tmp_path):
+  res = subprocess.run([sys.executable, "bin/evaluate.py", str(workdir), "--step", "2",
+                        "--max-images", "2", "--baseline", "constant", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=600)
+  assert res.returncode == 0, res.stderr[-2000:]
+  assert "synthetic val, step 2, 2 images" in res.stdout and "constant" in res.stdout
+  saved = json.loads((tmp_path / "eval_val.json").read_text())
+  assert saved["num_images"] == 2 and saved["step"] == 2
+  assert f"{saved['metric/abs_rel']:.4f}" in res.stdout
+  res = subprocess.run([sys.executable, "bin/evaluate.py", str(workdir), "--step", "7"],
+                       capture_output=True, text=True, timeout=600)
+  assert res.returncode == 1 and "step: 7 is not among the checkpoints [2]" in res.stderr
 
 
 @pytest.mark.slow
