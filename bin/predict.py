@@ -9,7 +9,8 @@ Inputs are files, globs or folders. Formats: npy (float32 metres), png16 (16-bit
 exr (float metres), color (colour-mapped PNG with a colour bar in metres), ply (binary coloured
 point cloud), views (the synthesised novel views), panel (side by side). Images that are not 2:1
 are refused unless --allow-resize (pads to 2:1). Existing outputs are kept unless --overwrite.
-Exit code 1 if any image failed.
+Exit code 1 if any input failed (an unreadable or non-2:1 image, a missing file, a folder or a
+glob with no image); the others are still predicted.
 """
 
 import argparse
@@ -39,10 +40,13 @@ def main():
   logging.set_verbosity(logging.WARNING)
   from panojax import inference, predict
 
+  try:      # checked before the checkpoint is loaded
+    opts = predict.Options(formats=tuple(args.formats), overwrite=args.overwrite,
+                           allow_resize=args.allow_resize, ply_stride=args.ply_stride,
+                           ply_max_depth=args.ply_max_depth)
+  except ValueError as e:
+    p.error(str(e))
   predictor = inference.load_predictor(args.checkpoint, step=args.step, resolution=args.resolution)
-  opts = predict.Options(formats=tuple(args.formats), overwrite=args.overwrite,
-                         allow_resize=args.allow_resize, ply_stride=args.ply_stride,
-                         ply_max_depth=args.ply_max_depth)
   report = predict.predict_files(predictor, args.inputs, args.out, opts,
                                  progress=not args.no_progress)
   print(f"written {len(report['written'])} files to {args.out}")

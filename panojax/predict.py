@@ -13,23 +13,32 @@ FORMATS = ("npy", "png16", "exr", "color", "ply", "views", "panel")
 
 
 def collect_inputs(inputs):
-  """Files, globs and folders (str or Path; a folder gives its images, sorted) -> a
-  de-duplicated list of paths."""
-  paths = []
+  """Files, globs and folders (str or Path; a folder gives its images, sorted).
+
+  Returns (paths, unmatched): the de-duplicated paths, and (input, reason) for each folder or
+  glob that gave no image, so that a typo is reported rather than predicting nothing. A missing
+  file stays in `paths` (predict_files reports it).
+  """
+  paths, unmatched = [], []
   for item in map(str, inputs):
     p = pathlib.Path(item)
     if p.is_dir():
-      paths += sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
+      found = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
+      if not found:
+        unmatched.append((item, f"a folder with no images ({', '.join(IMAGE_SUFFIXES)})"))
     elif any(ch in item for ch in "*?["):
-      paths += sorted(pathlib.Path(q) for q in glob.glob(item))
+      found = sorted(pathlib.Path(q) for q in glob.glob(item))
+      if not found:
+        unmatched.append((item, "no files match this pattern"))
     else:
-      paths.append(p)
+      found = [p]
+    paths += found
   seen, out = set(), []
   for p in paths:
     if p not in seen:
       seen.add(p)
       out.append(p)
-  return out
+  return out, unmatched
 
 
 def fit_to_erp(image, allow_resize):
@@ -55,6 +64,17 @@ class Options:
   ply_stride: int = 2
   ply_max_depth: float | None = None
   cmap: str = "turbo"
+
+  def __post_init__(self):
+    self.formats = tuple(self.formats)
+    bad = set(self.formats) - set(FORMATS)
+    if bad or not self.formats:
+      raise ValueError(f"formats: unknown {sorted(bad)}; choose from {FORMATS}" if bad else
+                       f"formats: none given; choose from {FORMATS}")
+    if self.ply_stride < 1:
+      raise ValueError(f"ply_stride: need >= 1, got {self.ply_stride}")
+    if self.ply_max_depth is not None and not self.ply_max_depth > 0:
+      raise ValueError(f"ply_max_depth: need > 0 metres, got {self.ply_max_depth}")
 
 
 def outputs_for(stem, out_dir, formats):
@@ -105,20 +125,22 @@ def write_prediction(stem, image, result, out_dir, opts):
 
 
 def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
-  """Predicts every input; returns {"written": [...], "failed": [(path, reason)]}."""
+  """Predicts every input (see `collect_inputs`), writing `opts.formats` into `out_dir`.
+
+  Returns {"written": [paths], "failed": [(input, reason)], "skipped_existing": [inputs]}: an
+  unreadable or non-2:1 image, a missing file and a folder or glob with no image each fail on
+  their own; the others are still predicted.
+  """
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
-  bad = set(opts.formats) - set(FORMATS)
-  if bad:
-    raise ValueError(f"formats: unknown {sorted(bad)}; choose from {FORMATS}")
-  paths = collect_inputs(inputs)
+  paths, unmatched = collect_inputs(inputs)
   want = ["depth"]
   if "views" in opts.formats:
     want.append("synth")
   if "panel" in opts.formats:
     want += ["coarse", "confidence"]
   outputs = tuple(want)
-  report = {"written": [], "failed": [], "skipped_existing": []}
+  report = {"written": [], "failed": list(unmatched), "skipped_existing": []}
   it = paths
   if progress:
     from tqdm import tqdm

@@ -146,6 +146,27 @@ def test_predict_files_with_the_default_formats(predictor, tmp_path):
                              predictor(io.read_image(tmp_path / "pano.png")), rtol=1e-5,
                              atol=1e-5)
   assert (tmp_path / "out" / "pano_depth_color.png").is_file()
+  # A folder or a glob that gives no image is a failure, not a silent "0 failed".
+  (tmp_path / "empty").mkdir()
+  report = predict.predict_files(predictor, [tmp_path / "empty", str(tmp_path / "*.jpeg")],
+                                 tmp_path / "out", predict.Options(), progress=False)
+  assert report["written"] == [] and [r for _, r in report["failed"]] == [
+      "a folder with no images (.png, .jpg, .jpeg, .bmp, .tif, .tiff, .webp)",
+      "no files match this pattern"]
+
+
+def test_predict_options_are_checked_before_the_checkpoint_is_loaded(tmp_path):
+  for bad, match in (({"formats": ("npy", "jpg")}, r"formats: unknown \['jpg'\]"),
+                     ({"formats": ()}, "formats: none given"),
+                     ({"ply_stride": 0}, "ply_stride: need >= 1"),
+                     ({"ply_max_depth": -1.0}, "ply_max_depth: need > 0")):
+    with pytest.raises(ValueError, match=match):
+      predict.Options(**bad)
+  # The CLI reports it as a usage error (exit 2), before it looks for the checkpoint.
+  res = subprocess.run([sys.executable, "bin/predict.py", "x.png", "--checkpoint",
+                        str(tmp_path / "no_run"), "--out", str(tmp_path), "--formats", "jpg"],
+                       capture_output=True, text=True, timeout=120)
+  assert res.returncode == 2 and "formats: unknown ['jpg']" in res.stderr, res.stderr[-2000:]
 
 
 def test_predict_cli_end_to_end(workdir, tmp_path):
