@@ -32,11 +32,12 @@ def main():
 
   import numpy as np
 
-  from panojax import dibr, io
+  from panojax import dibr, io, validate
 
   image = io.read_image(args.image)
   if args.depth:
     depth = io.read_depth(args.depth)
+    validate.check_erp_shape(*depth.shape, f"depth file {args.depth}")   # resized below
   else:
     from panojax import inference
     depth = inference.load_predictor(args.checkpoint)(image)

@@ -32,6 +32,8 @@ def render_view(image, depth, translation, *, tau=0.1, min_weight=0.25):
   validate.check_rank(depth, "depth", 2)
   validate.check_same_hw(image, depth, "image", "depth")
   validate.check_translation(translation)
+  validate.check_positive(tau, "tau")
+  validate.check_positive(min_weight, "min_weight")   # 0 would make every hole a valid pixel
   h, w, c = image.shape
   valid = depth > 0
   points = geometry.erp_rays(h, w) * jnp.where(valid, depth, 1.0)[..., None]

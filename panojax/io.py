@@ -171,7 +171,10 @@ def read_ply(path):
 
 
 def read_depth(path):
-  """Depth in metres from .npy (float metres), .exr (metres) or 16-bit .png (millimetres)."""
+  """Depth in metres from .npy (float metres), .exr (metres) or 16-bit .png (millimetres).
+
+  Non-finite values (NaN, inf: how some datasets mark missing depth) become 0, invalid.
+  """
   path = _check_exists(path)
   suffix = path.suffix.lower()
   if suffix == ".npy":

@@ -62,3 +62,9 @@ def check_translation(t, name="translation"):
     raise ValueError(f"{name}: expected a 3-vector (metres), got shape {tuple(np.shape(t))}")
   if _is_concrete(t) and not np.all(np.isfinite(np.asarray(t))):
     raise ValueError(f"{name}: non-finite translation {np.asarray(t)}")
+
+
+def check_positive(value, name):
+  """Raises unless a concrete scalar `value` is > 0 (a traced one is not checked)."""
+  if _is_concrete(value) and not np.all(np.asarray(value) > 0):
+    raise ValueError(f"{name}: need > 0, got {value}")

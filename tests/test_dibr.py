@@ -133,6 +133,10 @@ def test_bad_input():
     dibr.render_view(np.zeros((8, 8, 3)), np.ones((8, 8), np.float32), np.zeros(3))
   with pytest.raises(ValueError, match="translations"):
     dibr.render_views(image, np.ones((8, 16), np.float32), np.zeros(3))
+  # tau = 0 divided 0 by 0 (a NaN image with a full mask); min_weight = 0 made holes valid.
+  for kw in ({"tau": 0.0}, {"tau": -0.1}, {"min_weight": 0.0}):
+    with pytest.raises(ValueError, match=f"{next(iter(kw))}: need > 0"):
+      dibr.render_view(image, np.ones((8, 16), np.float32), np.zeros(3), **kw)
 
 
 def test_yaw_roll_equivariance_on_smooth_depth():
