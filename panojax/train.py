@@ -331,6 +331,30 @@ def _jsonable(d):
                                          np.ndarray)) else v) for k, v in d.items()}
 
 
+def check_loop_config(config):
+  """Raises ValueError naming the first bad field of config.train / config.eval's loop settings.
+
+  Checked before anything is written: a zero interval would stop the run with a
+  ZeroDivisionError after its first step, and a misspelt on_nonfinite would skip bad steps.
+  """
+  tc, ev = config.train, config.eval
+  fields = (("train.batch_size", tc.batch_size, 1), ("train.num_steps", tc.num_steps, 0),
+            ("train.coarse_only_steps", tc.get("coarse_only_steps", 0), 0),
+            ("train.log_every", tc.log_every, 1),
+            ("train.checkpoint_every", tc.checkpoint_every, 1),
+            ("eval.every", ev.every, 1), ("eval.batch_size", ev.batch_size, 1))
+  if ev.get("max_batches") is not None:
+    fields += (("eval.max_batches", ev.max_batches, 1),)
+  for name, value, least in fields:
+    if isinstance(value, bool) or not isinstance(value, int) or value < least:
+      raise ValueError(f"{name}: need an integer >= {least}, got {value!r}")
+  if tc.get("on_nonfinite", "stop") not in ("stop", "skip"):
+    raise ValueError(f"train.on_nonfinite: expected 'stop' or 'skip', got {tc.on_nonfinite!r}")
+  if not 0 <= ev.d_min < ev.d_max:
+    raise ValueError(f"eval.d_min, eval.d_max: need 0 <= d_min < d_max, got {ev.d_min}, "
+                     f"{ev.d_max}")
+
+
 def train(config, workdir, *, resume=None, max_steps=None, progress=True):
   """Trains `config` in `workdir` (created); resumes from its latest checkpoint by default.
 
@@ -340,6 +364,7 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True):
   from panojax import viz
   from panojax.data import pipeline, sources
 
+  check_loop_config(config)
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   proc, nproc = jax.process_index(), jax.process_count()

@@ -41,6 +41,7 @@ def test_every_row_builds(row):
   np.testing.assert_allclose(np.asarray(c.data.views).reshape(-1, 3),
                              np.asarray(c.model.views).reshape(-1, 3))
   assert c.data.with_views == (c.model.mode == "stereo")
+  train.check_loop_config(c)
 
 
 def test_rows_of_a_table_share_budget_data_and_seed():

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from panojax import train
 from panojax.models import panodepth
 
 CONFIGS = [("quickstart", None), ("quickstart", "sweep"), ("quickstart", "coarse_only"), ("tiny", None),
@@ -20,7 +21,8 @@ def test_config_builds(name, arg):
   assert panodepth.num_params(model) > 0
   np.testing.assert_allclose(np.asarray(c.data.views, np.float32).reshape(-1, 3),
                              np.asarray(c.model.views, np.float32).reshape(-1, 3))
-  assert c.train.batch_size % 1 == 0 and c.train.num_steps > 0
+  train.check_loop_config(c)
+  assert c.train.num_steps > 0
 
 
 def test_unknown_variant_is_refused():

@@ -26,6 +26,28 @@ def final_params(workdir, config):
   return jax.tree.map(np.asarray, state), data
 
 
+@pytest.mark.parametrize("field,value,match", [
+    ("train.log_every", 0, "train.log_every: need an integer >= 1, got 0"),
+    ("eval.every", 0, "eval.every: need an integer >= 1"),
+    ("train.checkpoint_every", -5, "train.checkpoint_every: need an integer >= 1"),
+    ("train.batch_size", 0, "train.batch_size: need an integer >= 1, got 0"),
+    ("train.num_steps", -1, "train.num_steps: need an integer >= 0"),
+    ("eval.max_batches", 0, "eval.max_batches: need an integer >= 1"),
+    ("train.on_nonfinite", "skipp", "train.on_nonfinite: expected 'stop' or 'skip'"),
+    ("eval.d_max", 0.05, "need 0 <= d_min < d_max")])
+def test_bad_loop_settings_are_refused_before_anything_is_written(tmp_path, field, value,
+                                                                  match):
+  # A zero interval stopped the run with a ZeroDivisionError after its first step; a misspelt
+  # on_nonfinite skipped non-finite steps instead of stopping.
+  c = tiny()
+  group, key = field.split(".")
+  with c.unlocked():
+    c[group][key] = value
+  with pytest.raises(ValueError, match=match):
+    train.train(c, tmp_path / "run", progress=False)
+  assert not (tmp_path / "run").exists()
+
+
 def test_a_few_dozen_steps_lower_the_loss(tmp_path):
   c = tiny(30)
   # The tiny net (4-channel layers) at these rates: the mean of the last 5 losses over that of
