@@ -75,8 +75,10 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
     count += n
   res = {"step": step, "split": split, "dataset": config.data.name, **acc.result()}
   num = res["num_images"]
-  tables = [f"{config.data.name} {split}, step {step}, {num} image{'s' * (num != 1)}", "",
-            "final depth:", metrics.table(res)]
+  head = f"{config.data.name} {split}, step {step}, {num} image{'s' * (num != 1)}"
+  if res["num_skipped"]:
+    head += f" ({res['num_skipped']} without valid depth, not averaged)"
+  tables = [head, "", "final depth:", metrics.table(res)]
   if "coarse/metric/abs_rel" in res:
     tables += ["", "coarse depth:", metrics.table(res, prefix="coarse/")]
   if baseline == "constant":

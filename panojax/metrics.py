@@ -4,7 +4,9 @@ Per image, over valid pixels d_min < gt <= d_max: AbsRel, SqRel, RMSE, RMSElog, 
 "metric" compares the prediction as it is; "median" first scales it by median(gt) /
 median(pred) over the image's valid pixels (the protocol of the paper's code and OmniDepth).
 Latitude-weighted variants weight each pixel by cos(lat) (its area on the sphere). Images are
-averaged with equal weight; an image without valid pixels gives NaN and is skipped.
+averaged with equal weight; an image without valid pixels gives NaN and is skipped (counted in
+`num_skipped`). A non-finite prediction at a valid pixel is infinitely wrong: its image's errors
+are inf, and so is their average, so that a diverged model cannot look better by losing images.
 """
 
 import jax
@@ -24,6 +26,10 @@ def _masked_median(x, valid):
   return s[jnp.maximum((n - 1) // 2, 0)]
 
 
+def _finite_or_inf(x):
+  return jnp.where(jnp.isfinite(x), x, jnp.inf)
+
+
 def image_metrics(pred, gt, *, d_min=0.1, d_max=10.0, mask=None, protocol="metric",
                   lat_weighted=False):
   """Metrics of one image. pred, gt: [H, W] metres. Returns a dict of scalars."""
@@ -32,9 +38,9 @@ def image_metrics(pred, gt, *, d_min=0.1, d_max=10.0, mask=None, protocol="metri
   valid = (gt > d_min) & (gt <= d_max)
   if mask is not None:
     valid &= mask.astype(bool)
-  pred = jnp.asarray(pred, jnp.float32)
+  pred = _finite_or_inf(jnp.asarray(pred, jnp.float32))
   if protocol == "median":
-    pred = pred * _masked_median(gt, valid) / _masked_median(pred, valid)
+    pred = _finite_or_inf(pred * _masked_median(gt, valid) / _masked_median(pred, valid))
   pred = jnp.maximum(pred, 1e-6)
   w = valid.astype(jnp.float32)
   if lat_weighted:
@@ -75,11 +81,14 @@ class Accumulator:
 
   def result(self):
     out = {}
+    skipped = 0
     for k, v in self.values.items():
       a = np.asarray(v)
-      a = a[np.isfinite(a)]
-      out[k] = float(a.mean()) if a.size else float("nan")
+      empty = np.isnan(a)      # no valid pixels; inf (a non-finite prediction) is kept
+      skipped = max(skipped, int(empty.sum()))
+      out[k] = float(a[~empty].mean()) if (~empty).any() else float("nan")
     out["num_images"] = max((len(v) for v in self.values.values()), default=0)
+    out["num_skipped"] = skipped
     return out
 
 

@@ -88,5 +88,23 @@ def test_accumulator_averages_per_image_and_skips_empty():
   acc.add(metrics.batch_metrics(jnp.asarray(pred), jnp.asarray(gt)), prefix="metric/")
   r = acc.result()
   np.testing.assert_allclose(r["metric/abs_rel"], 0.1, rtol=1e-5)
-  assert r["num_images"] == 3
+  assert r["num_images"] == 3 and r["num_skipped"] == 1
   assert "| metric |" in metrics.table(r, protocols=("metric",))
+
+
+@pytest.mark.parametrize("protocol", metrics.PROTOCOLS)
+def test_a_non_finite_prediction_is_not_skipped(protocol):
+  # Before, a NaN prediction gave a NaN image that the average skipped like an empty one: a
+  # model that diverged on some images looked as good as on the others.
+  gt = np.full((3, 4, 8), 2.0, np.float32)
+  pred = gt * 1.1
+  pred[1, 0, 0] = np.nan
+  pred[2, 1, 1] = -np.inf
+  m = jax.jit(lambda p, g: metrics.batch_metrics(p, g, protocol=protocol))(pred, gt)
+  for k in ("abs_rel", "sq_rel", "rmse", "rmse_log"):
+    assert np.isfinite(m[k][0]) and np.all(np.isposinf(m[k][1:])), (k, m[k])
+  np.testing.assert_allclose(m["delta1"], [1.0, 31 / 32, 31 / 32])   # the bad pixel misses
+  acc = metrics.Accumulator()
+  acc.add(m, prefix=f"{protocol}/")
+  r = acc.result()
+  assert r[f"{protocol}/abs_rel"] == np.inf and r["num_skipped"] == 0 and r["num_images"] == 3
