@@ -5,9 +5,12 @@
   python bin/train.py --config configs/tiny.py --workdir /tmp/tiny
   python bin/train.py --config configs/ablations.py:coarse_only --workdir runs/x
   python bin/train.py --config.train.num_steps=200      # any field can be overridden
-  python bin/train.py --resume=false                    # ignore existing checkpoints
+  python bin/train.py --resume=false                    # a fresh run only
 
-A run resumes from the latest checkpoint in its workdir unless --resume=false.
+A run resumes from the latest checkpoint in its workdir, with the settings given now (the number
+of steps, learning rates, evaluation; it lists what changed). A different model, or
+--resume=false over existing checkpoints, is refused before anything is written: use a new
+--workdir.
 """
 
 import pathlib
@@ -23,7 +26,7 @@ config_flags.DEFINE_config_file("config", str(_ROOT / "configs" / "quickstart.py
                                 "experiment config file[:variant]", lock_config=False)
 flags.DEFINE_string("workdir", None, "output folder (default: runs/<config name>)")
 flags.DEFINE_boolean("resume", None, "resume from the workdir's latest checkpoint "
-                     "(default: yes when there is one)")
+                     "(default: yes when there is one; false refuses a workdir that has one)")
 
 
 def main(argv):

@@ -85,6 +85,17 @@ def unpack(packed, layout, abstract_state):
   return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
+def saved_steps(directory):
+  """The sorted steps of the checkpoints in `directory` ([] if it does not exist)."""
+  if not pathlib.Path(directory).is_dir():
+    return []
+  ck = Checkpoints(directory, save_every=1)
+  try:
+    return sorted(ck.steps())
+  finally:
+    ck.close()
+
+
 class Checkpoints:
   def __init__(self, directory, *, save_every, keep_latest=2, keep_best=3, metric="abs_rel",
                async_save=True):

@@ -355,8 +355,58 @@ def check_loop_config(config):
                      f"{ev.d_max}")
 
 
+def _flat(d, prefix=""):
+  out = {}
+  for k, v in d.items():
+    if isinstance(v, dict):
+      out.update(_flat(v, f"{prefix}{k}."))
+    else:
+      out[f"{prefix}{k}"] = v
+  return out
+
+
+def resume_changes(saved, config):
+  """[(key, saved value, new value)] where `config` differs from a run's saved config.json dict.
+
+  Raises ValueError if config.model differs: the checkpoints hold that model's parameters, and
+  the run's config.json must go on describing them (the predictor and the evaluation build the
+  model from it). Other settings (the number of steps, learning rates, evaluation) may change.
+  """
+  old, new = _flat(saved), _flat(json.loads(config.to_json_best_effort()))
+  changed = [(k, old.get(k), new.get(k)) for k in sorted(old.keys() | new.keys())
+             if old.get(k) != new.get(k)]
+  model = [c for c in changed if c[0].startswith("model.")]
+  if model:
+    listed = "; ".join(f"{k}: {a!r} in config.json, {b!r} now" for k, a, b in model[:5])
+    raise ValueError(f"resume: the workdir's checkpoints are of another model ({listed}). Use "
+                     "a new workdir (train.init_from copies the parameters that match)")
+  return changed
+
+
+def _open_log(path, start):
+  """metrics.jsonl for appending, holding only the records up to step `start` (all of them at a
+  fresh start are dropped): an interrupted run logged steps after its last checkpoint, which the
+  resumed run logs again."""
+  kept = []
+  if start and path.is_file():
+    for line in path.read_text().splitlines():
+      try:
+        if json.loads(line)["step"] <= start:
+          kept.append(line + "\n")
+      except (ValueError, KeyError, TypeError):    # a line cut off by the interruption
+        continue
+  log = path.open("w")
+  log.writelines(kept)
+  log.flush()
+  return log
+
+
 def train(config, workdir, *, resume=None, max_steps=None, progress=True):
   """Trains `config` in `workdir` (created); resumes from its latest checkpoint by default.
+
+  resume: None resumes where there are checkpoints; False refuses a workdir that has some (a
+  fresh run would mix with them); True resumes if there are any. A resumed run may change any
+  setting but config.model (see `resume_changes`).
 
   Writes config.json, metrics.jsonl (one object per log step and per evaluation), checkpoints/,
   samples/ (a panel per evaluation) and summary.md. Returns a `RunResult`.
@@ -368,11 +418,28 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True):
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   proc, nproc = jax.process_index(), jax.process_count()
+  tc = config.train
+  # Checked before anything is written: the workdir's files must go on matching its checkpoints.
+  steps_there = checkpoint.saved_steps(workdir / "checkpoints")
+  if resume is None:
+    resume = bool(steps_there)
+  if steps_there and not resume:
+    raise ValueError(f"resume=False, but {workdir / 'checkpoints'} holds checkpoints at steps "
+                     f"{steps_there}: a new run there would mix with them (and stop at the "
+                     "first step that exists). Use a new workdir, or delete that folder to "
+                     "start over")
+  saved = workdir / "config.json"
+  changed = (resume_changes(json.loads(saved.read_text()), config)
+             if steps_there and saved.is_file() else [])
   if proc == 0:       # the files of the run are process 0's; checkpoints are orbax's
-    (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
+    if changed:
+      print("resuming with changed settings: " + "; ".join(
+          f"{k} {a!r} -> {b!r}" for k, a, b in changed), flush=True)
+    tmp = saved.with_name("config.json.tmp")    # replaced whole: other processes read it
+    tmp.write_text(config.to_json_best_effort(indent=2))
+    tmp.replace(saved)
   mesh = make_mesh()
   n_dev = jax.device_count()
-  tc = config.train
   if tc.batch_size % n_dev:
     raise ValueError(f"train.batch_size {tc.batch_size} must be divisible by the "
                      f"{n_dev} devices")
@@ -390,8 +457,6 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True):
                                 keep_best=tc.get("keep_best", 3))
   start = 0
   latest = ckpt.latest_step()
-  if resume is None:
-    resume = latest is not None
   if resume and latest is not None:
     state, data_state = ckpt.restore(latest, abstract_state(config))
     it.set_state(data_state)
@@ -408,7 +473,7 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True):
                                                                          "refine") else 0
   total = tc.num_steps if max_steps is None else min(tc.num_steps, max_steps)
   history, skipped, last_eval = [], 0, {}
-  log = (workdir / "metrics.jsonl").open("a") if proc == 0 else open(os.devnull, "w")
+  log = _open_log(workdir / "metrics.jsonl", start) if proc == 0 else open(os.devnull, "w")
 
   def run_eval(step):
     ds = pipeline.eval_dataset(val_src, batch_size=config.eval.batch_size)

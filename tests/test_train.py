@@ -80,8 +80,25 @@ def test_resume_continues_exactly(tmp_path):
   train.train(c, tmp_path / "stopped", progress=False, max_steps=4)   # "killed" after step 4
   assert checkpoint.Checkpoints(tmp_path / "stopped" / "checkpoints",
                                 save_every=2).latest_step() == 4
-  res = train.train(c, tmp_path / "stopped", progress=False)          # resumes at 4
+  stopped = tmp_path / "stopped"
+  saved = (stopped / "config.json").read_text()
+  with open(stopped / "metrics.jsonl", "a") as f:     # as if killed after logging step 5
+    f.write(json.dumps({"kind": "train", "step": 5, "loss": 999.0}) + "\n" + '{"kind": "tr')
+  # Refused before anything is written: a fresh run over these checkpoints, another model.
+  with pytest.raises(ValueError, match="resume=False, but .* holds checkpoints at steps \\[4\\]"):
+    train.train(c, stopped, progress=False, resume=False)
+  other = tiny(6)
+  other.model.coarse.width *= 2
+  with pytest.raises(ValueError, match="another model .*model.coarse.width"):
+    train.train(other, stopped, progress=False)
+  assert (stopped / "config.json").read_text() == saved
+  c.train.keep_latest = 3                                              # may change on resume
+  res = train.train(c, stopped, progress=False)                       # resumes at 4
   assert res.history[0]["step"] == 6
+  assert json.loads((stopped / "config.json").read_text())["train"]["keep_latest"] == 3
+  records = [json.loads(line) for line in (stopped / "metrics.jsonl").read_text().splitlines()]
+  assert 999.0 not in [r.get("loss") for r in records]               # the step-5 record dropped
+  assert len({(r["kind"], r["step"]) for r in records}) == len(records)
   a, data_a = final_params(tmp_path / "straight", c)
   b, data_b = final_params(tmp_path / "stopped", c)
   assert data_a == data_b
