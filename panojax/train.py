@@ -332,7 +332,8 @@ def _jsonable(d):
 
 
 def check_loop_config(config):
-  """Raises ValueError naming the first bad field of config.train / config.eval's loop settings.
+  """Raises ValueError naming the first bad field of the loop's settings (config.train,
+  config.eval).
 
   Checked before anything is written: a zero interval would stop the run with a
   ZeroDivisionError after its first step, and a misspelt on_nonfinite would skip bad steps.
@@ -445,6 +446,10 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True):
                      f"{n_dev} devices")
   local_batch = tc.batch_size // nproc
   train_src = sources.make_source(config.data, "train")
+  if config.model.mode == "stereo" and "views" not in train_src[0]:   # else: when traced
+    raise ValueError(f"model.mode='stereo' takes real extra views, and data {config.data.name!r}"
+                     " gives none: data.with_views=True for synthetic scenes, "
+                     "data.extra_views=('Up',) for 3D60")
   val_src = sources.make_source(config.data, "val")
   train_ds = pipeline.train_dataset(train_src, batch_size=local_batch, seed=config.seed,
                                     augment=pipeline.augment_from_config(config.data.augment),

@@ -48,6 +48,13 @@ def test_bad_loop_settings_are_refused_before_anything_is_written(tmp_path, fiel
   assert not (tmp_path / "run").exists()
 
 
+def test_a_stereo_model_without_real_views_is_a_clear_error(tmp_path):
+  c = tiny(2, mode="stereo")
+  c.data.with_views = False
+  with pytest.raises(ValueError, match="takes real extra views.*data.with_views=True"):
+    train.train(c, tmp_path / "run", progress=False)
+
+
 def test_a_few_dozen_steps_lower_the_loss(tmp_path):
   c = tiny(30)
   # The tiny net (4-channel layers) at these rates: the mean of the last 5 losses over that of

@@ -102,7 +102,9 @@ class PanoDepth(nnx.Module):
         views, masks = jax.vmap(render)(images, d)
         out["synth"], out["synth_masks"] = views, masks
       elif views is None:
-        raise ValueError("views: stereo mode needs the extra views [B, M, H, W, 3]")
+        raise ValueError("views: stereo mode needs the extra views [B, M, H, W, 3] (in "
+                         "training: config.data.with_views = True, and data.views = "
+                         "model.views)")
       elif views.shape[1] != len(self.translations):
         raise ValueError(f"views: expected {len(self.translations)} views, got {views.shape}")
       prior = d if self.stereo.use_prior else None       # two_stage only (see __init__)
