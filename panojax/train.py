@@ -384,6 +384,31 @@ def resume_changes(saved, config):
   return changed
 
 
+def _claim_workdir(workdir, config, resume, *, write):
+  """Whether the run resumes; writes `config` as the workdir's config.json where `write` (the
+  run's files are process 0's; checkpoints are orbax's). Raises ValueError before anything is
+  written where the workdir's files would no longer match its checkpoints (`train`'s resume)."""
+  steps_there = checkpoint.saved_steps(workdir / "checkpoints")
+  if resume is None:
+    resume = bool(steps_there)
+  if steps_there and not resume:
+    raise ValueError(f"resume=False, but {workdir / 'checkpoints'} holds checkpoints at steps "
+                     f"{steps_there}: a new run there would mix with them (and stop at the "
+                     "first step that exists). Use a new workdir, or delete that folder to "
+                     "start over")
+  saved = workdir / "config.json"
+  changed = (resume_changes(json.loads(saved.read_text()), config)
+             if steps_there and saved.is_file() else [])
+  if write:
+    if changed:
+      print("resuming with changed settings: " + "; ".join(
+          f"{k} {a!r} -> {b!r}" for k, a, b in changed), flush=True)
+    tmp = saved.with_name("config.json.tmp")    # replaced whole: other processes read it
+    tmp.write_text(config.to_json_best_effort(indent=2))
+    tmp.replace(saved)
+  return resume
+
+
 def _open_log(path, start):
   """metrics.jsonl for appending, holding only the records up to step `start` (all of them at a
   fresh start are dropped): an interrupted run logged steps after its last checkpoint, which the
@@ -420,25 +445,7 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True):
   workdir.mkdir(parents=True, exist_ok=True)
   proc, nproc = jax.process_index(), jax.process_count()
   tc = config.train
-  # Checked before anything is written: the workdir's files must go on matching its checkpoints.
-  steps_there = checkpoint.saved_steps(workdir / "checkpoints")
-  if resume is None:
-    resume = bool(steps_there)
-  if steps_there and not resume:
-    raise ValueError(f"resume=False, but {workdir / 'checkpoints'} holds checkpoints at steps "
-                     f"{steps_there}: a new run there would mix with them (and stop at the "
-                     "first step that exists). Use a new workdir, or delete that folder to "
-                     "start over")
-  saved = workdir / "config.json"
-  changed = (resume_changes(json.loads(saved.read_text()), config)
-             if steps_there and saved.is_file() else [])
-  if proc == 0:       # the files of the run are process 0's; checkpoints are orbax's
-    if changed:
-      print("resuming with changed settings: " + "; ".join(
-          f"{k} {a!r} -> {b!r}" for k, a, b in changed), flush=True)
-    tmp = saved.with_name("config.json.tmp")    # replaced whole: other processes read it
-    tmp.write_text(config.to_json_best_effort(indent=2))
-    tmp.replace(saved)
+  resume = _claim_workdir(workdir, config, resume, write=proc == 0)
   mesh = make_mesh()
   n_dev = jax.device_count()
   if tc.batch_size % n_dev:
