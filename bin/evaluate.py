@@ -5,6 +5,7 @@
   python bin/evaluate.py runs/quickstart --split test --step best --save-predictions
   python bin/evaluate.py runs/x --data '{"name": "stanford2d3d", "root": "/data/s2d3d"}'
   python bin/evaluate.py runs/quickstart --baseline constant  # the constant-depth predictor
+  python bin/evaluate.py runs/quickstart --lat-weighted       # also pixels weighted by cos(lat)
 
 Prints the paper-style table and writes eval.json (and predictions/) into --out (default: the
 workdir).
@@ -40,6 +41,8 @@ def main():
   p.add_argument("--batch-size", type=int, default=None)
   p.add_argument("--max-images", type=int, default=None)
   p.add_argument("--save-predictions", action="store_true")
+  p.add_argument("--lat-weighted", action="store_true",
+                 help="also the metrics with pixels weighted by cos(latitude)")
   p.add_argument("--baseline", choices=["constant"], default=None,
                  help="also evaluate a constant predictor (mean GT depth of 64 train images)")
   p.add_argument("--out", default=None)
@@ -52,7 +55,8 @@ def main():
   result = evaluation.evaluate_workdir(
       args.workdir, split=args.split, step=args.step, data_overrides=args.data,
       batch_size=args.batch_size, max_images=args.max_images,
-      save_predictions=args.save_predictions, baseline=args.baseline, out=args.out)
+      save_predictions=args.save_predictions, lat_weighted=args.lat_weighted,
+      baseline=args.baseline, out=args.out)
   print(result["table"])
   print(f"wrote {result['path']}")
 

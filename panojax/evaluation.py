@@ -1,8 +1,10 @@
 """Evaluation of a trained workdir on any split / dataset, and simple baselines."""
 
+import functools
 import json
 import pathlib
 
+import jax
 import numpy as np
 
 from panojax import io, metrics, run, train, viz
@@ -28,15 +30,24 @@ def constant_metrics(source, value, ev, max_images=None):
   return acc.result()
 
 
+@functools.partial(jax.jit, static_argnames=("d_min", "d_max", "protocol"))
+def _lat_weighted_metrics(pred, gt, mask, *, d_min, d_max, protocol):
+  return metrics.batch_metrics(pred, gt, mask, d_min=d_min, d_max=d_max, protocol=protocol,
+                               lat_weighted=True)
+
+
 def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, batch_size=None,
-                     max_images=None, save_predictions=False, baseline=None, out=None):
+                     max_images=None, save_predictions=False, lat_weighted=False, baseline=None,
+                     out=None):
   """Evaluates a checkpoint of `workdir` on `split` under both protocols (`bin/evaluate.py`).
 
   step: None (latest), "best" or a step number. data_overrides: keys of the run's config.data
   to change (e.g. another dataset's name and root). max_images: the first that many images.
-  save_predictions: each image's depth (.npy) and panel (.png) in out/predictions/. baseline
-  "constant": also the constant predictor. Writes out/eval_{split}.json (out: the workdir by
-  default); returns its dict, with "table" (Markdown) and "path".
+  save_predictions: each image's depth (.npy) and panel (.png) in out/predictions/.
+  lat_weighted: also the final depth's metrics with each pixel weighted by cos(latitude), its
+  area on the sphere ("lat/..." keys). baseline "constant": also the constant predictor.
+  Writes out/eval_{split}.json (out: the workdir by default); returns its dict, with "table"
+  (Markdown) and "path".
   """
   workdir = run.find_workdir(workdir)
   if data_overrides:    # checked before the checkpoint is restored
@@ -64,8 +75,14 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
   for inputs, outputs, per_image in train.eval_batches(eval_step, state, ds, mesh, bs):
     acc.add(per_image)
     n = len(inputs["rgb"])
-    if save_predictions:
+    if save_predictions or lat_weighted:
       outputs = outputs()
+    if lat_weighted:
+      for protocol in metrics.PROTOCOLS:
+        acc.add(_lat_weighted_metrics(outputs["depth"], inputs["depth"], inputs.get("mask"),
+                                      d_min=config.eval.d_min, d_max=config.eval.d_max,
+                                      protocol=protocol), prefix=f"lat/{protocol}/")
+    if save_predictions:
       for i in range(n):
         np.save(pred_dir / f"{count + i:05d}_depth.npy", outputs["depth"][i])
         single_in = {k: v[i:i + 1] for k, v in inputs.items()}
@@ -79,6 +96,8 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
   if res["num_skipped"]:
     head += f" ({res['num_skipped']} without valid depth, not averaged)"
   tables = [head, "", "final depth:", metrics.table(res)]
+  if lat_weighted:
+    tables += ["", "final depth, latitude-weighted (cos lat):", metrics.table(res, prefix="lat/")]
   if "coarse/metric/abs_rel" in res:
     tables += ["", "coarse depth:", metrics.table(res, prefix="coarse/")]
   if baseline == "constant":

@@ -47,21 +47,27 @@ def test_evaluate_workdir_matches_the_predictor_and_writes_its_files(workdir, pr
                                                                      tmp_path):
   # 3 images in batches of 2: the short last batch is padded for the step and cut back.
   res = evaluation.evaluate_workdir(workdir, max_images=3, save_predictions=True,
-                                    baseline="constant", out=tmp_path)
+                                    lat_weighted=True, baseline="constant", out=tmp_path)
   assert res["num_images"] == 3 and res["constant"]["num_images"] == 3
   c = get_config()
   val = sources.make_source(c.data, "val")
   exs = [val[i] for i in range(3)]
   pred = predictor(np.stack([ex["rgb"] for ex in exs]))
-  abs_rel = []
+  abs_rel, lat_abs_rel = [], []
+  lat = np.pi / 2 - np.pi * (np.arange(64) + 0.5) / 64
+  cos_lat = np.broadcast_to(np.cos(lat)[:, None], (64, 128))
   for i, ex in enumerate(exs):
     np.testing.assert_allclose(np.load(tmp_path / "predictions" / f"{i:05d}_depth.npy"),
                                pred[i], rtol=1e-4, atol=1e-4)
     assert (tmp_path / "predictions" / f"{i:05d}_panel.png").is_file()
     gt = ex["depth"].astype(np.float64)
     valid = (gt > c.eval.d_min) & (gt <= c.eval.d_max) & ex["mask"].astype(bool)
-    abs_rel.append(np.mean(np.abs(pred[i][valid] - gt[valid]) / gt[valid]))
+    err = np.abs(pred[i][valid] - gt[valid]) / gt[valid]
+    abs_rel.append(np.mean(err))
+    lat_abs_rel.append(np.sum(err * cos_lat[valid]) / np.sum(cos_lat[valid]))
   np.testing.assert_allclose(res["metric/abs_rel"], np.mean(abs_rel), rtol=1e-4)
+  np.testing.assert_allclose(res["lat/metric/abs_rel"], np.mean(lat_abs_rel), rtol=1e-4)
+  assert "latitude-weighted" in res["table"] and np.isfinite(res["lat/median/rmse"])
   saved = json.loads((tmp_path / "eval_val.json").read_text())
   assert saved["metric/abs_rel"] == res["metric/abs_rel"] and "table" in saved
   assert "constant" in res["table"] and res["constant"]["value_m"] > 0
