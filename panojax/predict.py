@@ -129,7 +129,9 @@ def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
 
   Returns {"written": [paths], "failed": [(input, reason)], "skipped_existing": [inputs]}: an
   unreadable or non-2:1 image, a missing file and a folder or glob with no image each fail on
-  their own; the others are still predicted.
+  their own; the others are still predicted. Existing output files are kept (unless
+  `opts.overwrite`): an image whose every output exists is skipped, and one with some missing
+  (a format added since the last run) gets those.
   """
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
@@ -150,15 +152,17 @@ def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
       if not path.is_file():
         raise FileNotFoundError("no such file")
       targets = outputs_for(path.stem, out_dir, opts.formats)
-      if not opts.overwrite and any(p.exists() for p in targets.values()):
+      todo = tuple(f for f, p in targets.items() if opts.overwrite or not p.exists())
+      if not todo:
         report["skipped_existing"].append(str(path))
         continue
       image = fit_to_erp(io.read_image(path), opts.allow_resize)
       result = predictor(image, outputs=outputs)
       if outputs == ("depth",):     # the predictor gives the depth map itself for depth alone
         result = {"depth": result}
-      report["written"] += [str(p) for p in write_prediction(path.stem, image, result, out_dir,
-                                                              opts)]
+      written = write_prediction(path.stem, image, result, out_dir,
+                                 dataclasses.replace(opts, formats=todo))
+      report["written"] += [str(p) for p in written]
     except (OSError, ValueError) as e:
       report["failed"].append((str(path), str(e)))
   return report

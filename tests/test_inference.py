@@ -152,6 +152,14 @@ def test_predict_files_with_the_default_formats(predictor, tmp_path):
                              predictor(io.read_image(tmp_path / "pano.png")), rtol=1e-5,
                              atol=1e-5)
   assert (tmp_path / "out" / "pano_depth_color.png").is_file()
+  # A format added later is written; the existing files are kept (the image was skipped).
+  before = (tmp_path / "out" / "pano_depth.npy").stat().st_mtime_ns
+  report = predict.predict_files(predictor, [tmp_path / "pano.png"], tmp_path / "out",
+                                 predict.Options(formats=("npy", "color", "ply")),
+                                 progress=False)
+  assert report["written"] == [str(tmp_path / "out" / "pano.ply")]
+  assert report["skipped_existing"] == [] and report["failed"] == []
+  assert (tmp_path / "out" / "pano_depth.npy").stat().st_mtime_ns == before
   # A folder or a glob that gives no image is a failure, not a silent "0 failed".
   (tmp_path / "empty").mkdir()
   report = predict.predict_files(predictor, [tmp_path / "empty", str(tmp_path / "*.jpeg")],
