@@ -153,3 +153,18 @@ def test_synthetic_splits_never_overlap():
   cfg.name = "nope"
   with pytest.raises(ValueError, match="unknown dataset"):
     sources.make_source(cfg, "train")
+
+
+def test_a_real_dataset_without_its_paths_names_the_missing_field(tmp_path):
+  # It was "split list not found: ." (the empty default read as the current folder).
+  import ml_collections
+  cfg = ml_collections.ConfigDict(dict(name="3d60", root="", train_list="", val_list="",
+                                       test_list="", height=16, extra_views=(), on_error="raise"))
+  with pytest.raises(ValueError, match=r"data.val_list: not set, .*--config.data.val_list="):
+    sources.make_source(cfg, "val")
+  cfg.name = "stanford2d3d"              # its folders give the split: it needs a root
+  with pytest.raises(ValueError, match="data.root: not set"):
+    sources.make_source(cfg, "train")
+  cfg.root = str(tmp_path)
+  with pytest.raises(readers.DataError, match="missing folders"):
+    sources.make_source(cfg, "train")

@@ -17,12 +17,30 @@ def synthetic_split(cfg, split):
                                    translations=views if cfg.get("with_views", False) else ())
 
 
+# The field each real dataset cannot do without: the split lists may hold absolute paths (then
+# no root is needed); Stanford2D3D's folders give the split.
+_NEEDS = {"3d60": "{split}_list", "matterport3d": "{split}_list", "stanford2d3d": "root"}
+
+
+def _require(cfg, key):
+  """Raises for a config.data field the dataset needs but that is not set (an empty string)."""
+  if not cfg.get(key):
+    raise ValueError(f"data.{key}: not set, and the {cfg.name} dataset needs it "
+                     f"(--config.data.{key}=...)")
+
+
 def make_source(cfg, split):
   """The random-access source for `split` of `cfg.name` (synthetic | 3d60 | stanford2d3d |
   matterport3d)."""
   name = cfg.name
   if name == "synthetic":
     return synthetic_split(cfg, split)
+  if split not in ("train", "val", "test"):
+    raise ValueError(f"split: expected train, val or test, got {split!r}")
+  if name not in _NEEDS:
+    raise ValueError(f"data.name: unknown dataset {name!r} "
+                     "(synthetic, 3d60, stanford2d3d, matterport3d)")
+  _require(cfg, _NEEDS[name].format(split=split))
   if name == "3d60":
     from panojax.data import threed60
     return threed60.ThreeD60(cfg.root, cfg[f"{split}_list"], height=cfg.height,
@@ -30,9 +48,6 @@ def make_source(cfg, split):
   if name == "stanford2d3d":
     from panojax.data import stanford2d3d
     return stanford2d3d.Stanford2D3D(cfg.root, split, height=cfg.height, on_error=cfg.on_error)
-  if name == "matterport3d":
-    from panojax.data import matterport3d
-    return matterport3d.Matterport3D(cfg.root, cfg[f"{split}_list"], height=cfg.height,
-                                     on_error=cfg.on_error)
-  raise ValueError(f"data.name: unknown dataset {name!r} "
-                   "(synthetic, 3d60, stanford2d3d, matterport3d)")
+  from panojax.data import matterport3d
+  return matterport3d.Matterport3D(cfg.root, cfg[f"{split}_list"], height=cfg.height,
+                                   on_error=cfg.on_error)
