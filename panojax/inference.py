@@ -37,6 +37,10 @@ def _as_float_images(images):
                      f"{a.shape[-3]}x{a.shape[-2]}")
   if not np.all(np.isfinite(a)):
     raise ValueError("images: contains non-finite values")
+  lo, hi = float(a.min()), float(a.max())
+  if lo < -0.05 or hi > 1.05:     # e.g. 0-255 floats, or mean/std-normalised images
+    raise ValueError(f"images: float values in [{lo:.3g}, {hi:.3g}]; the model takes RGB in "
+                     "[0, 1] (pass uint8 / uint16, or divide by 255; tone-map HDR images)")
   return a
 
 

@@ -41,6 +41,8 @@ def test_single_batch_uint8_and_compile_once(predictor):
   predictor(images)
   assert predictor.trace_count == traces + 1       # the single-image shape traced once, no more
   assert np.all(batch >= predictor.d_min) and np.all(batch <= predictor.d_max)
+  with pytest.raises(ValueError, match=r"float values in \[0, 255\]; the model takes RGB in"):
+    predictor(u8.astype(np.float32))           # 0-255 floats gave a silently wrong depth
 
 
 def test_evaluate_workdir_matches_the_predictor_and_writes_its_files(workdir, predictor,
