@@ -1,7 +1,7 @@
 """Depth for users: a jitted predictor from a training workdir, and a serialized export.
 
   predictor = load_predictor("runs/quickstart")        # latest checkpoint; step="best" or int
-  depth = predictor(image)                             # [H, W, 3] or [B, H, W, 3], uint8/float
+  depth = predictor(image)                        # [H, W, 3] or [B, H, W, 3]: uint8, or float 0-1
   out = predictor(image, outputs=("depth", "coarse", "levels", "synth", "confidence"))
   depth = predictor.fn(predictor.params, images)       # the pure jitted function (model size)
   predictor.export("model.jaxexport"); f = load_exported("model.jaxexport"); f(images)
