@@ -137,7 +137,11 @@ def load_exported(path):
   path = pathlib.Path(path)
   if not path.is_file():
     raise FileNotFoundError(f"no exported model at {path}")
-  exported = export.deserialize(bytearray(path.read_bytes()))
+  try:
+    exported = export.deserialize(bytearray(path.read_bytes()))
+  except Exception as e:     # flatbuffers' own errors say nothing about the file
+    raise ValueError(f"{path}: not a model written by Predictor.export (jax.export), or a "
+                     f"damaged one ({type(e).__name__}: {str(e)[:200]})") from e
   return exported.call
 
 

@@ -102,6 +102,9 @@ def test_pure_function_and_export_round_trip(predictor, tmp_path):
   exported = inference.load_exported(path)
   # Weights become constants of the exported program, so XLA fuses differently: float noise.
   np.testing.assert_allclose(np.asarray(exported(images)), direct, rtol=1e-4, atol=1e-4)
+  (tmp_path / "cut.jaxexport").write_bytes(path.read_bytes()[:100])
+  with pytest.raises(ValueError, match="cut.jaxexport: not a model written by Predictor.export"):
+    inference.load_exported(tmp_path / "cut.jaxexport")
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path):
