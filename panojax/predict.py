@@ -67,10 +67,11 @@ class Options:
 
   def __post_init__(self):
     self.formats = tuple(self.formats)
+    if not self.formats:
+      raise ValueError(f"formats: none given; choose from {FORMATS}")
     bad = set(self.formats) - set(FORMATS)
-    if bad or not self.formats:
-      raise ValueError(f"formats: unknown {sorted(bad)}; choose from {FORMATS}" if bad else
-                       f"formats: none given; choose from {FORMATS}")
+    if bad:
+      raise ValueError(f"formats: unknown {sorted(bad)}; choose from {FORMATS}")
     if self.ply_stride < 1:
       raise ValueError(f"ply_stride: need >= 1, got {self.ply_stride}")
     if self.ply_max_depth is not None and not self.ply_max_depth > 0:

@@ -5,11 +5,15 @@ import numpy as np
 from panojax.data import synthetic
 
 
+def check_split(split):
+  if split not in ("train", "val", "test"):
+    raise ValueError(f"split: expected train, val or test, got {split!r}")
+
+
 def synthetic_split(cfg, split):
   """Train / val / test index ranges that never overlap: [0, n_train), then val, then test."""
+  check_split(split)
   n = {"train": cfg.num_train, "val": cfg.num_val, "test": cfg.num_test}
-  if split not in n:
-    raise ValueError(f"split: expected train, val or test, got {split!r}")
   start = {"train": 0, "val": cfg.num_train, "test": cfg.num_train + cfg.num_val}[split]
   views = np.asarray(cfg.get("views", ()), np.float32).reshape(-1, 3)
   return synthetic.SyntheticScenes(seed=cfg.seed, height=cfg.height, width=2 * cfg.height,
@@ -35,8 +39,7 @@ def make_source(cfg, split):
   name = cfg.name
   if name == "synthetic":
     return synthetic_split(cfg, split)
-  if split not in ("train", "val", "test"):
-    raise ValueError(f"split: expected train, val or test, got {split!r}")
+  check_split(split)
   if name not in _NEEDS:
     raise ValueError(f"data.name: unknown dataset {name!r} "
                      "(synthetic, 3d60, stanford2d3d, matterport3d)")
