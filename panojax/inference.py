@@ -7,7 +7,8 @@
   predictor.export("model.jaxexport"); f = load_exported("model.jaxexport"); f(images)
 
 Images of any ERP size are resized to the model's resolution (area), predicted in one jitted
-call (compiled once per input shape), and the depth maps are resized back (linear, in metres).
+call (compiled once per input shape), and the depth maps are resized back (bilinear, in
+metres, wrapping around the seam: `io.resize`).
 """
 
 import pathlib

@@ -59,12 +59,39 @@ def read_raw(path, flags=cv2.IMREAD_UNCHANGED):
 
 
 def resize(array, height, width, *, nearest=False):
-  """Resizes [H, W] or [H, W, C]; `nearest` for depth and masks (never mixes values)."""
+  """Resizes an ERP panorama [H, W] or [H, W, C]: `nearest` for depth and masks (never mixes
+  values), else area averaging to shrink and bilinear to enlarge, whose columns wrap around
+  the seam (`resize_linear_wrap`)."""
+  if not nearest and height > array.shape[0]:
+    return resize_linear_wrap(array, height, width)
+  # Area averaging reads only the pixels under each output pixel, so it never crosses the seam.
   interp = cv2.INTER_NEAREST if nearest else cv2.INTER_AREA
-  if not nearest and (height > array.shape[0]):
-    interp = cv2.INTER_LINEAR
   out = cv2.resize(np.asarray(array), (width, height), interpolation=interp)
   return out.reshape((height, width) + np.shape(array)[2:])
+
+
+def resize_linear_wrap(array, height, width):
+  """Bilinear resize of [H, W] or [H, W, C] with pixel centres at half-integers (as OpenCV's
+  INTER_LINEAR), but the columns wrap around the ERP seam where OpenCV repeats the edge
+  column; rows clamp at the poles. Integer input is rounded back to its dtype."""
+  a = np.asarray(array)
+  h, w = a.shape[:2]
+  tail = (1,) * (a.ndim - 2)
+  y = np.clip((np.arange(height) + 0.5) * (h / height) - 0.5, 0, h - 1)
+  y0 = np.floor(y).astype(np.int64)
+  wy = (y - y0).astype(np.float32).reshape((height, 1) + tail)
+  y1 = np.minimum(y0 + 1, h - 1)
+  x = (np.arange(width) + 0.5) * (w / width) - 0.5
+  x0 = np.floor(x).astype(np.int64)
+  wx = (x - x0).astype(np.float32).reshape((width,) + tail)
+  x0, x1 = x0 % w, (x0 + 1) % w
+  f = a.astype(np.float64 if a.dtype == np.float64 else np.float32)
+  rows = f[y0] * (1 - wy) + f[y1] * wy
+  out = rows[:, x0] * (1 - wx) + rows[:, x1] * wx
+  if np.issubdtype(a.dtype, np.integer):
+    info = np.iinfo(a.dtype)
+    return np.clip(np.round(out), info.min, info.max).astype(a.dtype)
+  return out.astype(a.dtype, copy=False)
 
 
 def read_exr_depth(path):

@@ -1,5 +1,6 @@
 """Readers on tiny fake trees written in each dataset's real layout."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -33,6 +34,30 @@ def test_exr_round_trip(tmp_path):
   d = RNG.uniform(0.1, 9, (8, 16)).astype(np.float32)
   io.write_exr_depth(tmp_path / "d.exr", d)
   np.testing.assert_array_equal(io.read_exr_depth(tmp_path / "d.exr"), d)
+
+
+@pytest.mark.parametrize("shape,size", [((8, 16), (16, 32)), ((10, 20, 3), (27, 54)),
+                                        ((12, 24, 2), (13, 26))])
+def test_enlarging_wraps_around_the_seam(shape, size):
+  x = RNG.uniform(size=shape).astype(np.float32)
+  h, w = size
+  out = io.resize(x, h, w)
+  # Reference: OpenCV's bilinear resize of three copies side by side, the middle third; the
+  # edge handling of OpenCV is then never reached for it.
+  tiled = cv2.resize(np.concatenate([x, x, x], axis=1), (3 * w, h), interpolation=cv2.INTER_LINEAR)
+  np.testing.assert_allclose(out, tiled.reshape((h, 3 * w) + shape[2:])[:, w:2 * w], atol=1e-5)
+  plain = cv2.resize(x, (w, h), interpolation=cv2.INTER_LINEAR).reshape(out.shape)
+  np.testing.assert_allclose(out[:, 2:-2], plain[:, 2:-2], atol=1e-5)   # same away from it
+  assert np.abs(out[:, 0] - plain[:, 0]).max() > 1e-3                  # OpenCV repeats the edge
+  # A yaw of one source column is a yaw of w / W output columns.
+  if w % shape[1] == 0:
+    k = w // shape[1]
+    np.testing.assert_allclose(io.resize(np.roll(x, 1, axis=1), h, w), np.roll(out, k, axis=1),
+                               atol=1e-6)
+  src = (x * 255).astype(np.uint8)
+  u8 = io.resize(src, h, w)
+  assert u8.dtype == np.uint8
+  assert np.abs(u8 - io.resize(src.astype(np.float32), h, w)).max() <= 0.5 + 1e-4
 
 
 def test_3d60_reads_views_rotations_and_masks(tmp_path):
