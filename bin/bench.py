@@ -3,6 +3,11 @@
 
   python bin/bench.py                      # every suite
   python bin/bench.py --suite foundation   # one suite (repeatable flag)
+  python bin/bench.py --suite torch --torch python   # against PyTorch (not in "every")
+
+The torch suite times the reference-equivalent model against the same layers in eager PyTorch
+(bin/torch_reference.py, run by the interpreter `--torch` names, which has torch installed),
+call for call in alternation, and reports panojax's time over PyTorch's.
 """
 
 import argparse
@@ -17,17 +22,28 @@ from panojax import benchmark  # noqa: E402
 def main():
   parser = argparse.ArgumentParser(description=__doc__,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--suite", action="append", choices=sorted(benchmark.SUITES),
+  parser.add_argument("--suite", action="append", choices=sorted(benchmark.SUITES) + ["torch"],
                       help="suite to run (default: all)")
   parser.add_argument("--out", default=".", help="folder for bench.json and bench.md")
+  parser.add_argument("--torch", metavar="PYTHON",
+                      help="the interpreter (with torch installed) for --suite torch")
   args = parser.parse_args()
+  suites = args.suite or list(benchmark.SUITES)
+  if ("torch" in suites) != bool(args.torch):
+    parser.error("--suite torch and --torch PYTHON go together")
+  if args.torch:
+    try:
+      print(f"PyTorch baseline: torch {benchmark.check_torch_python(args.torch)}", flush=True)
+    except ValueError as e:
+      parser.error(str(e))
   env = benchmark.environment()
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   results = [benchmark.matmul_peak()]
-  for name in args.suite or list(benchmark.SUITES):
+  for name in suites:
     print(f"running suite {name} ...", flush=True)
-    results += benchmark.SUITES[name]()
+    results += (benchmark.torch_suite(args.torch) if name == "torch"
+                else benchmark.SUITES[name]())
     # Written after every suite, so a long run that is stopped keeps what it measured.
     (out / "bench.json").write_text(benchmark.to_json(results, env))
     (out / "bench.md").write_text(benchmark.to_markdown(results, env))

@@ -6,6 +6,8 @@ notes the process's page faults and CPU seconds per call."""
 
 import dataclasses
 import json
+import os
+import pathlib
 import platform
 import resource
 import sys
@@ -183,38 +185,49 @@ def _model_config(name):
   return c
 
 
+def _model_functions(name):
+  """The models suite's pair of functions for one config: `forward(state, images)` (final
+  depth) and `grad_step(state, images, gt)` (the total loss's gradient), with their inputs
+  (256x512, batch 1) and the number of parameters."""
+  from flax import nnx
+
+  from panojax import losses
+  from panojax.models import panodepth
+
+  rng = np.random.default_rng(0)
+  images = jnp.asarray(rng.uniform(size=(1, 256, 512, 3)), jnp.float32)
+  gt = jnp.asarray(rng.uniform(0.5, 8.0, (1, 256, 512)), jnp.float32)
+  model = panodepth.PanoDepth(_model_config(name), rngs=nnx.Rngs(0))
+  graphdef, state = nnx.split(model)
+
+  def forward(state, x):
+    return nnx.merge(graphdef, state)(x)["depth"]
+
+  def grad_step(state, x, y):
+    def loss(st):
+      return losses.total_loss(nnx.merge(graphdef, st)(x), y, y > 0)[0]
+    return jax.grad(loss)(state)
+
+  return forward, grad_step, (state, images, gt), panodepth.num_params(model)
+
+
 def models_suite(configs=("reference-equivalent", "paper")):
   """Whole-model forward and training step at 256x512, batch 1, and the 3D aggregation alone."""
   from flax import nnx
 
-  from panojax import losses
-  from panojax.models import layers, panodepth, stereo
+  from panojax.models import layers, stereo
 
   out = []
   rng = np.random.default_rng(0)
-  images = jnp.asarray(rng.uniform(size=(1, 256, 512, 3)), jnp.float32)
-  gt = jnp.asarray(rng.uniform(0.5, 8.0, (1, 256, 512)), jnp.float32)
   for name in configs:
-    c = _model_config(name)
-    model = panodepth.PanoDepth(c, rngs=nnx.Rngs(0))
-    graphdef, state = nnx.split(model)
-
-    def forward(state, x, graphdef=graphdef):
-      return nnx.merge(graphdef, state)(x)["depth"]
-
-    def grad_step(state, x, y, graphdef=graphdef):
-      def loss(st):
-        return losses.total_loss(nnx.merge(graphdef, st)(x), y, y > 0)[0]
-      return jax.grad(loss)(state)
-
+    forward, grad_step, (state, images, gt), params = _model_functions(name)
     # Seconds to minutes per call on a CPU: one warm-up call (the first call also pays for
     # first-touch page faults of its buffers), then the median and the fastest of a few: 5
     # forward and 3 step calls (about 2-3 s and 8-14 s each) for the reference-equivalent
     # config, whose rows carry the speed targets, 3 and 2 for the paper's.
     fwd_calls, step_calls = (5, 3) if name == "reference-equivalent" else (3, 2)
     out.append(time_jitted(f"PanoDepth {name} fwd 256x512 b1", forward, state, images,
-                           repeat=fwd_calls, warmup=1, min_time=0,
-                           params=panodepth.num_params(model)))
+                           repeat=fwd_calls, warmup=1, min_time=0, params=params))
     out.append(time_jitted(f"PanoDepth {name} fwd+bwd 256x512 b1", grad_step, state, images,
                            gt, repeat=step_calls, warmup=1, min_time=0))
   # The 3D aggregation of level 1 (paper: D = 48 at 64x128, 32 channels, 3 hourglasses).
@@ -228,6 +241,118 @@ def models_suite(configs=("reference-equivalent", "paper")):
   bwd = lambda st, v: jax.grad(lambda s, vv: jnp.sum(nnx.merge(gd, s)(vv)[-1]),
                                argnums=(0, 1))(st, v)
   out.append(time_jitted("3D aggregation L1 fwd+bwd", bwd, st, vol, repeat=3, min_time=0))
+  return out
+
+
+# The targets against the public PyTorch code (3.2 s per forward and 14.9 s per training step,
+# on the machine they were set on), as ratios of panojax's time to PyTorch's: <= 2.1 / 3.2 and
+# <= 10 / 14.9.
+TORCH_TARGET_RATIOS = {"forward": 2.1 / 3.2, "step": 10.0 / 14.9}
+
+
+def check_torch_python(python):
+  """Raises ValueError unless `python` runs and imports torch (checked before a long run)."""
+  import subprocess
+
+  try:
+    proc = subprocess.run([python, "-c", "import torch; print(torch.__version__)"],
+                          capture_output=True, text=True, timeout=300)
+  except OSError as e:
+    raise ValueError(f"--torch {python}: cannot run it ({e})") from None
+  if proc.returncode:
+    last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+    raise ValueError(f"--torch {python}: it cannot import torch ({last})")
+  return proc.stdout.strip()
+
+
+class TorchWorker:
+  """`bin/torch_reference.py --serve` in a subprocess: `call(name)` runs one "forward" or
+  "step" there and returns its {"wall_s", "cpu_s"}; `info` is its first line (torch version,
+  threads, parameter counts), printed after its warm-up."""
+
+  def __init__(self, python, script=None):
+    import subprocess
+
+    script = script or str(_repo_root() / "bin" / "torch_reference.py")
+    self.proc = subprocess.Popen([python, script, "--serve"], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, text=True)
+    self.info = self._read()
+
+  def _read(self):
+    line = self.proc.stdout.readline()
+    if not line:
+      raise RuntimeError(f"bin/torch_reference.py stopped (exit code {self.proc.wait()})")
+    return json.loads(line)
+
+  def call(self, name):
+    self.proc.stdin.write(name + "\n")
+    self.proc.stdin.flush()
+    return self._read()
+
+  def close(self):
+    self.proc.stdin.close()
+    self.proc.wait(timeout=60)
+
+
+def paired_rounds(ours, worker, rounds):
+  """Times panojax's and PyTorch's call of each kind in alternation (who goes first alternates
+  too), so that each pair shares the machine's speed of the moment; the ratio of a kind is the
+  median of its rounds' ratios. `ours`: kind -> a callable that blocks until done. Returns
+  kind -> {"ours": [(wall_s, cpu_s)], "torch": [...], "ratio": float}."""
+  out = {}
+  for kind, n in rounds.items():
+    pairs = {"ours": [], "torch": []}
+    for i in range(n):
+      for who in (("ours", "torch") if i % 2 == 0 else ("torch", "ours")):
+        if who == "ours":
+          c0, t0 = time.process_time(), time.perf_counter()
+          ours[kind]()
+          pairs["ours"].append((time.perf_counter() - t0, time.process_time() - c0))
+        else:
+          r = worker.call(kind)
+          pairs["torch"].append((r["wall_s"], r["cpu_s"]))
+    ratios = [a[0] / b[0] for a, b in zip(pairs["ours"], pairs["torch"], strict=True)]
+    out[kind] = {**pairs, "ratio": float(np.median(ratios))}
+  return out
+
+
+def _paired_result(name, calls, **extra):
+  walls = [1e3 * t for t, _ in calls]
+  return Result(name, float(np.median(walls)), min_ms=min(walls),
+                cpu_s_per_call=float(np.mean([c for _, c in calls])), extra=extra)
+
+
+def torch_suite(python, rounds=None):
+  """The reference-equivalent model, panojax against the same layers in eager PyTorch
+  (`bin/torch_reference.py`, run by `python`), call for call in alternation: 5 forward and 3
+  training-step rounds. Refuses a PyTorch model with another parameter count."""
+  rounds = rounds or {"forward": 5, "step": 3}
+  forward, grad_step, (state, images, gt), params = _model_functions("reference-equivalent")
+  fns = {"forward": jax.jit(forward).lower(state, images).compile(),
+         "step": jax.jit(grad_step).lower(state, images, gt).compile()}
+  args = {"forward": (state, images), "step": (state, images, gt)}
+  ours = {k: (lambda k=k: _block(fns[k](*args[k]))) for k in fns}
+  for fn in ours.values():
+    fn()                                                   # warm-up
+  worker = TorchWorker(python)
+  try:
+    got = sum(worker.info["params"].values())
+    if got != params:
+      raise ValueError(f"bin/torch_reference.py: {got} parameters ({worker.info['params']}), "
+                       f"but panojax's reference-equivalent model has {params}: not the "
+                       f"same network")
+    res = paired_rounds(ours, worker, rounds)
+  finally:
+    worker.close()
+  out = []
+  for kind, r in res.items():
+    label = "fwd" if kind == "forward" else "fwd+bwd"
+    out.append(_paired_result(f"panojax reference-equivalent {label}, paired with PyTorch",
+                              r["ours"], params=params))
+    out.append(_paired_result(f"PyTorch {worker.info['torch']} eager, same model {label}",
+                              r["torch"], threads=worker.info["threads"],
+                              **{"panojax/torch": round(r["ratio"], 3),
+                                 "target": f"<= {TORCH_TARGET_RATIOS[kind]:.3f}"}))
   return out
 
 
@@ -390,8 +515,7 @@ def data_parallel_speedup(devices=2):
 
 
 def _repo_root():
-  from pathlib import Path
-  return Path(__file__).resolve().parents[1]
+  return pathlib.Path(__file__).resolve().parents[1]
 
 
 def _data_parallel_child():
@@ -456,11 +580,23 @@ SUITES = {"foundation": foundation_suite, "components": components_suite,
           "models": models_suite, "training": training_suite, "inference": inference_suite}
 
 
+def cpu_model():
+  """The CPU's model name (Linux), else what `platform` knows."""
+  try:
+    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+      if line.startswith("model name"):
+        return line.split(":", 1)[1].strip()
+  except OSError:
+    pass
+  return platform.processor() or platform.machine()
+
+
 def environment():
   dev = jax.devices()[0]
   return {"jax": jax.__version__, "backend": jax.default_backend(),
           "device": getattr(dev, "device_kind", str(dev)), "devices": jax.device_count(),
-          "machine": platform.machine(), "python": platform.python_version()}
+          "machine": platform.machine(), "cpu": cpu_model(), "cpus": os.cpu_count(),
+          "python": platform.python_version()}
 
 
 def _fmt(x, spec):
@@ -475,7 +611,9 @@ def to_markdown(results, env):
   for r in results:
     notes = [f"{k}={v}" for k, v in r.extra.items()]
     if r.faults_per_call is not None:
-      notes += [f"faults/call={r.faults_per_call:.0f}", f"CPU s/call={r.cpu_s_per_call:.2f}"]
+      notes.append(f"faults/call={r.faults_per_call:.0f}")
+    if r.cpu_s_per_call is not None:
+      notes.append(f"CPU s/call={r.cpu_s_per_call:.2f}")
     notes = ", ".join(notes)
     lines.append(f"| {r.name} | {r.ms:.1f} | {_fmt(r.min_ms, '.1f')} "
                  f"| {_fmt(r.compile_s, '.2f')} | {_fmt(r.gflop, '.2f')} "

@@ -1,6 +1,9 @@
 import json
+import sys
+import time
 
 import jax.numpy as jnp
+import pytest
 
 from panojax import benchmark
 
@@ -48,3 +51,43 @@ def test_checkpoint_rows_time_packed_and_per_leaf_saves():
   for r in rows:
     assert r.ms > 0 and r.extra["arrays"] > 100 and r.extra["MB"] > 0
   assert rows[0].extra["restore_s"] > 0
+
+
+FAKE_TORCH_SERVER = """
+import json, sys
+print(json.dumps({"torch": "0.fake", "threads": 2, "params": {"all": 7}}), flush=True)
+for line in sys.stdin:
+  print(json.dumps({"wall_s": {"forward": 0.5, "step": 2.0}[line.strip()], "cpu_s": 1.0}),
+        flush=True)
+"""
+
+
+def test_the_pytorch_comparison_alternates_its_calls(tmp_path):
+  script = tmp_path / "server.py"
+  script.write_text(FAKE_TORCH_SERVER)
+  worker = benchmark.TorchWorker(sys.executable, str(script))
+  assert worker.info == {"torch": "0.fake", "threads": 2, "params": {"all": 7}}
+  order = []
+  call = worker.call
+  worker.call = lambda kind: (order.append(("torch", kind)), call(kind))[1]
+  ours = {k: (lambda k=k: (order.append(("ours", k)), time.sleep(0.02))) for k in
+          ("forward", "step")}
+  res = benchmark.paired_rounds(ours, worker, {"forward": 3, "step": 1})
+  worker.close()
+  assert [w for w, k in order if k == "forward"] == ["ours", "torch", "torch", "ours", "ours",
+                                                      "torch"]
+  assert res["forward"]["torch"] == [(0.5, 1.0)] * 3 and res["step"]["torch"] == [(2.0, 1.0)]
+  assert 0.02 / 0.5 <= res["forward"]["ratio"] < 0.5 and 0.01 <= res["step"]["ratio"] < 0.5
+  assert len(res["forward"]["ours"]) == 3
+  dead = tmp_path / "dead.py"
+  dead.write_text("import sys; sys.exit(3)")
+  with pytest.raises(RuntimeError, match="stopped \\(exit code 3\\)"):
+    benchmark.TorchWorker(sys.executable, str(dead))
+  with pytest.raises(ValueError, match="cannot run it"):
+    benchmark.check_torch_python(str(tmp_path / "missing"))
+  no_torch = tmp_path / "python"
+  no_torch.write_text("#!/bin/sh\necho \"ModuleNotFoundError: No module named 'torch'\" >&2\n"
+                      "exit 1\n")
+  no_torch.chmod(0o755)
+  with pytest.raises(ValueError, match="cannot import torch .ModuleNotFoundError: No module named 'torch'"):
+    benchmark.check_torch_python(str(no_torch))
