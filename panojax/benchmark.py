@@ -324,9 +324,10 @@ def _paired_result(name, calls, **extra):
 
 def torch_suite(python, rounds=None):
   """The reference-equivalent model, panojax against the same layers in eager PyTorch
-  (`bin/torch_reference.py`, run by `python`), call for call in alternation: 5 forward and 3
-  training-step rounds. Refuses a PyTorch model with another parameter count."""
-  rounds = rounds or {"forward": 5, "step": 3}
+  (`bin/torch_reference.py`, run by `python`), call for call in alternation: 9 forward rounds
+  (about 7 s each) and 3 training-step rounds (about 30 s). Refuses a PyTorch model with another
+  parameter count."""
+  rounds = rounds or {"forward": 9, "step": 3}
   forward, grad_step, (state, images, gt), params = _model_functions("reference-equivalent")
   fns = {"forward": jax.jit(forward).lower(state, images).compile(),
          "step": jax.jit(grad_step).lower(state, images, gt).compile()}
@@ -352,7 +353,9 @@ def torch_suite(python, rounds=None):
     out.append(_paired_result(f"PyTorch {worker.info['torch']} eager, same model {label}",
                               r["torch"], threads=worker.info["threads"],
                               **{"panojax/torch": round(r["ratio"], 3),
-                                 "target": f"<= {TORCH_TARGET_RATIOS[kind]:.3f}"}))
+                                 "target": f"<= {TORCH_TARGET_RATIOS[kind]:.3f}",
+                                 "pairs_s": [[round(a[0], 2), round(b[0], 2)] for a, b in
+                                             zip(r["ours"], r["torch"], strict=True)]}))
   return out
 
 
