@@ -584,14 +584,17 @@ SUITES = {"foundation": foundation_suite, "components": components_suite,
 
 
 def cpu_model():
-  """The CPU's model name (Linux), else what `platform` knows."""
+  """The CPU's model name and its widest vector extension (Linux, x86: "AMD EPYC (avx2)";
+  float32 peaks differ by 2x between AVX2 and AVX-512), else what `platform` knows."""
   try:
-    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-      if line.startswith("model name"):
-        return line.split(":", 1)[1].strip()
+    info = pathlib.Path("/proc/cpuinfo").read_text().splitlines()
   except OSError:
-    pass
-  return platform.processor() or platform.machine()
+    return platform.processor() or platform.machine()
+  name = next((ln.split(":", 1)[1].strip() for ln in info if ln.startswith("model name")),
+              platform.machine())
+  flags = next((ln.split(":", 1)[1].split() for ln in info if ln.startswith("flags")), [])
+  simd = next((f for f in ("amx_tile", "avx512f", "avx2", "avx") if f in flags), None)
+  return f"{name} ({simd})" if simd else name
 
 
 def environment():

@@ -17,7 +17,9 @@ def test_rows_carry_the_matmul_rate_of_their_moment():
   assert abs(r.pct_of_matmul - 100.0 * r.gflops / r.matmul_gflops) < 1e-9
   no_flops = benchmark.Result("no flops", 1.0)
   assert no_flops.pct_of_matmul is None
-  table = benchmark.to_markdown([r, no_flops], benchmark.environment())
+  env = benchmark.environment()
+  assert env["cpu"] and env["cpus"] >= 1      # the CPU's name, as rates differ by machine
+  table = benchmark.to_markdown([r, no_flops], env)
   assert "| % of matmul |" in table
   assert f"| {r.pct_of_matmul:.0f} |" in table
   assert f"| {r.ms:.1f} | {r.min_ms:.1f} |" in table and "| 1.0 |  |" in table
