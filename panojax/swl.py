@@ -189,9 +189,38 @@ def variance_cost_volume(ref, sources, baselines, planes, *, mode="linear"):
   return total_sq / n - mean * mean
 
 
+def _reduce_planes(op, a):
+  """`op` (jnp.maximum or jnp.add) of [D, ...] over D, as elementwise ops on whole slices:
+  the two halves while D is even, then the rest one by one.
+
+  XLA:CPU's reduce over the major axis of a cost volume does not vectorise, and it recomputes
+  the fused producers (the heads' tap sums) in every reduction that reads them. The softmax
+  regression of the reference-equivalent level 2 (three heads' logits, 12x128x256), forward
+  71 against 41 ms, forward + backward 176 against 141 ms; level 1 (12x64x128) 19.7 against
+  13.2 and 49.4 against 42.3 ms (medians of 10, interleaved)."""
+  while a.shape[0] > 1 and a.shape[0] % 2 == 0:
+    a = op(a[: a.shape[0] // 2], a[a.shape[0] // 2:])
+  out = a[0]
+  for i in range(1, a.shape[0]):
+    out = op(out, a[i])
+  return out
+
+
+def _shifted_exp(cost_logits):
+  """exp(logits - max over planes), the max held constant (as jax.nn.softmax does)."""
+  peak = jax.lax.stop_gradient(_reduce_planes(jnp.maximum, cost_logits))
+  return jnp.exp(cost_logits - peak)
+
+
 def plane_probabilities(cost_logits):
   """Softmax over the plane axis of [D, H, W] logits."""
-  return jax.nn.softmax(cost_logits, axis=0)
+  e = _shifted_exp(cost_logits)
+  return e / _reduce_planes(jnp.add, e)
+
+
+def peak_probability(cost_logits):
+  """[H, W]: the largest plane probability of [D, H, W] logits (the softmax's max)."""
+  return 1.0 / _reduce_planes(jnp.add, _shifted_exp(cost_logits))
 
 
 def regress_depth(cost_logits, planes):
@@ -201,10 +230,11 @@ def regress_depth(cost_logits, planes):
     cost_logits: [D, H, W]; larger = more likely.
     planes: [D] or [D, H, W] depths (metres).
   Returns:
-    [H, W] depth in metres.
+    [H, W] depth in metres: sum(e) / sum(e / planes) with e = exp(logits - max), the
+    reciprocal of the softmax-weighted inverse depth.
   """
   planes = jnp.asarray(planes, jnp.float32)
   if planes.ndim == 1:
     planes = planes[:, None, None]
-  inv = jnp.sum(plane_probabilities(cost_logits) / planes, axis=0)
-  return 1.0 / inv
+  e = _shifted_exp(cost_logits)
+  return _reduce_planes(jnp.add, e) / _reduce_planes(jnp.add, e / planes)

@@ -47,6 +47,21 @@ def test_erp_conv3d_forms_equal_xla_on_the_padded_volume(stride, depth, cout, im
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("kshape,cout", [((3, 3, 3), 1), ((3, 3, 3), 2), ((1, 7, 5), 1)])
+def test_tap_outputs_equal_the_plain_convolution(kshape, cout):
+  # The heads' form (one tap-major matmul, then shifted sums), non-cubic kernels included.
+  x = jnp.asarray(RNG.normal(size=(2, 5, 9, 12, 4)), jnp.float32)
+  k = jnp.asarray(RNG.normal(size=kshape + (4, cout)), jnp.float32)
+  fast = jax.jit(layers.conv3d_tap_outputs)
+  ref = lambda a, b: layers.conv3d_valid(a, b, impl="xla")
+  np.testing.assert_allclose(fast(x, k), ref(x, k), rtol=1e-4, atol=1e-4)
+  loss = lambda f: lambda a, b: jnp.sum(jnp.sin(f(a, b)))
+  ga = jax.jit(jax.grad(loss(fast), argnums=(0, 1)))(x, k)
+  gb = jax.grad(loss(ref), argnums=(0, 1))(x, k)
+  for a, b in zip(ga, gb, strict=True):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
 def test_erp_conv3d_rejects_other_kernels_and_strides():
   x = jnp.zeros((1, 4, 8, 16, 3))
   with pytest.raises(ValueError, match="kernel"):

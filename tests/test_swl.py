@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.test_util import check_grads
 
 from panojax import swl
 from tests import reference as ref
@@ -132,16 +133,27 @@ def test_variance_cost_volume_matches_reference():
   np.testing.assert_allclose(vol, np.var(np.stack(stack), axis=0), atol=1e-5)
 
 
-def test_regress_depth_matches_reference():
-  logits = RNG.normal(size=(8, H, W)).astype(np.float32) * 3
-  planes = np.asarray(swl.hypothesis_planes(0.5, 8.0, 8))
+@pytest.mark.parametrize("num", [5, 8, 12])
+def test_regress_depth_matches_reference(num):
+  # D = 5, 8 and 12 take the plane reductions' three paths (no halving, all halving, both).
+  logits = RNG.normal(size=(num, H, W)).astype(np.float32) * 3
+  planes = np.asarray(swl.hypothesis_planes(0.5, 8.0, num))
   p = np.exp(logits - logits.max(0)) / np.exp(logits - logits.max(0)).sum(0)
   expect = 1 / (p / planes[:, None, None]).sum(0)
   np.testing.assert_allclose(jax.jit(swl.regress_depth)(logits, planes), expect, rtol=1e-5)
+  np.testing.assert_allclose(jax.jit(swl.plane_probabilities)(logits), p, rtol=1e-5, atol=1e-7)
+  np.testing.assert_allclose(jax.jit(swl.peak_probability)(logits), p.max(0), rtol=1e-5)
+  # Per-pixel planes (level 2's windows).
+  pix = planes[:, None, None] * RNG.uniform(0.8, 1.2, (1, H, W)).astype(np.float32)
+  np.testing.assert_allclose(jax.jit(swl.regress_depth)(logits, pix),
+                             1 / (p / pix).sum(0), rtol=1e-5)
   # A one-hot distribution returns that plane.
-  onehot = np.full((8, H, W), -1e4, np.float32)
+  onehot = np.full((num, H, W), -1e4, np.float32)
   onehot[3] = 0
   np.testing.assert_allclose(swl.regress_depth(onehot, planes), planes[3], rtol=1e-5)
+  with jax.enable_x64(True):
+    check_grads(lambda lg: swl.regress_depth(lg, planes), (logits[:, :4, :6].astype(np.float64),),
+                order=1, modes=["rev"], eps=1e-4)
 
 
 def test_bad_warp_input():

@@ -277,6 +277,13 @@ def conv3d_tap_outputs(x, kernel):
   channel), its gradient 72 ms against 200-206 ms; 12x128x256 with 16 channels: 9 against
   44-68 ms and 56 against 91-97 ms.
 
+  The matmul's output is tap-major, [taps, voxels] (the voxels' rows contracted with the
+  kernel's as the second operand): each tap's contributions are then one contiguous volume,
+  and the shifted sums are vector adds. Voxel-major ([voxels, taps]), each sum read one
+  value in 27 of a row: one head at 12x130x258, 16 channels, forward 20.5 against 9.5 ms;
+  three heads and their softmax regression, forward + backward, 182 against 168 ms
+  (12x64x128, 32 channels: 73 against 60 ms; medians, interleaved).
+
   Args:
     x: [B, D, H, W, Cin]; kernel: [kd, kh, kw, Cin, Cout].
   Returns:
@@ -284,12 +291,14 @@ def conv3d_tap_outputs(x, kernel):
   """
   b, d, h, w, c = x.shape
   kd, kh, kw, _, cout = kernel.shape
-  z = matmul_channels(x, jnp.transpose(kernel, (3, 0, 1, 2, 4)).reshape(c, -1))
-  z = z.reshape(b, d, h, w, kd, kh, kw, cout)
+  taps = jnp.transpose(kernel, (0, 1, 2, 4, 3)).reshape(-1, c)     # [kd kh kw Cout, Cin]
+  z = jax.lax.dot_general(taps, x.reshape(-1, c), (((1,), (1,)), ((), ())))
+  z = z.reshape(kd, kh, kw, cout, b, d, h, w)
   ow, oh, od = w - kw + 1, h - kh + 1, d - kd + 1
-  z = sum(z[:, :, :, j: j + ow, :, :, j] for j in range(kw))       # [B, D, H, OW, kd, kh, C]
-  z = sum(z[:, :, i: i + oh, :, :, i] for i in range(kh))          # [B, D, OH, OW, kd, C]
-  return sum(z[:, t: t + od, :, :, t] for t in range(kd))
+  z = sum(z[:, :, j, ..., j: j + ow] for j in range(kw))           # [kd, kh, C, B, D, H, OW]
+  z = sum(z[:, i, ..., i: i + oh, :] for i in range(kh))           # [kd, C, B, D, OH, OW]
+  z = sum(z[t, :, :, t: t + od] for t in range(kd))                # [C, B, OD, OH, OW]
+  return jnp.moveaxis(z, 0, -1)
 
 
 # Transposed x2 convolution (kernel 3, padding 1, output padding 1, as PSMNet's decoder):

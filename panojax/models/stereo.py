@@ -240,7 +240,7 @@ class SphericalStereo(nnx.Module):
       estimate = 1.0 / jax.lax.stop_gradient(jnp.clip(prior, c.d_min, c.d_max))  # inverse
     volume = functools.partial(swl.variance_cost_volume, mode=c.warp)
     regress = jax.vmap(swl.regress_depth, in_axes=(0, None))
-    levels, intermediates, prev, probs = [], [], None, None
+    levels, intermediates, prev, last = [], [], None, None
     for l in range(self.num_levels):
       f = feats[l].reshape((b, m + 1) + feats[l].shape[1:])
       fh, fw = f.shape[2:4]
@@ -261,8 +261,7 @@ class SphericalStereo(nnx.Module):
         cost = jax.vmap(volume, in_axes=(0, 0, None, 0))(f[:, 0], f[:, 1:], baselines, planes)
         logits = self.aggregations[l](cost)
         depths = [jax.vmap(swl.regress_depth)(lg, planes) for lg in logits]
-      prev = depths[-1]
-      probs = jax.nn.softmax(logits[-1], axis=1)
+      prev, last = depths[-1], logits[-1]
       if use_prior:
         # The level's correction: its expected inverse depth minus that of flat logits (so
         # an untrained level changes nothing, even where the window is clipped at a bound).
@@ -275,5 +274,6 @@ class SphericalStereo(nnx.Module):
         full = [layers.upsample_bilinear(d[..., None], h, w)[..., 0] for d in depths]
       levels.append(full[-1])
       intermediates.append(full)
-    confidence = layers.upsample_bilinear(jnp.max(probs, axis=1)[..., None], h, w)[..., 0]
+    peak = jax.vmap(swl.peak_probability)(last)
+    confidence = layers.upsample_bilinear(peak[..., None], h, w)[..., 0]
     return {"levels": levels, "intermediates": intermediates, "confidence": confidence}
