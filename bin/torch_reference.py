@@ -17,9 +17,11 @@ heads. Not part of the package, and torch is not a dependency:
   python bin/torch_reference.py          # its own timings
   python bin/bench.py --suite torch --torch python   # paired with panojax's, call by call
 
-Alone it prints the median and fastest of `--fwd-calls` forward calls (no_grad) and
-`--step-calls` training steps (forward, loss, backward), after one warm-up call of each;
-`--serve` is the mode bin/bench.py drives.
+Alone it prints the median and fastest of `--fwd-calls` forward calls (no_grad, BatchNorm on
+the batch's statistics, every head's depth: the forward of a training step), as many inference
+calls (no_grad, eval mode: BatchNorm's running averages and only the last head's depth per
+level, as the public code's eval mode) and `--step-calls` training steps (forward, loss,
+backward), after one warm-up call of each; `--serve` is the mode bin/bench.py drives.
 """
 
 import argparse
@@ -272,12 +274,14 @@ class Stereo(nn.Module):
     fh, fw = f1.shape[2:]
     planes = (1 / inv).flip(0)[None, :, None, None].expand(b, -1, fh, fw)
     logits = self.aggregations[0](variance_volume(f1[:b], [f1[b:]], [baseline], planes))
-    levels = [[upsample(regress(lg, planes), h, w) for lg in logits]]
+    # In eval mode only the last head's depth, as the public code's eval mode returns.
+    heads = slice(None) if self.training else slice(-1, None)
+    levels = [[upsample(regress(lg, planes), h, w) for lg in logits[heads]]]
     fh, fw = f2.shape[2:]
     prev = upsample(regress(logits[-1], planes).detach(), fh, fw)
     planes2 = cascade_planes(prev, self.planes[1], 0.5 * spacing)
     logits = self.aggregations[1](variance_volume(f2[:b], [f2[b:]], [baseline], planes2))
-    levels.append([upsample(regress(lg, planes2), h, w) for lg in logits])
+    levels.append([upsample(regress(lg, planes2), h, w) for lg in logits[heads]])
     return levels
 
 
@@ -358,7 +362,8 @@ def main():
   ap.add_argument("--step-calls", type=int, default=3)
   ap.add_argument("--serve", action="store_true",
                   help="after the warm-up, print one JSON line, then run one call per line "
-                       "read ('forward' or 'step') and print its times as a JSON line")
+                       "read ('forward', 'inference' or 'step') and print its times as a JSON "
+                       "line")
   args = ap.parse_args()
   torch.set_num_threads(args.threads)
   torch.manual_seed(0)
@@ -372,11 +377,19 @@ def main():
     with torch.no_grad():
       model(image)
 
+  def inference():
+    model.eval()
+    try:
+      with torch.no_grad():
+        model(image)
+    finally:
+      model.train()
+
   def step():
     model.zero_grad(set_to_none=True)
     total_loss(model(image), gt).backward()
 
-  calls = {"forward": forward, "step": step}
+  calls = {"forward": forward, "inference": inference, "step": step}
 
   def timed(name):
     c0, t0 = time.process_time(), time.perf_counter()
@@ -392,7 +405,8 @@ def main():
       print(json.dumps(timed(line.strip())), flush=True)
     return
   print(json.dumps(info))
-  for name, n in (("forward", args.fwd_calls), ("step", args.step_calls)):
+  for name, n in (("forward", args.fwd_calls), ("inference", args.fwd_calls),
+                  ("step", args.step_calls)):
     walls = sorted(timed(name)["wall_s"] for _ in range(n))
     print(f"{name}: median {walls[len(walls) // 2]:.3f} s, fastest {walls[0]:.3f} s")
 

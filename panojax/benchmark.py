@@ -186,9 +186,11 @@ def _model_config(name):
 
 
 def _model_functions(name):
-  """The models suite's pair of functions for one config: `forward(state, images)` (final
-  depth) and `grad_step(state, images, gt)` (the total loss's gradient), with their inputs
-  (256x512, batch 1) and the number of parameters."""
+  """The models suite's functions for one config, with their inputs (256x512, batch 1) and the
+  number of parameters: "forward" (state, images) -> final depth with BatchNorm on the batch's
+  statistics (the forward of a training step), "inference" the same with BatchNorm's running
+  averages (as `panojax.inference` runs the model), and "step" (state, images, gt) -> the total
+  loss's gradient."""
   from flax import nnx
 
   from panojax import losses
@@ -199,16 +201,21 @@ def _model_functions(name):
   gt = jnp.asarray(rng.uniform(0.5, 8.0, (1, 256, 512)), jnp.float32)
   model = panodepth.PanoDepth(_model_config(name), rngs=nnx.Rngs(0))
   graphdef, state = nnx.split(model)
+  eval_graphdef = nnx.split(nnx.view(model, use_running_average=True))[0]
 
   def forward(state, x):
     return nnx.merge(graphdef, state)(x)["depth"]
+
+  def inference(state, x):
+    return nnx.merge(eval_graphdef, state)(x)["depth"]
 
   def grad_step(state, x, y):
     def loss(st):
       return losses.total_loss(nnx.merge(graphdef, st)(x), y, y > 0)[0]
     return jax.grad(loss)(state)
 
-  return forward, grad_step, (state, images, gt), panodepth.num_params(model)
+  fns = {"forward": forward, "inference": inference, "step": grad_step}
+  return fns, (state, images, gt), panodepth.num_params(model)
 
 
 def models_suite(configs=("reference-equivalent", "paper")):
@@ -220,15 +227,18 @@ def models_suite(configs=("reference-equivalent", "paper")):
   out = []
   rng = np.random.default_rng(0)
   for name in configs:
-    forward, grad_step, (state, images, gt), params = _model_functions(name)
+    fns, (state, images, gt), params = _model_functions(name)
     # Seconds to minutes per call on a CPU: one warm-up call (the first call also pays for
     # first-touch page faults of its buffers), then the median and the fastest of a few: 5
     # forward and 3 step calls (about 2-3 s and 8-14 s each) for the reference-equivalent
     # config, whose rows carry the speed targets, 3 and 2 for the paper's.
     fwd_calls, step_calls = (5, 3) if name == "reference-equivalent" else (3, 2)
-    out.append(time_jitted(f"PanoDepth {name} fwd 256x512 b1", forward, state, images,
+    out.append(time_jitted(f"PanoDepth {name} fwd 256x512 b1", fns["forward"], state, images,
                            repeat=fwd_calls, warmup=1, min_time=0, params=params))
-    out.append(time_jitted(f"PanoDepth {name} fwd+bwd 256x512 b1", grad_step, state, images,
+    if name == "reference-equivalent":
+      out.append(time_jitted(f"PanoDepth {name} inference 256x512 b1", fns["inference"], state,
+                             images, repeat=fwd_calls, warmup=1, min_time=0))
+    out.append(time_jitted(f"PanoDepth {name} fwd+bwd 256x512 b1", fns["step"], state, images,
                            gt, repeat=step_calls, warmup=1, min_time=0))
   # The 3D aggregation of level 1 (paper: D = 48 at 64x128, 32 channels, 3 hourglasses).
   agg = stereo.Aggregation(32, 32, 3, rngs=nnx.Rngs(0))
@@ -247,7 +257,7 @@ def models_suite(configs=("reference-equivalent", "paper")):
 # The targets against the public PyTorch code (3.2 s per forward and 14.9 s per training step,
 # on the machine they were set on), as ratios of panojax's time to PyTorch's: <= 2.1 / 3.2 and
 # <= 10 / 14.9.
-TORCH_TARGET_RATIOS = {"forward": 2.1 / 3.2, "step": 10.0 / 14.9}
+TORCH_TARGET_RATIOS = {"forward": 2.1 / 3.2, "inference": 2.1 / 3.2, "step": 10.0 / 14.9}
 
 
 def check_torch_python(python):
@@ -324,15 +334,15 @@ def _paired_result(name, calls, **extra):
 
 def torch_suite(python, rounds=None):
   """The reference-equivalent model, panojax against the same layers in eager PyTorch
-  (`bin/torch_reference.py`, run by `python`), call for call in alternation: 9 forward rounds
-  (about 7 s each) and 3 training-step rounds (about 30 s). Refuses a PyTorch model with another
-  parameter count."""
-  rounds = rounds or {"forward": 9, "step": 3}
-  forward, grad_step, (state, images, gt), params = _model_functions("reference-equivalent")
-  fns = {"forward": jax.jit(forward).lower(state, images).compile(),
-         "step": jax.jit(grad_step).lower(state, images, gt).compile()}
-  args = {"forward": (state, images), "step": (state, images, gt)}
-  ours = {k: (lambda k=k: _block(fns[k](*args[k]))) for k in fns}
+  (`bin/torch_reference.py`, run by `python`), call for call in alternation: 9 rounds of the
+  forward (BatchNorm on the batch's statistics, both sides; about 7 s a round), 9 of inference
+  (eval mode, both sides) and 3 of the training step (about 30 s). Refuses a PyTorch model with
+  another parameter count."""
+  rounds = rounds or {"forward": 9, "inference": 9, "step": 3}
+  fns, (state, images, gt), params = _model_functions("reference-equivalent")
+  args = {"forward": (state, images), "inference": (state, images), "step": (state, images, gt)}
+  compiled = {k: jax.jit(fns[k]).lower(*args[k]).compile() for k in rounds}
+  ours = {k: (lambda k=k: _block(compiled[k](*args[k]))) for k in rounds}
   for fn in ours.values():
     fn()                                                   # warm-up
   worker = TorchWorker(python)
@@ -347,7 +357,7 @@ def torch_suite(python, rounds=None):
     worker.close()
   out = []
   for kind, r in res.items():
-    label = "fwd" if kind == "forward" else "fwd+bwd"
+    label = {"forward": "fwd", "inference": "inference", "step": "fwd+bwd"}[kind]
     out.append(_paired_result(f"panojax reference-equivalent {label}, paired with PyTorch",
                               r["ours"], params=params))
     out.append(_paired_result(f"PyTorch {worker.info['torch']} eager, same model {label}",
