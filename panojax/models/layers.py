@@ -16,9 +16,10 @@ per tap; one-channel outputs (the regression heads, 3D and the CoordNet's 2D one
 `conv3d_tap_outputs`. The x2 transposed convolution is its sub-pixel (phase) decomposition.
 All equal the plain `lax.conv_general_dilated` form (tests check values and gradients); on
 GPU/TPU the plain form is used. PSMNet's SPP pools by reshape and mean (`avg_pool`). On CPU a
-1x1 convolution, and the matmuls of the tap outputs and im2col forms, run as 2D matmuls of the
-flattened pixels (`matmul_channels`): XLA:CPU's kernel gradient of a convolution, or of a
-dot_general over the volume's axes, copies its operands to a transposed layout first. On CPU
+1x1 convolution and the matmuls of the im2col forms run as 2D matmuls of the flattened pixels
+(`matmul_channels`; the tap outputs' matmul is one too, tap-major): XLA:CPU's kernel gradient
+of a convolution, or of a dot_general over the volume's axes, copies its operands to a
+transposed layout first. On CPU
 the 3x3 stride-1 convolutions from 128 x 128 channels (PSMNet's wide layers) are Winograd's
 F(4x4, 3x3) (`winograd`): fewer multiplies, ten times the float32 rounding error of the direct
 form, exact in exact arithmetic.
@@ -162,7 +163,9 @@ def matmul_channels(x, w):
   Not an einsum over the volume's axes: the gradient of w of such a dot_general contracts
   B, D, H and W, and XLA:CPU first copies both operands to a transposed layout for it; on the
   flattened rows it is one x^T g dot with no copies. Same values to the bit. The tap outputs of
-  a one-channel head with a softmax over depth, forward + backward, interleaved: 12x128x256,
+  a one-channel head (then voxel-major, through this function; `conv3d_tap_outputs` now
+  contracts the same flattened rows tap-major) with a softmax over depth, forward + backward,
+  interleaved: 12x128x256,
   16 channels, 88 -> 69 ms; 24x128x256, 16 channels, 220 -> 132 ms; 48x64x128, 32 channels,
   93 -> 76 ms."""
   return (x.reshape(-1, x.shape[-1]) @ w).reshape(x.shape[:-1] + w.shape[-1:])
