@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Runs an ablation table of configs/ablations.py: trains its unfinished rows, evaluates each on
+"""Runs an ablation table of experiments/ablations.py: trains its unfinished rows, evaluates each on
 the held-out synthetic test split (both protocols), then refreshes REPORT.md.
 
   python bin/ablate.py --suite swl --workdir runs/ablations
@@ -21,9 +21,13 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from panojax import cpu_setup  # noqa: E402
+
+cpu_setup.apply()    # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
+
 
 def main():
-  from configs import ablations
+  from experiments import ablations
 
   p = argparse.ArgumentParser(description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -41,7 +45,7 @@ def main():
 
   from absl import logging
   logging.set_verbosity(logging.WARNING)
-  from panojax import ablation
+  from experiments import runner
 
   skip = set(filter(None, args.skip.split(",")))
   if skip - set(ablations.ROWS):
@@ -51,10 +55,10 @@ def main():
   descriptions = {k: v[0] for k, v in ablations.ROWS.items()}
   for name in names:
     t0 = time.perf_counter()
-    ablation.run_suite(name, ablations.SUITES[name], ablations.row_config, args.workdir,
+    runner.run_suite(name, ablations.SUITES[name], ablations.row_config, args.workdir,
                        progress=not args.no_progress, skip=skip)
     print(f"[{name}] finished in {(time.perf_counter() - t0) / 60:.1f} min")
-  path = ablation.write_report(args.workdir, ablations.SUITES, descriptions)
+  path = runner.write_report(args.workdir, ablations.SUITES, descriptions)
   print(f"wrote {path}")
   return 0
 

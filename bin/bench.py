@@ -6,7 +6,7 @@
   python bin/bench.py --suite torch --torch python   # against PyTorch (not in "every")
 
 The torch suite times the reference-equivalent model against the same layers in eager PyTorch
-(bin/torch_reference.py, run by the interpreter `--torch` names, which has torch installed),
+(benchmarks/torch_reference.py, run by the interpreter `--torch` names, which has torch installed),
 call for call in alternation, and reports panojax's time over PyTorch's.
 """
 
@@ -16,7 +16,11 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from panojax import benchmark  # noqa: E402
+from panojax import cpu_setup  # noqa: E402
+
+cpu_setup.apply()    # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
+
+from benchmarks import suites as benchmark  # noqa: E402
 
 
 def main():

@@ -12,6 +12,10 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from panojax import cpu_setup  # noqa: E402
+
+cpu_setup.apply()    # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
+
 
 def main():
   parser = argparse.ArgumentParser(description=__doc__,

@@ -18,6 +18,10 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from panojax import cpu_setup  # noqa: E402
+
+cpu_setup.apply()    # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
+
 
 def json_object(text):
   """--data: a JSON object, e.g. '{"name": "stanford2d3d", "root": "/data/s2d3d"}'."""
@@ -50,7 +54,7 @@ def main():
 
   from absl import logging
   logging.set_verbosity(logging.WARNING)
-  from panojax import evaluation
+  from panojax.training import evaluation
 
   result = evaluation.evaluate_workdir(
       args.workdir, split=args.split, step=args.step, data_overrides=args.data,

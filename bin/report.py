@@ -21,15 +21,14 @@ def main():
   p.add_argument("--out", default=None, help="folder for REPORT.md and plots (default: workdir)")
   p.add_argument("--command", default=None, help="the command line to quote in the report")
   args = p.parse_args()
-  from configs import ablations
-  from panojax import ablation
+  from experiments import ablations, runner
 
   if not (pathlib.Path(args.workdir) / "rows").is_dir():
     print(f"{args.workdir}: no rows/ folder; run bin/ablate.py --workdir {args.workdir} first",
           file=sys.stderr)
     return 1
   descriptions = {k: v[0] for k, v in ablations.ROWS.items()}
-  path = ablation.write_report(args.workdir, ablations.SUITES, descriptions, out=args.out,
+  path = runner.write_report(args.workdir, ablations.SUITES, descriptions, out=args.out,
                                command=args.command)
   print(f"wrote {path}")
   return 0

@@ -3,7 +3,7 @@
 
   python bin/train.py                                   # quickstart, workdir runs/quickstart
   python bin/train.py --config configs/tiny.py --workdir /tmp/tiny
-  python bin/train.py --config configs/ablations.py:coarse_only --workdir runs/x
+  python bin/train.py --config experiments/ablations.py:row=coarse_only --workdir runs/x
   python bin/train.py --config.train.num_steps=200      # any field can be overridden
   python bin/train.py --resume=false                    # a fresh run only
 
@@ -17,6 +17,10 @@ import pathlib
 import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from panojax import cpu_setup  # noqa: E402
+
+cpu_setup.apply()    # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
 
 from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
@@ -34,17 +38,17 @@ def main(argv):
   import jax
   from absl import logging
 
-  from panojax import train
+  from panojax import parallel, training
 
   logging.set_verbosity(logging.WARNING)   # orbax logs every save step at INFO
 
-  train.maybe_initialize_distributed()
+  parallel.maybe_initialize_distributed()
   config = flags.FLAGS.config
   workdir = flags.FLAGS.workdir
   if workdir is None:
     name = pathlib.Path(flags.FLAGS["config"].config_filename.split(":")[0]).stem
     workdir = str(_ROOT / "runs" / name)
-  result = train.train(config, workdir, resume=flags.FLAGS.resume)
+  result = training.train(config, workdir, resume=flags.FLAGS.resume)
   if jax.process_index() == 0:      # process 0 writes the run's files
     print((pathlib.Path(workdir) / "summary.md").read_text())
     print(f"workdir: {workdir}")

@@ -2,13 +2,13 @@
 
 import ml_collections
 
-from panojax.models import panodepth
+from configs import models
 
 
 def base_config():
   c = ml_collections.ConfigDict()
   c.seed = 0
-  c.model = panodepth.paper_config()
+  c.model = models.panodepth()
 
   c.data = ml_collections.ConfigDict()
   c.data.name = "synthetic"

@@ -3,14 +3,14 @@
   python bin/train.py --config configs/tiny.py --workdir /tmp/tiny
 """
 
+from configs import models
 from configs.base import base_config
-from panojax.models import panodepth
 
 
 def get_config(arg=None):
   c = base_config()
   mode = arg or "two_stage"
-  c.model = panodepth.tiny_config(mode)
+  c.model = models.tiny(mode)
   c.data.views = c.model.get_ref("views")
   c.data.height = 64
   c.data.num_train = 16

@@ -15,12 +15,17 @@ ROOT = pathlib.Path(__file__).resolve().parents[1] if "__file__" in globals() el
 sys.path.insert(0, str(ROOT))
 workdir = pathlib.Path(sys.argv[1] if len(sys.argv) > 1 else "/tmp/panojax_example")
 
+# %% Optional, before the first jax computation: XLA:CPU's fast process settings (as bin/ uses).
+from panojax import cpu_setup  # noqa: E402
+
+cpu_setup.apply()
+
 # %% Train briefly if there is no checkpoint yet.
-from panojax import train  # noqa: E402
+from panojax import training  # noqa: E402
 
 if not (workdir / "checkpoints").exists():
   from configs.tiny import get_config
-  train.train(get_config(), workdir, progress=False)
+  training.train(get_config(), workdir, progress=False)
 
 # %% Load the predictor and predict one synthetic panorama.
 from panojax import dibr, geometry, inference  # noqa: E402

@@ -1,8 +1,7 @@
-"""panojax: monocular 360-degree depth estimation (PanoDepth) in JAX/Flax."""
+"""panojax: monocular 360-degree depth estimation (PanoDepth) in JAX/Flax.
 
-from panojax import xla_defaults as _xla_defaults
+Importing it changes nothing in the process; `panojax.cpu_setup.apply()` is the opt-in for
+XLA:CPU's process settings (the bin/ entry points call it).
+"""
 
 __version__ = "0.1.0"
-
-_xla_defaults.apply()
-_xla_defaults.keep_freed_memory()

@@ -1,27 +1,33 @@
-"""orbax checkpoints of the training state and the input iterator, with best-by-metric.
+"""orbax checkpoints of a training run, and the workdir that holds them.
 
-A checkpoint holds the whole train state (model + optimizer + step, one pytree) and the grain
-iterator's state (JSON), so a resumed run continues exactly. "Best" is by validation AbsRel;
-`best_fn` makes orbax persist each checkpoint's metrics, so "best" survives a restart. Saves
-are asynchronous; `close()` waits for them.
+A checkpoint holds the train state, `nnx.state((model, optimizer))`, as two items, "model"
+(the model's variables: parameters and BatchNorm statistics) and "optimizer", so that a
+predictor restores the model alone; and the grain iterator's state ("data", JSON), so that a
+resumed run continues exactly. "Best" is by validation AbsRel; `best_fn` makes orbax persist
+each checkpoint's metrics, so "best" survives a restart. Saves are asynchronous; `close()`
+waits for them.
 
-The state is saved packed: one flat array per dtype (item "state") and, as JSON, each leaf's
-path, shape and dtype in order (item "layout"). orbax and tensorstore spend about 1.5 ms of CPU
-per array they write, whatever its size: per save, the tiny model's 670 arrays took 1.1 s and
-the paper model's 1794 arrays 4.8 s; packed, 0.06 s and 0.33-0.46 s (1.9 s for the first save
-of a process; `bin/bench.py --suite training` times both forms). Restoring checks the layout
-against the model's and names the first leaf that differs. The state is replicated (data
-parallelism), so every process holds all of it. Checkpoints written before the packing (no
-"layout" item) are restored leaf by leaf as before.
+Each state item is saved packed: one flat array per dtype and, in the item "layout" (JSON),
+each leaf's path, shape and dtype in order. orbax and tensorstore spend about a millisecond
+per array they write, whatever its size, and the paper model's state has ~1800 arrays
+(`bin/bench.py --suite training` times both forms). Restoring checks the layout against the
+model's and names the first leaf that differs. The state is replicated (data parallelism), so
+every process holds all of it.
+
+A workdir (`bin/train.py`'s output) is config.json + checkpoints/ + the run's logs.
 """
 
+import json
 import math
 import pathlib
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
+
+PARTS = ("model", "optimizer")      # the train state's top-level entries 0 and 1, in order
 
 
 class CheckpointError(RuntimeError):
@@ -85,6 +91,31 @@ def unpack(packed, layout, abstract_state):
   return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
+def find_workdir(path) -> pathlib.Path:
+  """The workdir holding config.json, given it or its checkpoints/ folder."""
+  path = pathlib.Path(path)
+  for cand in (path, path.parent):
+    if (cand / "config.json").is_file() and (cand / "checkpoints").is_dir():
+      return cand
+  raise FileNotFoundError(f"{path}: not a panojax workdir (expected config.json and "
+                          "checkpoints/ from bin/train.py)")
+
+
+def load_config(workdir) -> ml_collections.ConfigDict:
+  return ml_collections.ConfigDict(json.loads((pathlib.Path(workdir) / "config.json").read_text()))
+
+
+def step_choice(step):
+  """None or "latest" -> None; "best" -> "best"; an int or its digits -> the int."""
+  if step is None or step == "latest":
+    return None
+  if step == "best":
+    return step
+  if isinstance(step, (int, np.integer)) or (isinstance(step, str) and step.isdigit()):
+    return int(step)
+  raise ValueError(f"step: expected 'latest', 'best' or a step number, got {step!r}")
+
+
 def saved_steps(directory):
   """The sorted steps of the checkpoints in `directory` ([] if it does not exist)."""
   if not pathlib.Path(directory).is_dir():
@@ -111,7 +142,7 @@ class Checkpoints:
         best_fn=lambda m: m[metric], best_mode="min",
         enable_async_checkpointing=async_save, create=True)
     self.manager = ocp.CheckpointManager(self.directory, options=options,
-                                         item_names=("state", "data", "layout"))
+                                         item_names=(*PARTS, "data", "layout"))
 
   def steps(self):
     return list(self.manager.all_steps())
@@ -122,37 +153,60 @@ class Checkpoints:
   def best_step(self):
     return self.manager.best_step()
 
+  def choose(self, step=None) -> int:
+    """The step of `step_choice(step)`: the latest, the best (validation AbsRel; the latest when
+    none was recorded) or a given one, which must exist."""
+    step = step_choice(step)
+    steps = self.steps()
+    if not steps:
+      raise FileNotFoundError(f"{self.directory}: no checkpoints")
+    if step is None:
+      return self.latest_step()
+    if step == "best":
+      return self.best_step() or self.latest_step()
+    if step not in steps:
+      raise ValueError(f"step: {step} is not among the checkpoints {sorted(steps)}")
+    return step
+
   def save(self, step, state, data_state, *, metrics=None, force=False):
-    """Saves if the interval policy (or `force`) says so; returns whether it saved."""
+    """Saves the train state `state` (entries 0: model, 1: optimizer) if the interval policy
+    (or `force`) says so; returns whether it saved."""
     if not (force or self.manager.should_save(step)):
       return False
-    packed, layout = pack(state)
-    args = ocp.args.Composite(state=ocp.args.StandardSave(packed),
-                              data=ocp.args.JsonSave(data_state),
-                              layout=ocp.args.JsonSave(layout))
+    packed = {name: pack(state[i]) for i, name in enumerate(PARTS)}
+    args = ocp.args.Composite(
+        data=ocp.args.JsonSave(data_state),
+        layout=ocp.args.JsonSave({name: layout for name, (_, layout) in packed.items()}),
+        **{name: ocp.args.StandardSave(arrays) for name, (arrays, _) in packed.items()})
     return self.manager.save(step, args=args, metrics=metrics, force=force)
 
-  def restore(self, step, abstract_state):
-    """(state, data_state) of `step`, restored onto the structure of `abstract_state`."""
+  def _restore(self, step, parts, abstract):
     self.manager.wait_until_finished()
     path = self.directory / str(step)
     try:
-      if (path / "layout").exists():
-        out = self.manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(), data=ocp.args.JsonRestore(),
-            layout=ocp.args.JsonRestore()))
-        state = unpack(out["state"], out["layout"], abstract_state)
-      else:           # written before the packing: one orbax array per leaf
-        out = self.manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore()))
-        state = out["state"]
+      out = self.manager.restore(step, args=ocp.args.Composite(
+          layout=ocp.args.JsonRestore(), data=ocp.args.JsonRestore(),
+          **{name: ocp.args.StandardRestore() for name in parts}))
+      return [unpack(out[name], out["layout"][name], a)
+              for name, a in zip(parts, abstract, strict=True)], out["data"]
     except Exception as e:  # noqa: BLE001 - orbax raises many types; all mean "unusable"
       others = [s for s in self.steps() if s != step]
       raise CheckpointError(
           f"checkpoint at step {step} ({path}) cannot be restored: {type(e).__name__}: "
           f"{str(e)[:300]}. Other checkpoints: {others or 'none'}. Delete the broken "
           f"folder to resume from an earlier one, or use a new workdir.") from e
-    return state, out["data"]
+
+  def restore(self, step, abstract_state):
+    """(state, data_state) of `step`, restored onto the structure of the train state
+    `abstract_state` (arrays or ShapeDtypeStructs)."""
+    parts, data = self._restore(step, PARTS, [abstract_state[i] for i in range(len(PARTS))])
+    treedef = jax.tree.structure(abstract_state)
+    return jax.tree.unflatten(treedef, [x for p in parts for x in jax.tree.leaves(p)]), data
+
+  def restore_model(self, step, abstract_model_state):
+    """The model's variables at `step` (no optimizer state is read), onto the structure of
+    `abstract_model_state` (`nnx.state(model)` of an abstract model)."""
+    return self._restore(step, ("model",), [abstract_model_state])[0][0]
 
   def wait(self):
     self.manager.wait_until_finished()

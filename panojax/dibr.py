@@ -1,4 +1,4 @@
-"""Depth-image-based rendering by forward splatting with a soft z-buffer (DESIGN.md section 2).
+"""Depth-image-based rendering by forward splatting with a soft z-buffer (docs/design.md, 2).
 
 Each source pixel is lifted to 3D with its depth, moved into the novel camera at `translation`,
 projected to continuous ERP coordinates and splatted bilinearly into its four neighbours

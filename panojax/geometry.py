@@ -1,4 +1,4 @@
-"""Equirectangular (ERP) geometry: pixels <-> angles <-> rays <-> points (DESIGN.md section 1).
+"""Equirectangular (ERP) geometry: pixels <-> angles <-> rays <-> points (docs/design.md, 1).
 
 Conventions: pixel (i, j) has its centre at (i + 0.5, j + 0.5); continuous pixel coordinates
 returned here put the centre of pixel i at i (so they index arrays directly).
@@ -16,11 +16,6 @@ import numpy as np
 from panojax import sampling, validate
 
 
-def _float(x):
-  x = jnp.asarray(x)
-  return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.float32)
-
-
 def pixel_to_angles(i, j, height, width):
   """Continuous pixel coordinates -> (lat, lon) radians.
 
@@ -30,8 +25,8 @@ def pixel_to_angles(i, j, height, width):
   Returns:
     (lat, lon), each [...].
   """
-  lat = jnp.pi / 2 - jnp.pi * (_float(i) + 0.5) / height
-  lon = 2 * jnp.pi * (_float(j) + 0.5) / width - jnp.pi
+  lat = jnp.pi / 2 - jnp.pi * (validate.as_float(i) + 0.5) / height
+  lon = 2 * jnp.pi * (validate.as_float(j) + 0.5) / width - jnp.pi
   return lat, lon
 
 
@@ -47,7 +42,7 @@ def angles_to_pixel(lat, lon, height, width):
 
 def angles_to_rays(lat, lon):
   """(lat, lon) [...] -> unit rays [..., 3]."""
-  lat, lon = _float(lat), _float(lon)
+  lat, lon = validate.as_float(lat), validate.as_float(lon)
   c = jnp.cos(lat)
   return jnp.stack([c * jnp.sin(lon), jnp.sin(lat), c * jnp.cos(lon)], axis=-1)
 

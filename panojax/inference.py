@@ -3,12 +3,13 @@
   predictor = load_predictor("runs/quickstart")        # latest checkpoint; step="best" or int
   depth = predictor(image)                        # [H, W, 3] or [B, H, W, 3]: uint8, or float 0-1
   out = predictor(image, outputs=("depth", "coarse", "levels", "synth", "confidence"))
-  depth = predictor.fn(predictor.params, images)       # the pure jitted function (model size)
+  depth = predictor.fn(predictor.variables, images)    # the pure jitted function (model size)
   predictor.export("model.jaxexport"); f = load_exported("model.jaxexport"); f(images)
 
 Images of any ERP size are resized to the model's resolution (area), predicted in one jitted
 call (compiled once per input shape), and the depth maps are resized back (bilinear, in
-metres, wrapping around the seam: `io.resize`).
+metres, wrapping around the seam: `io.resize`). Only the model's variables are restored: no
+optimizer state is read, and no training code is imported.
 """
 
 import pathlib
@@ -18,7 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from panojax import io, run
+from panojax import checkpoint, io
+from panojax.models import panodepth
 
 OUTPUTS = ("depth", "coarse", "levels", "synth", "confidence")
 
@@ -45,13 +47,41 @@ def _as_float_images(images):
   return a
 
 
-class Predictor:
-  """Callable depth predictor bound to trained parameters (see the module docstring)."""
+def abstract_model(model_config):
+  """(graphdef, abstract variables) of `PanoDepth.from_config(model_config)`, built without
+  computing anything."""
+  model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(model_config,
+                                                                 rngs=nnx.Rngs(0)))
+  return nnx.split(model)
 
-  def __init__(self, config, graphdef, state, step, *, resolution=None):
+
+def load_model(path, step=None):
+  """(config, graphdef, variables, step): a workdir's model at a checkpoint.
+
+  path: a bin/train.py workdir or its checkpoints/ folder. step: None or "latest", "best"
+  (best validation AbsRel; the latest when none was recorded), or a step number (an int, or its
+  digits as a string, as a command line gives it).
+  """
+  step = checkpoint.step_choice(step)
+  workdir = checkpoint.find_workdir(path)
+  config = checkpoint.load_config(workdir)
+  ck = checkpoint.Checkpoints(workdir / "checkpoints", save_every=1)
+  try:
+    step = ck.choose(step)
+    graphdef, abstract = abstract_model(config.model)
+    variables = ck.restore_model(step, abstract)
+  finally:
+    ck.close()
+  return config, graphdef, variables, int(step)
+
+
+class Predictor:
+  """Callable depth predictor bound to trained model variables (see the module docstring)."""
+
+  def __init__(self, config, graphdef, variables, step, *, resolution=None):
     self.config, self.step = config, step
     self.graphdef = graphdef
-    self.params = state
+    self.variables = variables
     self.height = int(resolution or config.data.height)
     if self.height % 16:
       raise ValueError(f"resolution: need a height divisible by 16, got {self.height}")
@@ -63,14 +93,12 @@ class Predictor:
                        "monocular prediction needs a two_stage, coarse or refine model")
     self._fns = {}
     self.fn = self._make_fn(("depth",))
-    self.trace_count = 0
 
   def _make_fn(self, outputs):
     graphdef = self.graphdef
 
-    def predict(params, images):
-      self.trace_count += 1                          # runs at trace time only
-      model, _ = nnx.merge(graphdef, params)
+    def predict(variables, images):
+      model = nnx.merge(graphdef, variables)
       model = nnx.view(model, use_running_average=True)
       out = model(images)
       res = {}
@@ -99,7 +127,7 @@ class Predictor:
     key = outputs
     if key not in self._fns:
       self._fns[key] = self.fn if outputs == ("depth",) else self._make_fn(outputs)
-    res = self._fns[key](self.params, jnp.asarray(model_in))
+    res = self._fns[key](self.variables, jnp.asarray(model_in))
     res = {"depth": res} if outputs == ("depth",) else res
     res = jax.tree.map(np.asarray, res)
     back = {}
@@ -122,8 +150,8 @@ class Predictor:
     """Serializes the depth function with its weights (jax.export) for `load_exported`."""
     from jax import export
 
-    params = self.params
-    fn = jax.jit(lambda images: self.fn(params, images))
+    variables = self.variables
+    fn = jax.jit(lambda images: self.fn(variables, images))
     spec = jax.ShapeDtypeStruct((batch_size, self.height, 2 * self.height, 3), jnp.float32)
     exported = export.export(fn)(spec)
     path = pathlib.Path(path)
@@ -152,5 +180,5 @@ def load_predictor(checkpoint_dir, *, step=None, resolution=None):
   step: None (latest), "best" (best validation AbsRel) or a step number.
   resolution: the model's input height (default: the training height).
   """
-  config, graphdef, state, step = run.load_state(checkpoint_dir, step)
-  return Predictor(config, graphdef, state, step, resolution=resolution)
+  config, graphdef, variables, step = load_model(checkpoint_dir, step)
+  return Predictor(config, graphdef, variables, step, resolution=resolution)

@@ -4,12 +4,6 @@ import jax
 import jax.numpy as jnp
 
 
-def valid_mask(gt, d_min, d_max, mask=None):
-  """Pixels that supervise: d_min < gt <= d_max (and the reader's mask)."""
-  valid = (gt > d_min) & (gt <= d_max)
-  return valid if mask is None else valid & mask.astype(bool)
-
-
 def berhu(pred, gt, valid):
   """Reverse Huber over the valid pixels of the batch (Laina et al. 2016).
 

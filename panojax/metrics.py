@@ -1,4 +1,4 @@
-"""Depth metrics (Eigen et al.) under the two protocols of DESIGN.md section 5.
+"""Depth metrics (Eigen et al.) under the two protocols of docs/design.md, section 6.
 
 Per image, over valid pixels d_min < gt <= d_max: AbsRel, SqRel, RMSE, RMSElog, delta < 1.25^k.
 "metric" compares the prediction as it is; "median" first scales it by median(gt) /
@@ -16,7 +16,14 @@ import numpy as np
 from panojax import geometry
 
 NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
+HEADERS = ("Abs Rel", "Sq Rel", "RMSE", "RMSElog", "δ<1.25", "δ<1.25²", "δ<1.25³")
 PROTOCOLS = ("metric", "median")
+
+
+def valid_depth(gt, d_min, d_max, mask=None):
+  """The pixels with ground truth: d_min < gt <= d_max, and the reader's mask if given."""
+  valid = (gt > d_min) & (gt <= d_max)
+  return valid if mask is None else valid & mask.astype(bool)
 
 
 def _masked_median(x, valid):
@@ -35,9 +42,7 @@ def image_metrics(pred, gt, *, d_min=0.1, d_max=10.0, mask=None, protocol="metri
   """Metrics of one image. pred, gt: [H, W] metres. Returns a dict of scalars."""
   if protocol not in PROTOCOLS:
     raise ValueError(f"protocol: expected one of {PROTOCOLS}, got {protocol!r}")
-  valid = (gt > d_min) & (gt <= d_max)
-  if mask is not None:
-    valid &= mask.astype(bool)
+  valid = valid_depth(gt, d_min, d_max, mask)
   pred = _finite_or_inf(jnp.asarray(pred, jnp.float32))
   if protocol == "median":
     pred = _finite_or_inf(pred * _masked_median(gt, valid) / _masked_median(pred, valid))
@@ -94,8 +99,7 @@ class Accumulator:
 
 def table(results, *, protocols=PROTOCOLS, prefix=""):
   """A Markdown table, one row per protocol, in the paper's column order."""
-  head = "| protocol | Abs Rel | Sq Rel | RMSE | RMSElog | δ<1.25 | δ<1.25² | δ<1.25³ |"
-  lines = [head, "|---|" + "---:|" * 7]
+  lines = ["| protocol | " + " | ".join(HEADERS) + " |", "|---|" + "---:|" * len(HEADERS)]
   for p in protocols:
     vals = [results.get(f"{prefix}{p}/{n}", float("nan")) for n in NAMES]
     lines.append(f"| {p} | " + " | ".join(f"{v:.4f}" for v in vals) + " |")

@@ -8,12 +8,9 @@ gradients flow to the values and, through the interpolation weights, to the posi
 
 import jax.numpy as jnp
 
+from panojax import validate
+
 POLE_MODES = ("clamp", "zeros")
-
-
-def _as_float(x):
-  x = jnp.asarray(x)
-  return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.float32)
 
 
 def _row_taps(rows, height, poles):
@@ -42,7 +39,7 @@ def sample_bilinear(image, rows, cols, *, poles="clamp"):
     [..., C].
   """
   h, w, c = image.shape
-  rows, cols = jnp.broadcast_arrays(_as_float(rows), _as_float(cols))
+  rows, cols = jnp.broadcast_arrays(validate.as_float(rows), validate.as_float(cols))
   r0, r1, wr0, wr1 = _row_taps(rows, h, poles)
   c0f = jnp.floor(cols)
   fc = cols - c0f
@@ -70,7 +67,7 @@ def sample_rows(image, rows, *, poles="clamp"):
     [..., H, W, C].
   """
   h, w, c = image.shape
-  rows = _as_float(rows)
+  rows = validate.as_float(rows)
   r0, r1, wr0, wr1 = _row_taps(rows, h, poles)
   col = jnp.arange(w, dtype=jnp.int32)
   flat = image.reshape(h * w, c)
@@ -93,7 +90,7 @@ def sample_whole_rows(image, rows, *, poles="clamp"):
     [..., H, W, C].
   """
   h = image.shape[0]
-  rows = _as_float(rows)
+  rows = validate.as_float(rows)
   r0, r1, wr0, wr1 = _row_taps(rows, h, poles)
   a = jnp.take(image, r0, axis=0, mode="clip")
   b = jnp.take(image, r1, axis=0, mode="clip")

@@ -2,7 +2,7 @@
 
 Planes are ordered far to near (inverse depth increasing), as paper eq. 1 indexes them.
 Warps resample a *source* view, whose camera sits at `baseline` relative to the reference
-camera, onto the reference pixels for each hypothesised depth (DESIGN.md section 2):
+camera, onto the reference pixels for each hypothesised depth (docs/design.md, section 2):
   linear (paper eq. 3): source row = i + cos(lat) b / d * H / pi,    column unchanged;
   exact:                the reference point P = d r seen from the source camera at angles(P - t);
   disparity (the paper's "no SWL" ablation, plain PSMNet): row = i + b / d * H / pi for every lat.
@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from panojax import geometry, sampling, validate
+from panojax.ops import policy
 
 PLANE_MODES = ("inverse", "uniform", "random")
 WARP_MODES = ("linear", "exact", "disparity")
@@ -135,11 +136,6 @@ def spherical_warp(source, depth, baseline, *, mode="linear", poles="clamp"):
                                   poles=poles)
 
 
-def disparity_warp(source, depth, baseline, *, poles="clamp"):
-  """The "sample on disparity" baseline: a vertical shift b / d * H / pi at every latitude."""
-  return spherical_warp(source, depth, baseline, mode="disparity", poles=poles)
-
-
 def variance_cost_volume(ref, sources, baselines, planes, *, mode="linear"):
   """MVSNet variance over the reference and M warped source views.
 
@@ -190,14 +186,14 @@ def variance_cost_volume(ref, sources, baselines, planes, *, mode="linear"):
 
 
 def _reduce_planes(op, a):
-  """`op` (jnp.maximum or jnp.add) of [D, ...] over D, as elementwise ops on whole slices:
-  the two halves while D is even, then the rest one by one.
+  """`op` (jnp.maximum or jnp.add) of [D, ...] over D.
 
-  XLA:CPU's reduce over the major axis of a cost volume does not vectorise, and it recomputes
-  the fused producers (the heads' tap sums) in every reduction that reads them. The softmax
-  regression of the reference-equivalent level 2 (three heads' logits, 12x128x256), forward
-  71 against 41 ms, forward + backward 176 against 141 ms; level 1 (12x64x128) 19.7 against
-  13.2 and 49.4 against 42.3 ms (medians of 10, interleaved)."""
+  Under the "cpu" kernel policy as elementwise ops on whole slices (the two halves while D is
+  even, then the rest one by one): XLA:CPU's reduce over the major axis of a cost volume does not
+  vectorise, and recomputes the fused producers in every reduction that reads them
+  (docs/benchmarks.md). Otherwise one `jnp.max` / `jnp.sum`."""
+  if policy.resolve() == "xla":
+    return (jnp.max if op is jnp.maximum else jnp.sum)(a, axis=0)
   while a.shape[0] > 1 and a.shape[0] % 2 == 0:
     a = op(a[: a.shape[0] // 2], a[a.shape[0] // 2:])
   out = a[0]

@@ -5,7 +5,14 @@ on concrete arrays and are skipped for tracers, so a jitted caller validates bef
 """
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+
+
+def as_float(x):
+  """x as a jax array, integer inputs (pixel indices) as float32, float ones as they are."""
+  x = jnp.asarray(x)
+  return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.float32)
 
 
 def _is_concrete(x):

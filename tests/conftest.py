@@ -3,10 +3,14 @@
 import os
 import pathlib
 
-import hypothesis
-import jax
-import numpy as np
-import pytest
+from panojax import cpu_setup
+
+cpu_setup.apply()    # as the bin/ entry points do: the tests run the kernels users run
+
+import hypothesis  # noqa: E402
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 _CACHE = os.environ.get("PANOJAX_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "panojax-jax"))
 jax.config.update("jax_compilation_cache_dir", _CACHE)

@@ -1,4 +1,4 @@
-"""Independent float64 numpy references, written from the formulas of DESIGN.md (not the code)."""
+"""Independent float64 numpy references, written from the formulas of docs/design.md (not the code)."""
 
 import numpy as np
 

@@ -10,16 +10,20 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from configs import ablations
-from panojax import ablation, io, train
+from configs import models
+from experiments import ablations, runner
+from panojax import io
 from panojax.data import sources
 from panojax.models import panodepth
+from panojax.training import state as state_lib
+from panojax.training import step as step_lib
+from panojax.training import workdir as wd
 
 
 def tiny_row(row, steps=2):
   """The row's config with tiny networks (its planes, warp, mode and views kept)."""
   c = ablations.row_config(row)
-  t = panodepth.tiny_config(c.model.mode)
+  t = models.tiny(c.model.mode)
   c.model.coarse = t.coarse
   for k in ("width", "blocks", "feature_channels", "spp_scales", "volume_channels",
             "hourglasses"):
@@ -36,12 +40,12 @@ def tiny_row(row, steps=2):
 def test_every_row_builds(row):
   c = ablations.get_config(f"row={row}")
   assert c.ablation_row == row
-  model = nnx.eval_shape(lambda: panodepth.PanoDepth(c.model, rngs=nnx.Rngs(0)))
+  model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(c.model, rngs=nnx.Rngs(0)))
   assert panodepth.num_params(model) > 0
   np.testing.assert_allclose(np.asarray(c.data.views).reshape(-1, 3),
                              np.asarray(c.model.views).reshape(-1, 3))
   assert c.data.with_views == (c.model.mode == "stereo")
-  train.check_loop_config(c)
+  wd.check_loop_config(c)
 
 
 def test_rows_of_a_table_share_budget_data_and_seed():
@@ -64,12 +68,12 @@ def test_unknown_row_is_refused():
 
 def one_step(row):
   c = tiny_row(row)
-  graphdef, state = train.create_state(c)
+  graphdef, state = state_lib.create_state(c)
   src = sources.make_source(c.data, "train")
   exs = [src[i] for i in range(2)]
   keys = ("rgb", "depth", "mask") + (("views",) if c.data.with_views else ())
   batch = {k: jnp.asarray(np.stack([e[k] for e in exs])) for k in keys}
-  _, m = train.make_train_step(graphdef, c)(state, batch)
+  _, m = step_lib.make_train_step(graphdef, c)(state, batch)
   assert np.isfinite(float(m["loss"])) and int(m["skipped"]) == 0, (row, m)
 
 
@@ -81,13 +85,13 @@ def test_every_row_trains_one_step(row):
 
 def fake_record(row, abs_rel):
   test = {f"{p}/{k}": abs_rel * (1 + i / 10) for p in ("metric", "median")
-          for i, k in enumerate(ablation.COLUMNS)}
+          for i, k in enumerate(runner.COLUMNS)}
   return {"row": row, "steps": 10, "params": 12345, "train_seconds": 60.0,
           "eval_seconds": 5.0, "test": {**test, "num_images": 64}}
 
 
 def write_fake(workdir, row, abs_rel, with_curve=True):
-  d = ablation.row_dir(workdir, row)
+  d = runner.row_dir(workdir, row)
   d.mkdir(parents=True)
   (d / "row.json").write_text(json.dumps(fake_record(row, abs_rel)))
   if with_curve:
@@ -100,22 +104,22 @@ def test_runner_skips_finished_rows_and_runs_the_rest(tmp_path, monkeypatch):
   write_fake(tmp_path, "disparity_1level", 0.2)
   write_fake(tmp_path, "stereo_base", 0.1)
   trained = []
-  real_run_row = ablation.run_row
+  real_run_row = runner.run_row
 
   def spy(row, config, workdir, **kw):
     trained.append(row)
     return real_run_row(row, config, workdir, **kw)
 
-  monkeypatch.setattr(ablation, "run_row", spy)
-  out = ablation.run_suite("swl", suite, tiny_row, tmp_path, progress=False, log=lambda s: None)
+  monkeypatch.setattr(runner, "run_row", spy)
+  out = runner.run_suite("swl", suite, tiny_row, tmp_path, progress=False, log=lambda s: None)
   assert trained == ["swl_1level"]
-  rec = json.loads((ablation.row_dir(tmp_path, "swl_1level") / "row.json").read_text())
+  rec = json.loads((runner.row_dir(tmp_path, "swl_1level") / "row.json").read_text())
   assert rec["steps"] == 2 and rec["test"]["num_images"] == 2
   assert np.isfinite(rec["test"]["metric/abs_rel"]) and np.isfinite(rec["test"]["median/rmse"])
   assert out["stereo_base"]["test"]["metric/abs_rel"] == pytest.approx(0.1)
   # A second invocation trains nothing.
   trained.clear()
-  ablation.run_suite("swl", suite, tiny_row, tmp_path, progress=False, log=lambda s: None)
+  runner.run_suite("swl", suite, tiny_row, tmp_path, progress=False, log=lambda s: None)
   assert trained == []
   assert json.loads((tmp_path / "suites" / "swl.json").read_text())["rows"] == list(suite["rows"])
 
@@ -156,9 +160,9 @@ def test_report_refuses_a_folder_without_rows(tmp_path):
 def test_runner_leaves_out_skipped_rows(tmp_path, monkeypatch):
   write_fake(tmp_path, "disparity_1level", 0.2)
   write_fake(tmp_path, "stereo_base", 0.1)
-  monkeypatch.setattr(ablation, "run_row", lambda *a, **k: pytest.fail("nothing to train"))
-  out = ablation.run_suite("swl", ablations.SUITES["swl"], tiny_row, tmp_path, progress=False,
+  monkeypatch.setattr(runner, "run_row", lambda *a, **k: pytest.fail("nothing to train"))
+  out = runner.run_suite("swl", ablations.SUITES["swl"], tiny_row, tmp_path, progress=False,
                            log=lambda s: None, skip={"swl_1level"})
   assert set(out) == {"disparity_1level", "stereo_base"}
-  checks = ablation.check_claims(ablations.SUITES["swl"], out)
+  checks = runner.check_claims(ablations.SUITES["swl"], out)
   assert checks == []          # both claims involve the skipped row

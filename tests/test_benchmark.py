@@ -5,7 +5,7 @@ import time
 import jax.numpy as jnp
 import pytest
 
-from panojax import benchmark
+from benchmarks import suites as benchmark
 
 
 def test_rows_carry_the_matmul_rate_of_their_moment():

@@ -65,44 +65,50 @@ def test_pack_rejects_typed_prng_keys():
     checkpoint.pack({"rng": jax.random.key(0)})
 
 
+def train_state():
+  """Shaped as `nnx.state((model, optimizer))`: entry 0 the model, 1 the optimizer."""
+  tree = state_tree()
+  return {0: {"params": tree["params"], "host": tree["host"]},
+          1: {"opt": tree["opt"], "step": tree["step"]}}
+
+
 @pytest.mark.parametrize("async_save", [True, False])
 def test_save_restore_and_the_interval(tmp_path, async_save):
-  tree = state_tree()
+  tree = train_state()
   ck = checkpoint.Checkpoints(tmp_path, save_every=2, async_save=async_save)
   assert not ck.save(1, tree, {"pos": 1})                 # not on the interval: nothing written
   assert ck.save(2, tree, {"pos": 2})
   assert ck.save(3, tree, {"pos": 3}, force=True)
   ck.wait()
   assert sorted(ck.steps()) == [2, 3]
-  assert (tmp_path / "2" / "layout").exists()
+  assert all((tmp_path / "2" / item).exists() for item in ("model", "optimizer", "layout"))
   state, data = ck.restore(2, abstract(tree))
   assert data == {"pos": 2}
   assert_same(state, tree)
+  assert_same(ck.restore_model(3, abstract(tree[0])), tree[0])   # the model item alone
+  assert ck.choose() == 3 and ck.choose("2") == 2 and ck.choose("best") == 3
   ck.close()
 
 
 def test_restore_of_another_model_is_a_checkpoint_error(tmp_path):
-  tree = state_tree()
+  tree = train_state()
   ck = checkpoint.Checkpoints(tmp_path, save_every=1)
   ck.save(1, tree, {})
-  other = dict(tree, params=dict(tree["params"], b=jnp.zeros((8,), jnp.float32)))
+  other = {0: dict(tree[0], params=dict(tree[0]["params"], b=jnp.zeros((8,), jnp.float32))),
+           1: tree[1]}
   with pytest.raises(checkpoint.CheckpointError,
                      match=r"step 1 .*cannot be restored.*\['params'\]\['b'\] \(8,\)"):
     ck.restore(1, abstract(other))
   ck.close()
 
 
-def test_checkpoints_from_before_the_packing_still_restore(tmp_path):
-  tree = state_tree()
-  del tree["params"]["empty"]             # orbax refuses to save empty arrays
+def test_a_checkpoint_without_the_model_item_is_a_checkpoint_error(tmp_path):
+  tree = train_state()
   ck = checkpoint.Checkpoints(tmp_path, save_every=1)
-  ck.manager.save(1, args=ocp.args.Composite(state=ocp.args.StandardSave(tree),
-                                             data=ocp.args.JsonSave({"pos": 5})))
+  ck.manager.save(1, args=ocp.args.Composite(data=ocp.args.JsonSave({"pos": 5})))
   ck.wait()
-  assert not (tmp_path / "1" / "layout").exists()
-  state, data = ck.restore(1, abstract(tree))
-  assert data == {"pos": 5}
-  assert_same(state, tree)
+  with pytest.raises(checkpoint.CheckpointError, match=r"step 1 .*cannot be restored"):
+    ck.restore_model(1, abstract(tree[0]))
   ck.close()
 
 

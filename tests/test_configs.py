@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from panojax import train
 from panojax.models import panodepth
+from panojax.training import workdir as wd
 
 CONFIGS = [("quickstart", None), ("quickstart", "sweep"), ("quickstart", "coarse_only"), ("tiny", None),
            ("tiny", "stereo"), ("panodepth_3d60", None), ("panodepth_stanford2d3d", None),
@@ -17,11 +17,11 @@ CONFIGS = [("quickstart", None), ("quickstart", "sweep"), ("quickstart", "coarse
 @pytest.mark.parametrize("name,arg", CONFIGS)
 def test_config_builds(name, arg):
   c = importlib.import_module(f"configs.{name}").get_config(arg)
-  model = nnx.eval_shape(lambda: panodepth.PanoDepth(c.model, rngs=nnx.Rngs(0)))
+  model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(c.model, rngs=nnx.Rngs(0)))
   assert panodepth.num_params(model) > 0
   np.testing.assert_allclose(np.asarray(c.data.views, np.float32).reshape(-1, 3),
                              np.asarray(c.model.views, np.float32).reshape(-1, 3))
-  train.check_loop_config(c)
+  wd.check_loop_config(c)
   assert c.train.num_steps > 0
 
 

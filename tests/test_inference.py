@@ -2,12 +2,14 @@ import json
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
 from configs.tiny import get_config
-from panojax import evaluation, inference, io, predict, run, train
+from panojax import inference, io, predict, training
 from panojax.data import sources
+from panojax.training import evaluation
 
 
 @pytest.fixture(scope="module")
@@ -15,7 +17,7 @@ def workdir(tmp_path_factory):
   wd = tmp_path_factory.mktemp("infer") / "run"
   c = get_config()
   c.train.num_steps = 2
-  train.train(c, wd, progress=False)
+  training.train(c, wd, progress=False)
   return wd
 
 
@@ -33,13 +35,13 @@ def test_single_batch_uint8_and_compile_once(predictor):
   images = _images()
   batch = predictor(images)
   assert batch.shape == (2, 64, 128) and batch.dtype == np.float32
-  traces = predictor.trace_count
+  traces = predictor.fn._cache_size()
   single = predictor(images[0])
   np.testing.assert_allclose(single, batch[0], rtol=1e-4, atol=1e-4)
   u8 = np.round(images * 255).astype(np.uint8)
   np.testing.assert_allclose(predictor(u8), predictor(u8.astype(np.float32) / 255), atol=1e-5)
   predictor(images)
-  assert predictor.trace_count == traces + 1       # the single-image shape traced once, no more
+  assert predictor.fn._cache_size() == traces + 1   # the single-image shape compiled once, no more
   assert np.all(batch >= predictor.d_min) and np.all(batch <= predictor.d_max)
   with pytest.raises(ValueError, match=r"float values in \[0, 255\]; the model takes RGB in"):
     predictor(u8.astype(np.float32))           # 0-255 floats gave a silently wrong depth
@@ -96,7 +98,7 @@ def test_other_resolutions_in_and_out(predictor):
 
 def test_pure_function_and_export_round_trip(predictor, tmp_path):
   images = _images(1)
-  direct = np.asarray(predictor.fn(predictor.params, images))
+  direct = np.asarray(predictor.fn(predictor.variables, images))
   np.testing.assert_allclose(direct, predictor(images), rtol=1e-5, atol=1e-5)
   path = predictor.export(tmp_path / "model.jaxexport")
   exported = inference.load_exported(path)
@@ -105,6 +107,19 @@ def test_pure_function_and_export_round_trip(predictor, tmp_path):
   (tmp_path / "cut.jaxexport").write_bytes(path.read_bytes()[:100])
   with pytest.raises(ValueError, match="cut.jaxexport: not a model written by Predictor.export"):
     inference.load_exported(tmp_path / "cut.jaxexport")
+
+
+def test_predictor_holds_the_model_alone_and_imports_no_training_code(predictor):
+  paths = [jax.tree_util.keystr(p) for p, _ in
+           jax.tree_util.tree_flatten_with_path(predictor.variables)[0]]
+  assert paths and not any("opt_state" in p or "step" in p.split(".")[0] for p in paths)
+  n_model = len(jax.tree.leaves(inference.abstract_model(predictor.config.model)[1]))
+  assert len(paths) == n_model
+  probe = ("import sys, panojax.inference; "
+           "print(sorted(m for m in sys.modules if m.startswith('panojax.training')))")
+  out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                       check=True, timeout=300)
+  assert out.stdout.strip() == "[]", out.stdout
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path):
@@ -118,7 +133,7 @@ def test_checkpoint_step_choices_are_checked(workdir, predictor):
                      (999, r"999 is not among the checkpoints \[2\]"),
                      ("999", r"999 is not among the checkpoints \[2\]"), (1.5, "got 1.5")):
     with pytest.raises(ValueError, match=match):
-      run.load_state(workdir, bad)
+      inference.load_model(workdir, bad)
 
 
 def test_evaluate_cli_rejects_bad_data_overrides_before_loading(workdir):

@@ -5,19 +5,20 @@ import pytest
 from flax import nnx
 from jax.test_util import check_grads
 
+from panojax import ops
 from panojax.models import layers
 
 RNG = np.random.default_rng(0)
 
 
-@pytest.mark.parametrize("impl", ["matmul", "taps"])
+@pytest.mark.parametrize("impl", ["cpu"])
 @pytest.mark.parametrize("stride", [1, 2])
 def test_conv3d_fast_forms_equal_xla(stride, impl):
   x = jnp.asarray(RNG.normal(size=(2, 8, 8, 16, 3)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, 5)), jnp.float32)
-  xp = layers.pad_depth(layers.pad_erp(x, 1, 1), 1, 1)
+  xp = ops.pad_depth(ops.pad_erp(x, 1, 1), 1, 1)
   s = (stride,) * 3
-  f = lambda impl: lambda a, b: layers.conv3d_valid(a, b, stride=s, impl=impl)
+  f = lambda impl: lambda a, b: ops.conv3d_valid(a, b, stride=s, kernels=impl)
   np.testing.assert_allclose(f(impl)(xp, k), f("xla")(xp, k), rtol=1e-4, atol=1e-4)
   loss = lambda impl: lambda a, b: jnp.sum(jnp.sin(f(impl)(a, b)))
   ga = jax.grad(loss(impl), argnums=(0, 1))(xp, k)
@@ -26,7 +27,7 @@ def test_conv3d_fast_forms_equal_xla(stride, impl):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("impl", ["matmul", "taps"])
+@pytest.mark.parametrize("impl", ["cpu"])
 @pytest.mark.parametrize("cout", [1, 5])
 @pytest.mark.parametrize("stride,depth", [(1, 6), (2, 6), (2, 5), (2, 1)])
 def test_erp_conv3d_forms_equal_xla_on_the_padded_volume(stride, depth, cout, impl):
@@ -35,9 +36,9 @@ def test_erp_conv3d_forms_equal_xla_on_the_padded_volume(stride, depth, cout, im
   # values and gradients.
   x = jnp.asarray(RNG.normal(size=(2, depth, 8, 16, 3)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, cout)), jnp.float32)
-  ref = lambda a, b: layers.conv3d_valid(layers.pad_depth(layers.pad_erp(a, 1, 1), 1, 1), b,
-                                         stride=(stride,) * 3, impl="xla")
-  fast = lambda a, b: layers.conv3d_erp(a, b, stride=stride, impl=impl)
+  ref = lambda a, b: ops.conv3d_valid(ops.pad_depth(ops.pad_erp(a, 1, 1), 1, 1), b,
+                                         stride=(stride,) * 3, kernels="xla")
+  fast = lambda a, b: ops.conv3d_erp(a, b, stride=stride, kernels=impl)
   assert fast(x, k).shape == (2, -(-depth // stride), 8 // stride, 16 // stride, cout)
   np.testing.assert_allclose(jax.jit(fast)(x, k), ref(x, k), rtol=1e-4, atol=1e-4)
   loss = lambda f: lambda a, b: jnp.sum(jnp.sin(f(a, b)))
@@ -52,8 +53,8 @@ def test_tap_outputs_equal_the_plain_convolution(kshape, cout):
   # The heads' form (one tap-major matmul, then shifted sums), non-cubic kernels included.
   x = jnp.asarray(RNG.normal(size=(2, 5, 9, 12, 4)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=kshape + (4, cout)), jnp.float32)
-  fast = jax.jit(layers.conv3d_tap_outputs)
-  ref = lambda a, b: layers.conv3d_valid(a, b, impl="xla")
+  fast = jax.jit(ops.conv3d_tap_outputs)
+  ref = lambda a, b: ops.conv3d_valid(a, b, kernels="xla")
   np.testing.assert_allclose(fast(x, k), ref(x, k), rtol=1e-4, atol=1e-4)
   loss = lambda f: lambda a, b: jnp.sum(jnp.sin(f(a, b)))
   ga = jax.jit(jax.grad(loss(fast), argnums=(0, 1)))(x, k)
@@ -65,23 +66,23 @@ def test_tap_outputs_equal_the_plain_convolution(kshape, cout):
 def test_erp_conv3d_rejects_other_kernels_and_strides():
   x = jnp.zeros((1, 4, 8, 16, 3))
   with pytest.raises(ValueError, match="kernel"):
-    layers.conv3d_erp(x, jnp.zeros((5, 5, 5, 3, 4)))
+    ops.conv3d_erp(x, jnp.zeros((5, 5, 5, 3, 4)))
   with pytest.raises(ValueError, match="Cin"):
-    layers.conv3d_erp(x, jnp.zeros((3, 3, 3, 2, 4)))
+    ops.conv3d_erp(x, jnp.zeros((3, 3, 3, 2, 4)))
   with pytest.raises(ValueError, match="stride"):
-    layers.conv3d_erp(x, jnp.zeros((3, 3, 3, 3, 4)), stride=3)
+    ops.conv3d_erp(x, jnp.zeros((3, 3, 3, 3, 4)), stride=3)
 
 
-@pytest.mark.parametrize("impl", ["matmul", "taps"])
+@pytest.mark.parametrize("impl", ["cpu"])
 def test_conv_transpose_phases_equal_xla(impl):
   x = jnp.asarray(RNG.normal(size=(2, 4, 4, 8, 3)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, 5)), jnp.float32)
-  a = layers.conv_transpose3d_x2(x, k, impl=impl)
-  b = layers.conv_transpose3d_x2(x, k, impl="xla")
+  a = ops.conv_transpose3d_x2(x, k, kernels=impl)
+  b = ops.conv_transpose3d_x2(x, k, kernels="xla")
   assert a.shape == (2, 8, 8, 16, 5)
   np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
-  loss = lambda impl: lambda xx, kk: jnp.sum(jnp.sin(layers.conv_transpose3d_x2(xx, kk,
-                                                                                impl=impl)))
+  loss = lambda impl: lambda xx, kk: jnp.sum(jnp.sin(ops.conv_transpose3d_x2(xx, kk,
+                                                                                kernels=impl)))
   ga = jax.grad(loss(impl), argnums=(0, 1))(x, k)
   gb = jax.grad(loss("xla"), argnums=(0, 1))(x, k)
   for u, v in zip(ga, gb, strict=True):
@@ -93,11 +94,11 @@ def test_conv_transpose_is_the_transpose_of_a_strided_conv():
   y = jnp.asarray(RNG.normal(size=(1, 8, 8, 16, 3)), jnp.float32)
   x = jnp.asarray(RNG.normal(size=(1, 4, 4, 8, 5)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, 5)), jnp.float32)
-  fwd = lambda t: layers.conv3d_valid(layers.pad_depth(layers.pad_erp(t, 1, 1), 1, 1), k,
-                                      stride=(2, 2, 2), impl="xla")
+  fwd = lambda t: ops.conv3d_valid(ops.pad_depth(ops.pad_erp(t, 1, 1), 1, 1), k,
+                                      stride=(2, 2, 2), kernels="xla")
   _, vjp = jax.vjp(fwd, y)
   kt = jnp.transpose(k, (0, 1, 2, 4, 3))
-  np.testing.assert_allclose(vjp(x)[0], layers.conv_transpose3d_x2(x, kt, impl="taps"),
+  np.testing.assert_allclose(vjp(x)[0], ops.conv_transpose3d_x2(x, kt, kernels="cpu"),
                              rtol=1e-4, atol=1e-3)
 
 
@@ -128,19 +129,19 @@ def test_he_normal_has_flax_statistics_and_the_same_numbers_under_jit_and_vmap()
 
 def test_erp_padding_wraps_horizontally_only():
   x = jnp.arange(2 * 4 * 1, dtype=jnp.float32).reshape(1, 2, 4, 1)
-  p = layers.pad_erp(x, 1, 1)[0, ..., 0]
+  p = ops.pad_erp(x, 1, 1)[0, ..., 0]
   np.testing.assert_array_equal(p[0], 0)
   np.testing.assert_array_equal(p[1], [3, 0, 1, 2, 3, 0])
 
 
 def test_upsample_wraps_at_the_seam():
   x = jnp.zeros((1, 2, 4, 1)).at[0, :, 0, 0].set(1.0)
-  y = layers.upsample_bilinear(x, 4, 8)[0, :, :, 0]
+  y = ops.upsample_bilinear(x, 4, 8)[0, :, :, 0]
   # Column 0 (the left of the seam) is interpolated with column 3's value, not edge-clamped.
   np.testing.assert_allclose(y[:, 0], 0.75)
   np.testing.assert_allclose(y[:, -1], 0.25)
   with pytest.raises(ValueError, match="integer"):
-    layers.upsample_bilinear(x, 3, 6)
+    ops.upsample_bilinear(x, 3, 6)
 
 
 def test_modules_run_and_keep_shapes():
@@ -163,11 +164,11 @@ def test_avg_pool_equals_a_numpy_window_mean(kh, kw, h, w):
     for j in range(ow):
       ref[:, i, j] = x[:, i * kh: (i + 1) * kh, j * kw: (j + 1) * kw].mean(axis=(1, 2))
   xf = jnp.asarray(x, jnp.float32)
-  np.testing.assert_allclose(jax.jit(layers.avg_pool, static_argnums=(1, 2))(xf, kh, kw), ref,
+  np.testing.assert_allclose(jax.jit(ops.avg_pool, static_argnums=(1, 2))(xf, kh, kw), ref,
                              rtol=1e-5, atol=1e-6)
   # The gradient spreads each window's cotangent evenly over its pixels; the cropped edge
   # rows and columns get none.
-  g = jax.grad(lambda a: jnp.sum(layers.avg_pool(a, kh, kw) * jnp.arange(oh * ow).reshape(
+  g = jax.grad(lambda a: jnp.sum(ops.avg_pool(a, kh, kw) * jnp.arange(oh * ow).reshape(
       1, oh, ow, 1)))(xf)
   want = np.zeros((2, h, w, 3))
   want[:, : oh * kh, : ow * kw] = np.repeat(np.repeat(
@@ -177,9 +178,9 @@ def test_avg_pool_equals_a_numpy_window_mean(kh, kw, h, w):
 
 def test_avg_pool_rejects_windows_larger_than_the_map():
   with pytest.raises(ValueError, match="window"):
-    layers.avg_pool(jnp.zeros((1, 4, 8, 3)), 8, 8)
+    ops.avg_pool(jnp.zeros((1, 4, 8, 3)), 8, 8)
   with pytest.raises(ValueError, match="window"):
-    layers.avg_pool(jnp.zeros((1, 4, 8, 3)), 0, 2)
+    ops.avg_pool(jnp.zeros((1, 4, 8, 3)), 0, 2)
 
 
 @pytest.mark.parametrize("k,h,w", [(3, 10, 18), (3, 11, 17), (1, 8, 16), (7, 13, 20)])
@@ -188,10 +189,10 @@ def test_stride2_space_to_depth_conv_equals_the_strided_conv(k, h, w):
   kern = jnp.asarray(RNG.normal(size=(k, k, 3, 4)), jnp.float32)
   plain = lambda a, b: jax.lax.conv_general_dilated(a, b, (2, 2), "VALID",
                                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
-  np.testing.assert_allclose(layers.conv2d_stride2_s2d(x, kern), plain(x, kern), rtol=1e-4,
+  np.testing.assert_allclose(ops.conv.conv2d_stride2_s2d(x, kern), plain(x, kern), rtol=1e-4,
                              atol=1e-4)
   loss = lambda f: lambda a, b: jnp.sum(jnp.sin(f(a, b)))
-  for u, v in zip(jax.grad(loss(layers.conv2d_stride2_s2d), argnums=(0, 1))(x, kern),
+  for u, v in zip(jax.grad(loss(ops.conv.conv2d_stride2_s2d), argnums=(0, 1))(x, kern),
                   jax.grad(loss(plain), argnums=(0, 1))(x, kern), strict=True):
     np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-4)
 
@@ -207,7 +208,7 @@ def test_conv2d_dispatch_equals_the_plain_convolution(k, stride, dilation, h, w,
   plain = lambda a, b: jax.lax.conv_general_dilated(
       a, b, (stride, stride), "VALID", rhs_dilation=(dilation, dilation),
       dimension_numbers=("NHWC", "HWIO", "NHWC"))
-  fast = lambda a, b: layers.conv2d(a, b, stride=stride, dilation=dilation)
+  fast = lambda a, b: ops.conv2d(a, b, stride=stride, dilation=dilation)
   np.testing.assert_allclose(jax.jit(fast)(x, kern), plain(x, kern), rtol=1e-4, atol=1e-4)
   loss = lambda f: lambda a, b: jnp.sum(jnp.sin(f(a, b)))
   for u, v in zip(jax.jit(jax.grad(loss(fast), argnums=(0, 1)))(x, kern),
@@ -234,20 +235,38 @@ def test_fused_batch_norm_matches_numpy_and_its_gradient_checks(shape, relu):
   x = jnp.asarray(RNG.normal(1.5, 2.0, size=shape), jnp.float32)
   scale = jnp.asarray(RNG.uniform(0.5, 1.5, size=shape[-1:]), jnp.float32)
   bias = jnp.asarray(RNG.normal(size=shape[-1:]), jnp.float32)
-  got = jax.jit(layers.batch_norm, static_argnums=(3, 4))(x, scale, bias, 1e-5, relu)
+  got = jax.jit(ops.batch_norm, static_argnums=(3, 4))(x, scale, bias, 1e-5, relu)
   for a, b in zip(got, _batch_norm_ref(x, scale, bias, 1e-5, relu), strict=True):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
   # All three outputs carry gradient (the module stop-gradients the running statistics, but
   # the function's VJP is complete), checked along random directions against finite
   # differences.
-  f = lambda x, s, b: layers.batch_norm(x, s, b, 1e-5, relu)
+  f = lambda x, s, b: ops.batch_norm(x, s, b, 1e-5, relu)
   check_grads(f, (x, scale, bias), order=1, modes=["rev"], atol=2e-2, rtol=2e-2)
+
+
+@pytest.mark.parametrize("shape", [(2, 64, 64, 32), (3, 8, 1024, 4, 3)])
+def test_batch_norm_statistics_are_the_same_under_both_policies(shape):
+  x = jnp.asarray(RNG.normal(1.5, 2.0, size=shape), jnp.float32)
+  scale, bias = jnp.full(shape[-1:], 1.3, jnp.float32), jnp.full(shape[-1:], 0.2, jnp.float32)
+  g = jnp.asarray(RNG.normal(size=shape), jnp.float32)
+
+  def out_and_vjp(kernels):
+    f = lambda *a: ops.batch_norm(*a, 1e-5, True, kernels=kernels)
+    y, vjp = jax.vjp(f, x, scale, bias)
+    return y, vjp((g, jnp.ones_like(y[1]), jnp.ones_like(y[2])))
+
+  cpu, xla = jax.jit(lambda: out_and_vjp("cpu"))(), jax.jit(lambda: out_and_vjp("xla"))()
+  for a, b in zip(jax.tree.leaves(cpu), jax.tree.leaves(xla), strict=True):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(np.abs(b).max()))
+  text = str(jax.make_jaxpr(lambda: out_and_vjp("xla"))())
+  assert "slice" not in text           # one jnp.sum per statistic, no halving
 
 
 def test_batch_norm_variance_keeps_precision_when_the_mean_dominates():
   # E[x^2] - E[x]^2 cancels catastrophically here (relative error 1e-4 seen); two-pass: 1e-7.
   x = RNG.normal(10.0, 0.5, size=(12, 64, 128, 16)).astype(np.float32)
-  _, _, var = jax.jit(layers.batch_norm)(jnp.asarray(x), jnp.ones(16), jnp.zeros(16))
+  _, _, var = jax.jit(ops.batch_norm)(jnp.asarray(x), jnp.ones(16), jnp.zeros(16))
   np.testing.assert_allclose(var, x.astype(np.float64).reshape(-1, 16).var(0), rtol=1e-5)
 
 
@@ -273,6 +292,6 @@ def test_batch_norm_module_is_nnx_batch_norm_with_a_fused_kernel():
 def test_batch_norm_rejects_mismatched_shapes():
   x = jnp.zeros((2, 4, 6, 5))
   with pytest.raises(ValueError, match="scale and bias"):
-    layers.batch_norm(x, jnp.ones(4), jnp.zeros(5))
+    ops.batch_norm(x, jnp.ones(4), jnp.zeros(5))
   with pytest.raises(ValueError, match="batch_norm"):
-    layers.batch_norm(jnp.zeros(5), jnp.ones(5), jnp.zeros(5))
+    ops.batch_norm(jnp.zeros(5), jnp.ones(5), jnp.zeros(5))

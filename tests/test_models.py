@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from panojax import dibr, losses
+from configs import models
+from panojax import dibr, losses, metrics
 from panojax.models import coordnet, panodepth, stereo
 
 H, W = 64, 128
@@ -18,8 +19,13 @@ def batch():
   return images, gt
 
 
+def stereo_net(c, seed=0):
+  return stereo.SphericalStereo(**c, d_min=0.2, d_max=8.0, rngs=nnx.Rngs(seed))
+
+
 def test_paper_parameter_counts():
-  model = nnx.eval_shape(lambda: panodepth.PanoDepth(rngs=nnx.Rngs(0)))
+  model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(models.panodepth(),
+                                                                 rngs=nnx.Rngs(0)))
   coarse = panodepth.num_params(model.coarse)
   st = panodepth.num_params(model.stereo)
   print(f"\nparameters: coarse {coarse / 1e6:.2f}M (paper 6.1M), stereo {st / 1e6:.2f}M, "
@@ -32,7 +38,7 @@ def test_paper_parameter_counts():
 @pytest.mark.parametrize("mode", panodepth.MODES)
 def test_output_shapes_and_dtypes(batch, mode):
   images, _ = batch
-  model = panodepth.PanoDepth(panodepth.tiny_config(mode), rngs=nnx.Rngs(0))
+  model = panodepth.PanoDepth.from_config(models.tiny(mode), rngs=nnx.Rngs(0))
   views = jnp.repeat(images[:, None], 3, axis=1) if mode == "stereo" else None
   out = nnx.jit(lambda m, x, v: m(x, v))(model, images, views)   # eager: ~45 s of compiles
   assert out["depth"].shape == (2, H, W) and out["depth"].dtype == jnp.float32
@@ -47,15 +53,33 @@ def test_output_shapes_and_dtypes(batch, mode):
     assert out["synth"].shape == (2, 3, H, W, 3) and out["synth_masks"].shape == (2, 3, H, W)
 
 
+def test_kernel_policies_give_the_same_model(batch):
+  """The whole tiny model's training-mode forward (BatchNorm on the batch's statistics) traced
+  under the "xla" policy (plain lax ops) and the "cpu" one from the same variables; each op's
+  gradients are compared form by form in test_layers."""
+  images, _ = batch
+  depth = {}
+  for kernels in ("xla", "cpu"):
+    c = models.tiny()
+    c.kernels = kernels
+    model = panodepth.PanoDepth.from_config(c, rngs=nnx.Rngs(0))
+    depth[kernels] = nnx.jit(lambda m, x: m(x)["depth"])(model, images)
+  np.testing.assert_allclose(depth["cpu"], depth["xla"], rtol=1e-4, atol=1e-4)
+  bad = models.tiny()
+  bad.kernels = "gpu"
+  with pytest.raises(ValueError, match="kernels: expected one of"):
+    panodepth.PanoDepth.from_config(bad, rngs=nnx.Rngs(0))
+
+
 def test_float32_model_with_x64_enabled(batch):
   # jax_enable_x64 (on in many scientific notebooks) makes jnp's default dtype float64: the
   # model must still initialise the same float32 parameters and trace a float32 forward (with
   # float64 biases a convolution raised a dtype error), float64 images included.
   images, _ = batch
-  c = panodepth.tiny_config("two_stage")
-  want = jax.tree.leaves(nnx.state(panodepth.PanoDepth(c, rngs=nnx.Rngs(0))))
+  c = models.tiny("two_stage")
+  want = jax.tree.leaves(nnx.state(panodepth.PanoDepth.from_config(c, rngs=nnx.Rngs(0))))
   with jax.enable_x64(True):
-    model = panodepth.PanoDepth(c, rngs=nnx.Rngs(0))
+    model = panodepth.PanoDepth.from_config(c, rngs=nnx.Rngs(0))
     for a, b in zip(want, jax.tree.leaves(nnx.state(model)), strict=True):
       assert a.dtype == b.dtype and np.array_equal(a, b)
     graphdef, state = nnx.split(model)
@@ -66,7 +90,7 @@ def test_float32_model_with_x64_enabled(batch):
 
 
 def test_coarse_accepts_any_erp_size_and_rejects_others():
-  net = coordnet.CoordNet(panodepth.tiny_config().coarse, rngs=nnx.Rngs(0))
+  net = coordnet.CoordNet(**models.tiny().coarse, rngs=nnx.Rngs(0))
   for h in (32, 48, 64):
     assert nnx.jit(lambda m, x: m(x))(net, jnp.zeros((1, h, 2 * h, 3))).shape == (1, h, 2 * h)
   for shape in [(1, 30, 60, 3), (1, 32, 48, 3)]:
@@ -77,17 +101,17 @@ def test_coarse_accepts_any_erp_size_and_rejects_others():
 
 
 def test_stereo_rejects_bad_shapes():
-  net = stereo.SphericalStereo(panodepth.tiny_config().stereo, rngs=nnx.Rngs(0))
+  net = stereo_net(models.tiny().stereo)
   with pytest.raises(ValueError, match="divisible by 16"):
     net(jnp.zeros((1, 40, 80, 3)), jnp.zeros((1, 1, 40, 80, 3)), jnp.zeros(1))
   with pytest.raises(ValueError, match="baselines"):
     net(jnp.zeros((1, 32, 64, 3)), jnp.zeros((1, 2, 32, 64, 3)), jnp.zeros(3))
   with pytest.raises(ValueError, match="exact"):
     net(jnp.zeros((1, 32, 64, 3)), jnp.zeros((1, 1, 32, 64, 3)), jnp.zeros((1, 3)))
-  bad = panodepth.tiny_config()
+  bad = models.tiny()
   bad.views = ((0.2, 0.0, 0.0),)
   with pytest.raises(ValueError, match="exact"):
-    panodepth.PanoDepth(bad, rngs=nnx.Rngs(0))
+    panodepth.PanoDepth.from_config(bad, rngs=nnx.Rngs(0))
 
 
 def test_yaw_roll_of_input_rolls_output(batch):
@@ -100,9 +124,9 @@ def test_yaw_roll_of_input_rolls_output(batch):
   flip which of many near-equal splats wins).
   """
   images, _ = batch
-  c = panodepth.tiny_config()
+  c = models.tiny()
   c.coarse.coords = False
-  net = coordnet.CoordNet(c.coarse, rngs=nnx.Rngs(1))
+  net = coordnet.CoordNet(**c.coarse, rngs=nnx.Rngs(1))
   net.head.kernel[...] = net.head.kernel[...] * 300.0          # a non-flat output
   net = nnx.view(net, use_running_average=True)
   fwd = nnx.jit(lambda m, *x: m(*x))
@@ -110,7 +134,7 @@ def test_yaw_roll_of_input_rolls_output(batch):
   assert np.std(a) > 1e-2
   np.testing.assert_allclose(np.roll(a, 32, axis=2), b, rtol=1e-4, atol=1e-4 * np.abs(a).max())
 
-  st = nnx.view(stereo.SphericalStereo(c.stereo, rngs=nnx.Rngs(2)), use_running_average=True)
+  st = nnx.view(stereo_net(c.stereo, 2), use_running_average=True)
   src = jnp.stack([images * 0.9, jnp.flip(images, 1)], axis=1)
   base = jnp.array([-0.24, 0.24])
   out = fwd(st, images, src, base)
@@ -122,7 +146,7 @@ def test_yaw_roll_of_input_rolls_output(batch):
 
 def test_stereo_loss_gradient_reaches_coarse_through_dibr(batch):
   images, gt = batch
-  model = panodepth.PanoDepth(panodepth.tiny_config(), rngs=nnx.Rngs(0))
+  model = panodepth.PanoDepth.from_config(models.tiny(), rngs=nnx.Rngs(0))
 
   def stereo_only(m):
     out = m(images)
@@ -148,8 +172,8 @@ def test_loss_is_finite_with_holes_and_invalid_depth(batch):
   images, gt = batch
   gt = gt.at[:, :10].set(0.0).at[:, -5:].set(20.0)       # invalid (0) and out-of-range depth
   images = images.at[:, 20:30, 40:60].set(0.0)           # and black holes in the image
-  model = panodepth.PanoDepth(panodepth.tiny_config(), rngs=nnx.Rngs(0))
-  valid = losses.valid_mask(gt, 0.2, 8.0)
+  model = panodepth.PanoDepth.from_config(models.tiny(), rngs=nnx.Rngs(0))
+  valid = metrics.valid_depth(gt, 0.2, 8.0)
 
   def loss_fn(m):
     return losses.total_loss(m(images), gt, valid)[0]
@@ -165,9 +189,9 @@ def test_prior_level1_starts_from_the_prior_and_refines_it(batch):
   itself, at full resolution, even where the plane window is clipped at a range bound; other
   head weights move it; a missing prior is refused."""
   images, gt = batch
-  c = panodepth.tiny_config().stereo
+  c = models.tiny().stereo
   c.level1 = "prior"
-  net = stereo.SphericalStereo(c, rngs=nnx.Rngs(0))
+  net = stereo_net(c)
   sources = jnp.repeat(images[:, None], 2, axis=1)
   baselines = jnp.asarray([-0.24, 0.24])
   prior = jnp.clip(gt, 0.3, 7.0)
@@ -185,10 +209,10 @@ def test_prior_level1_starts_from_the_prior_and_refines_it(batch):
   assert np.all(np.isfinite(moved)) and np.abs(moved - np.asarray(prior)).max() > 1e-3
   with pytest.raises(ValueError, match="prior"):
     net(images, sources, baselines)
-  two_stage = panodepth.tiny_config()
+  two_stage = models.tiny()
   two_stage.stereo.level1 = "prior"
-  model = nnx.eval_shape(lambda: panodepth.PanoDepth(two_stage, rngs=nnx.Rngs(0)))
+  model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(two_stage, rngs=nnx.Rngs(0)))
   assert model.stereo.use_prior
   two_stage.mode = "stereo"
   with pytest.raises(ValueError, match="prior"):
-    panodepth.PanoDepth(two_stage, rngs=nnx.Rngs(0))
+    panodepth.PanoDepth.from_config(two_stage, rngs=nnx.Rngs(0))

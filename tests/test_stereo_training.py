@@ -19,8 +19,11 @@ import numpy as np
 import pytest
 
 from configs.tiny import get_config
-from panojax import train
+from panojax import inference
 from panojax.data import synthetic
+from panojax.training import evaluation
+from panojax.training import state as state_lib
+from panojax.training import step as step_lib
 
 STEPS = 240
 SEEDS = (0, 1)
@@ -47,7 +50,7 @@ def scenes():
                                  translations=np.asarray(c.model.views))
   exs = [ds[i] for i in range(n)]
   stack = lambda idx: {k: jnp.asarray(np.stack([exs[i][k] for i in idx]))
-                       for k in train.MODEL_INPUTS}
+                       for k in evaluation.MODEL_INPUTS}
   return [stack([i, i + 1]) for i in range(0, NUM_TRAIN, 2)], stack(range(NUM_TRAIN, n))
 
 
@@ -55,11 +58,12 @@ def train_and_eval(scenes, warp, seed):
   batches, held_out = scenes
   c = small_stereo_config(warp)
   c.seed = seed
-  graphdef, state = train.create_state(c)
-  step = train.make_train_step(graphdef, c)
+  graphdef, state = state_lib.create_state(c)
+  step = step_lib.make_train_step(graphdef, c)
   for i in range(STEPS):
     state, _ = step(state, batches[i % len(batches)])
-  _, per_image = train.make_eval_step(graphdef, c)(state, held_out)
+  model_graphdef = inference.abstract_model(c.model)[0]
+  _, per_image = step_lib.make_eval_step(model_graphdef, c)(state[0], held_out)
   return float(np.mean(per_image["metric/abs_rel"]))
 
 

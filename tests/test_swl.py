@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from panojax import swl
+from panojax import ops, swl
 from tests import reference as ref
 from tests.conftest import depth_edges
 
@@ -141,6 +141,10 @@ def test_regress_depth_matches_reference(num):
   p = np.exp(logits - logits.max(0)) / np.exp(logits - logits.max(0)).sum(0)
   expect = 1 / (p / planes[:, None, None]).sum(0)
   np.testing.assert_allclose(jax.jit(swl.regress_depth)(logits, planes), expect, rtol=1e-5)
+  for kernels in ("xla", "cpu"):       # a new function each: the policy is read when traced
+    with ops.use(kernels):
+      got = jax.jit(lambda lg, pl: swl.regress_depth(lg, pl))(logits, planes)
+    np.testing.assert_allclose(got, expect, rtol=1e-5)
   np.testing.assert_allclose(jax.jit(swl.plane_probabilities)(logits), p, rtol=1e-5, atol=1e-7)
   np.testing.assert_allclose(jax.jit(swl.peak_probability)(logits), p.max(0), rtol=1e-5)
   # Per-pixel planes (level 2's windows).

@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 from configs.tiny import get_config
-from panojax import checkpoint, train
+from panojax import checkpoint, inference, training
 from panojax.data import sources
+from panojax.training import state as state_lib
+from panojax.training import step as step_lib
 from tests import two_processes
 
 
@@ -21,7 +23,7 @@ def tiny(num_steps=6, mode="two_stage"):
 
 def final_params(workdir, config):
   ck = checkpoint.Checkpoints(workdir / "checkpoints", save_every=1)
-  state, data = ck.restore(ck.latest_step(), train.abstract_state(config))
+  state, data = ck.restore(ck.latest_step(), state_lib.abstract_state(config))
   ck.close()
   return jax.tree.map(np.asarray, state), data
 
@@ -44,7 +46,7 @@ def test_bad_loop_settings_are_refused_before_anything_is_written(tmp_path, fiel
   with c.unlocked():
     c[group][key] = value
   with pytest.raises(ValueError, match=match):
-    train.train(c, tmp_path / "run", progress=False)
+    training.train(c, tmp_path / "run", progress=False)
   assert not (tmp_path / "run").exists()
 
 
@@ -52,7 +54,7 @@ def test_a_stereo_model_without_real_views_is_a_clear_error(tmp_path):
   c = tiny(2, mode="stereo")
   c.data.with_views = False
   with pytest.raises(ValueError, match="takes real extra views.*data.with_views=True"):
-    train.train(c, tmp_path / "run", progress=False)
+    training.train(c, tmp_path / "run", progress=False)
 
 
 def test_a_few_dozen_steps_lower_the_loss(tmp_path):
@@ -66,7 +68,7 @@ def test_a_few_dozen_steps_lower_the_loss(tmp_path):
   c.train.log_every = 1
   c.train.checkpoint_every = 30     # checkpoints are not what this test is about (1-2 s each)
   c.eval.every = 30
-  res = train.train(c, tmp_path / "run", progress=False)
+  res = training.train(c, tmp_path / "run", progress=False)
   losses = [r["loss"] for r in res.history]
   assert len(losses) == 30
   assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5]), losses
@@ -83,8 +85,8 @@ def test_resume_continues_exactly(tmp_path):
   c = tiny(6)
   c.train.checkpoint_every = 4      # straight: 4 and 6; stopped: 4; resumed: 6
   c.eval.every = 6
-  train.train(c, tmp_path / "straight", progress=False)
-  train.train(c, tmp_path / "stopped", progress=False, max_steps=4)   # "killed" after step 4
+  training.train(c, tmp_path / "straight", progress=False)
+  training.train(c, tmp_path / "stopped", progress=False, max_steps=4)   # "killed" after step 4
   assert checkpoint.Checkpoints(tmp_path / "stopped" / "checkpoints",
                                 save_every=2).latest_step() == 4
   stopped = tmp_path / "stopped"
@@ -93,14 +95,14 @@ def test_resume_continues_exactly(tmp_path):
     f.write(json.dumps({"kind": "train", "step": 5, "loss": 999.0}) + "\n" + '{"kind": "tr')
   # Refused before anything is written: a fresh run over these checkpoints, another model.
   with pytest.raises(ValueError, match="resume=False, but .* holds checkpoints at steps \\[4\\]"):
-    train.train(c, stopped, progress=False, resume=False)
+    training.train(c, stopped, progress=False, resume=False)
   other = tiny(6)
   other.model.coarse.width *= 2
   with pytest.raises(ValueError, match="another model .*model.coarse.width"):
-    train.train(other, stopped, progress=False)
+    training.train(other, stopped, progress=False)
   assert (stopped / "config.json").read_text() == saved
   c.train.keep_latest = 3                                              # may change on resume
-  res = train.train(c, stopped, progress=False)                       # resumes at 4
+  res = training.train(c, stopped, progress=False)                       # resumes at 4
   assert res.history[0]["step"] == 6
   assert json.loads((stopped / "config.json").read_text())["train"]["keep_latest"] == 3
   records = [json.loads(line) for line in (stopped / "metrics.jsonl").read_text().splitlines()]
@@ -116,36 +118,38 @@ def test_resume_continues_exactly(tmp_path):
 def test_runs_with_the_same_steps_share_their_jitted_functions():
   a, b = tiny(6), tiny(30)
   b.train.checkpoint_every, b.eval.every, b.seed = 2, 3, 5    # the steps do not depend on these
-  graphdef, _ = train.create_state(a)
-  steps_a, eval_a = train.jitted_steps(graphdef, a)
-  steps_b, eval_b = train.jitted_steps(graphdef, b)
+  graphdef, _ = state_lib.create_state(a)
+  model_graphdef = inference.abstract_model(a.model)[0]
+  steps_a, eval_a = step_lib.train_steps(graphdef, a), step_lib.eval_step(model_graphdef, a)
+  steps_b, eval_b = step_lib.train_steps(graphdef, b), step_lib.eval_step(model_graphdef, b)
   assert steps_a is steps_b and eval_a is eval_b
   c = tiny(6)
   c.optim.lr_coarse *= 2
-  assert train.jitted_steps(graphdef, c)[0][False] is not steps_a[False]
+  assert step_lib.train_steps(graphdef, c)[False] is not steps_a[False]
+  assert step_lib.eval_step(model_graphdef, c) is eval_a       # the model alone decides it
   d = tiny(6)
   d.eval.d_max = 5.0
-  assert train.jitted_steps(graphdef, d)[1] is not eval_a
+  assert step_lib.eval_step(model_graphdef, d) is not eval_a
 
 
 @pytest.mark.slow
 def test_corrupt_checkpoint_is_a_clear_error_and_newer_good_one_resumes(tmp_path):
   c = tiny(4)
-  train.train(c, tmp_path / "run", progress=False)
+  training.train(c, tmp_path / "run", progress=False)
   ckdir = tmp_path / "run" / "checkpoints"
   # Corrupt the older checkpoint (step 2): resuming uses the newer, good one (step 4).
   for f in (ckdir / "2" / "state").rglob("*"):
     if f.is_file():
       f.write_bytes(b"garbage")
   c8 = tiny(6)
-  res = train.train(c8, tmp_path / "run", progress=False)
+  res = training.train(c8, tmp_path / "run", progress=False)
   assert res.history[0]["step"] == 6
   # Now corrupt the newest: a clear error naming it.
   latest = max(int(p.name) for p in ckdir.iterdir() if p.name.isdigit())
   shutil.rmtree(ckdir / str(latest) / "state")
   (ckdir / str(latest) / "state").mkdir()
   with pytest.raises(checkpoint.CheckpointError, match=f"step {latest}.*cannot be restored"):
-    train.train(tiny(8), tmp_path / "run", progress=False)
+    training.train(tiny(8), tmp_path / "run", progress=False)
 
 
 class _Poisoned:
@@ -169,20 +173,20 @@ def test_nan_stops_with_last_good_checkpoint_or_is_skipped(tmp_path, monkeypatch
   c.train.on_nonfinite = policy
   c.train.checkpoint_every = 4
   c.eval.every = 8
-  train.train(c, tmp_path / "run", progress=False, max_steps=4)     # 4 good steps, saved
+  training.train(c, tmp_path / "run", progress=False, max_steps=4)     # 4 good steps, saved
   good, _ = final_params(tmp_path / "run", c)
   real = sources.make_source
   monkeypatch.setattr(sources, "make_source",
                       lambda cfg, split: _Poisoned(real(cfg, split)) if split == "train"
                       else real(cfg, split))
   if policy == "stop":
-    with pytest.raises(train.NonFiniteLossError, match="step 5.*Last good checkpoint: step 4"):
-      train.train(c, tmp_path / "run", progress=False)
+    with pytest.raises(training.NonFiniteLossError, match="step 5.*Last good checkpoint: step 4"):
+      training.train(c, tmp_path / "run", progress=False)
     state, _ = final_params(tmp_path / "run", c)
     for x, y in zip(jax.tree.leaves(state), jax.tree.leaves(good), strict=True):
       np.testing.assert_array_equal(x, y)
   else:
-    res = train.train(c, tmp_path / "run", progress=False)
+    res = training.train(c, tmp_path / "run", progress=False)
     assert res.skipped_steps == 4
     state, _ = final_params(tmp_path / "run", c)
     # Every poisoned step was skipped: the parameters are those of step 4.
@@ -233,37 +237,37 @@ def test_first_stage_leaves_the_stereo_optimizer_untouched():
   import jax.numpy as jnp
 
   c = tiny(mode="refine")
-  graphdef, state = train.create_state(c)
+  graphdef, state = state_lib.create_state(c)
   rng = np.random.default_rng(0)
   batch = {"rgb": jnp.asarray(rng.uniform(size=(2, 64, 128, 3)), jnp.float32),
            "depth": jnp.asarray(rng.uniform(1, 3, size=(2, 64, 128)), jnp.float32)}
   counts = lambda st, group: sorted(
       int(x) for p, x in jax.tree_util.tree_leaves_with_path(st)
-      if train._in_group(p, group) and jax.tree_util.keystr(p).endswith("['count'].value"))
+      if state_lib.in_group(p, group) and jax.tree_util.keystr(p).endswith("['count'].value"))
   before = jax.tree.map(np.asarray, state)
-  state, m = train.make_train_step(graphdef, c, coarse_only=True)(state, batch)
+  state, m = step_lib.make_train_step(graphdef, c, coarse_only=True)(state, batch)
   assert int(m["skipped"]) == 0
   assert counts(state, "coarse") == [1, 1] and counts(state, "stereo") == [0, 0]
   for (p, x), y in zip(jax.tree_util.tree_leaves_with_path(state), jax.tree.leaves(before),
                        strict=True):
-    if train._in_group(p, "stereo"):
+    if state_lib.in_group(p, "stereo"):
       np.testing.assert_array_equal(np.asarray(x), y)
-  state, _ = train.make_train_step(graphdef, c)(state, batch)
+  state, _ = step_lib.make_train_step(graphdef, c)(state, batch)
   assert counts(state, "coarse") == [2, 2] and counts(state, "stereo") == [1, 1]
 
 
 def test_warm_start_takes_the_coarse_net_and_its_adam_state_only():
   src_cfg = get_config()
   src_cfg.model.mode, src_cfg.seed = "coarse", 1
-  _, source = train.create_state(src_cfg)
+  _, source = state_lib.create_state(src_cfg)
   # A source that has trained: its Adam counts and the optimizer step are non-zero.
   source = jax.tree_util.tree_map_with_path(
       lambda p, x: x + 7 if "count" in jax.tree_util.keystr(p) or "step" in
       jax.tree_util.keystr(p) else x, source)
   cfg = get_config()
   cfg.model.views = ((0.0, 0.3, 0.0),)
-  _, fresh = train.create_state(cfg)
-  out, copied, total = train.warm_start(fresh, source)
+  _, fresh = state_lib.create_state(cfg)
+  out, copied, total = state_lib.warm_start(fresh, source)
   flat = lambda t: {jax.tree_util.keystr(k): np.asarray(v)
                     for k, v in jax.tree_util.tree_flatten_with_path(t)[0]}
   o, s, f = flat(out), flat(source), flat(fresh)
@@ -277,4 +281,4 @@ def test_warm_start_takes_the_coarse_net_and_its_adam_state_only():
   counts = {k: int(v) for k, v in o.items() if k.endswith("['count'].value")}
   assert counts and all(v == (7 if "['coarse']" in k else 0) for k, v in counts.items()), counts
   with pytest.raises(ValueError, match="shares no parameter"):
-    train.warm_start(fresh, {"other": np.zeros(3)})
+    state_lib.warm_start(fresh, {"other": np.zeros(3)})

@@ -5,7 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from panojax.models import layers, winograd
+from panojax import ops
+from panojax.ops import winograd
 
 RNG = np.random.default_rng(0)
 DN = ("NHWC", "HWIO", "NHWC")
@@ -52,7 +53,7 @@ def test_winograd_conv_equals_the_float64_correlation_for_any_size(h, w, dilatio
 
 
 def test_winograd_rounding_error_stays_near_the_direct_convolution():
-  # 128 -> 128 channels, where layers.conv2d uses it: error relative to the largest output.
+  # 128 -> 128 channels, where ops.conv2d uses it: error relative to the largest output.
   x = RNG.normal(size=(1, 18, 34, 128)).astype(np.float32)
   k = (RNG.normal(size=(3, 3, 128, 128)) / np.sqrt(9 * 128)).astype(np.float32)
   ref = _conv_ref(x, k)
@@ -102,20 +103,19 @@ def test_winograd_applies_to_wide_3x3_convolutions_of_enough_tiles(monkeypatch, 
                                                                     kernel_shape, stride,
                                                                     dilation, expected):
   assert winograd.applies(x_shape, kernel_shape, stride, dilation) == expected
-  monkeypatch.setenv("PANOJAX_WINOGRAD", "0")
-  assert not winograd.applies(x_shape, kernel_shape, stride, dilation)
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU dispatch")
 @pytest.mark.parametrize("dilation", [1, 2])
 def test_conv2d_dispatches_to_winograd_and_equals_the_reference(monkeypatch, dilation):
-  monkeypatch.setattr(layers.xla_defaults, "ynn_requested", lambda environ=None: True)
   monkeypatch.setattr(winograd, "MIN_TILES", 1)        # a small image
   x = jnp.asarray(RNG.normal(size=(1, 20, 24, 128)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=(3, 3, 128, 128)) / np.sqrt(9 * 128), jnp.float32)
-  conv = lambda a, b: layers.conv2d(a, b, dilation=dilation)
+  conv = lambda a, b: ops.conv2d(a, b, dilation=dilation, kernels="cpu")
   assert _uses_winograd(conv, x, k)
   ref = _conv_ref(x, k, dilation)
   np.testing.assert_allclose(jax.jit(conv)(x, k), ref, rtol=0, atol=1e-5 * np.abs(ref).max())
-  monkeypatch.setenv("PANOJAX_WINOGRAD", "0")     # read at trace time: a new function
-  assert not _uses_winograd(lambda a, b: layers.conv2d(a, b, dilation=dilation), x, k)
+  for kernels in ("xla", "auto"):                  # off the CPU policy: the direct form
+    with ops.use(kernels):
+      uses = _uses_winograd(lambda a, b: ops.conv2d(a, b, dilation=dilation), x, k)
+    assert uses == (kernels == "auto" and jax.default_backend() == "cpu")

@@ -14,8 +14,10 @@ import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
 from configs.tiny import get_config  # noqa: E402
-from panojax import train  # noqa: E402
+from panojax import parallel  # noqa: E402
 from panojax.data import synthetic  # noqa: E402
+from panojax.training import state as state_lib  # noqa: E402
+from panojax.training import step as step_lib
 
 
 def main():
@@ -27,10 +29,10 @@ def main():
   for devices in (jax.devices()[:1], jax.devices()):
     mesh = jax.make_mesh((len(devices),), ("data",), devices=devices,
                          axis_types=(jax.sharding.AxisType.Auto,))
-    graphdef, state = train.create_state(c)
-    state = train.replicate(state, mesh)
-    step = train.make_train_step(graphdef, c)
-    state, m = step(state, train.shard_batch(batch, mesh))
+    graphdef, state = state_lib.create_state(c)
+    state = parallel.replicate(state, mesh)
+    step = step_lib.make_train_step(graphdef, c)
+    state, m = step(state, parallel.shard_batch(batch, mesh))
     stats = nnx.state(nnx.merge(graphdef, state)[0], nnx.BatchStat)
     params = nnx.state(nnx.merge(graphdef, state)[0], nnx.Param)
     results.append((jax.tree.map(np.asarray, stats), jax.tree.map(np.asarray, params),

@@ -19,11 +19,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from panojax import checkpoint, train  # noqa: E402
+from panojax import checkpoint, parallel  # noqa: E402
 
-mesh = train.make_mesh()
-state = train.replicate({"w": jnp.arange(6.0).reshape(2, 3), "count": jnp.asarray(3, jnp.int32)},
-                        mesh)
+mesh = parallel.make_mesh()
+state = parallel.replicate({0: {"w": jnp.arange(6.0).reshape(2, 3)},
+                           1: {"count": jnp.asarray(3, jnp.int32)}}, mesh)
 ck = checkpoint.Checkpoints(directory, save_every=1)
 ck.save(1, state, {"position": 7})
 ck.wait()
@@ -32,8 +32,8 @@ abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, shardin
 restored, data = ck.restore(1, abstract)
 ck.close()
 print(json.dumps({
-    "process": pid, "fully_addressable": state["w"].is_fully_addressable,
-    "w": np.asarray(restored["w"].addressable_data(0)).tolist(),
-    "count": int(restored["count"].addressable_data(0)), "data": data,
-    "replicated": bool(restored["w"].sharding.is_fully_replicated),
-    "devices": len(restored["w"].sharding.device_set)}))
+    "process": pid, "fully_addressable": state[0]["w"].is_fully_addressable,
+    "w": np.asarray(restored[0]["w"].addressable_data(0)).tolist(),
+    "count": int(restored[1]["count"].addressable_data(0)), "data": data,
+    "replicated": bool(restored[0]["w"].sharding.is_fully_replicated),
+    "devices": len(restored[0]["w"].sharding.device_set)}))

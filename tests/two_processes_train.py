@@ -16,14 +16,14 @@ pid, (workdir,) = two_processes.join()
 import jax  # noqa: E402
 
 from configs.tiny import get_config  # noqa: E402
-from panojax import train  # noqa: E402
+from panojax import training  # noqa: E402
 
 c = get_config()
 c.train.num_steps = 4
 c.train.checkpoint_every = 2
 c.eval.every = 4
-first = train.train(c, workdir, progress=False, max_steps=2)
-res = train.train(c, workdir, progress=False)
+first = training.train(c, workdir, progress=False, max_steps=2)
+res = training.train(c, workdir, progress=False)
 print(json.dumps({"process": pid, "devices": jax.device_count(),
                   "abs_rel": res.final_eval["metric/abs_rel"],
                   "num_images": res.final_eval["num_images"],

@@ -66,11 +66,11 @@ class Augment:
 
 
 def augment_from_config(cfg):
-  if cfg is None or not cfg.get("enabled", True):
+  """The `Augment` of config.data.augment (configs/base.py), or None where it is disabled."""
+  if not cfg.enabled:
     return None
-  return Augment(roll=cfg.get("roll", True), flip=cfg.get("flip", True),
-                 brightness=cfg.get("brightness", 0.1), contrast=cfg.get("contrast", 0.1),
-                 saturation=cfg.get("saturation", 0.1), gamma=cfg.get("gamma", 0.1))
+  return Augment(roll=cfg.roll, flip=cfg.flip, brightness=cfg.brightness, contrast=cfg.contrast,
+                 saturation=cfg.saturation, gamma=cfg.gamma)
 
 
 def train_dataset(source, *, batch_size, seed, augment=None, shard_index=0, shard_count=1):

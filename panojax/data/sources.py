@@ -15,10 +15,10 @@ def synthetic_split(cfg, split):
   check_split(split)
   n = {"train": cfg.num_train, "val": cfg.num_val, "test": cfg.num_test}
   start = {"train": 0, "val": cfg.num_train, "test": cfg.num_train + cfg.num_val}[split]
-  views = np.asarray(cfg.get("views", ()), np.float32).reshape(-1, 3)
+  views = np.asarray(cfg.views, np.float32).reshape(-1, 3)
   return synthetic.SyntheticScenes(seed=cfg.seed, height=cfg.height, width=2 * cfg.height,
                                    start=start, length=n[split],
-                                   translations=views if cfg.get("with_views", False) else ())
+                                   translations=views if cfg.with_views else ())
 
 
 # The field each real dataset cannot do without: the split lists may hold absolute paths (then
@@ -28,7 +28,7 @@ _NEEDS = {"3d60": "{split}_list", "matterport3d": "{split}_list", "stanford2d3d"
 
 def _require(cfg, key):
   """Raises for a config.data field the dataset needs but that is not set (an empty string)."""
-  if not cfg.get(key):
+  if not cfg[key]:
     raise ValueError(f"data.{key}: not set, and the {cfg.name} dataset needs it "
                      f"(--config.data.{key}=...)")
 
@@ -47,7 +47,7 @@ def make_source(cfg, split):
   if name == "3d60":
     from panojax.data import threed60
     return threed60.ThreeD60(cfg.root, cfg[f"{split}_list"], height=cfg.height,
-                             views=tuple(cfg.get("extra_views", ())), on_error=cfg.on_error)
+                             views=tuple(cfg.extra_views), on_error=cfg.on_error)
   if name == "stanford2d3d":
     from panojax.data import stanford2d3d
     return stanford2d3d.Stanford2D3D(cfg.root, split, height=cfg.height, on_error=cfg.on_error)

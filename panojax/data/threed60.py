@@ -1,6 +1,6 @@
 """3D60 (360D and the Omnidirectional Stereo Dataset) reader.
 
-Layout (DESIGN.md section 4): `*_color_0_{Left_Down,Right,Up}_0.0.png` and
+Layout (docs/design.md, section 5): `*_color_0_{Left_Down,Right,Up}_0.0.png` and
 `*_depth_0_{...}_0.0.exr` (metres, single channel), 512x256. Split lists in circulation give one
 path per line or several columns (rgb, depth, ...); a rotation suffix other than `_0.0`
 (e.g. `_90.0`) means "the `_0.0` file rolled by that yaw": +theta degrees rolls the panorama

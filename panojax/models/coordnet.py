@@ -19,30 +19,19 @@ no ReLU) -> + input. "+ coords" appends the spherical coordinates (lat / (pi/2),
 Output parameterisation: the last layer predicts log depth around `init_depth`,
 depth = exp(clip(x) + log(init_depth)) > 0; `clamped_depth` clamps it to [d_min, d_max] for DIBR.
 
-Parameters: the paper's setting (width 16, pairs (1, 3, 13), ASPP width 256) has 1,680,419
-parameters here (pinned in tests/test_models.py). The paper reports 6.1M for its CoordNet; the
-table as printed cannot give that many (its 64-channel trunk and 256-channel ASPP hold ~1.7M),
-so the paper's count presumably includes layers the table does not list. We follow the table.
+Parameters: the table's setting (width 16, pairs (1, 3, 13), ASPP width 256; `configs/models.py`)
+has 1,680,419 parameters (pinned in tests/test_models.py). The paper reports 6.1M for its
+CoordNet; docs/design.md says where the two differ.
 """
+
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 from flax import nnx
 
 from panojax import geometry
 from panojax.models import layers
-
-
-def paper_config():
-  c = ml_collections.ConfigDict()
-  c.width = 16
-  c.pairs = (1, 3, 13)
-  c.aspp_width = 256
-  c.aspp_dilations = (6, 12, 18)
-  c.init_depth = 2.5
-  c.coords = True          # False drops the coordinate channels (an exactly yaw-equivariant net)
-  return c
 
 
 def sphere_coords(batch, height, width):
@@ -74,23 +63,34 @@ class ResidualPair(nnx.Module):
 
 
 class CoordNet(nnx.Module):
-  """RGB (optionally + extra channels) [B, H, W, Cin] -> depth [B, H, W] in metres."""
+  """RGB (optionally + extra channels) [B, H, W, Cin] -> depth [B, H, W] in metres.
 
-  def __init__(self, config=None, *, in_channels=3, rngs: nnx.Rngs):
-    c = config or paper_config()
-    w1, w2, w4 = c.width, 2 * c.width, 4 * c.width
+  Args:
+    width: the first stage's channels (the later stages have 2x and 4x).
+    pairs: residual pairs at full, 1/2 and 1/4 resolution.
+    aspp_width, aspp_dilations: the ASPP branches' channels and dilations.
+    init_depth: metres, the depth of an untrained net (the head starts near zero).
+    coords: append the spherical coordinates to each stage's input (False: an exactly
+      yaw-equivariant net).
+    in_channels: 3 (RGB), or 4 for the refinement net (RGB + coarse depth).
+  """
+
+  def __init__(self, *, width: int, pairs: Sequence[int], aspp_width: int,
+               aspp_dilations: Sequence[int], init_depth: float = 2.5, coords: bool = True,
+               in_channels: int = 3, rngs: nnx.Rngs):
+    w1, w2, w4 = width, 2 * width, 4 * width
     self.in_channels = in_channels
-    self.coords = bool(c.get("coords", True))
+    self.coords = bool(coords)
     e = 2 if self.coords else 0
-    self.init_depth = float(c.init_depth)
+    self.init_depth = float(init_depth)
     self.conv1 = layers.ConvBN(in_channels + e, w1, 7, rngs=rngs)
     pair = lambda ch: ResidualPair(ch, coords=self.coords, rngs=rngs)
-    self.stage1 = nnx.List([pair(w1) for _ in range(c.pairs[0])])
+    self.stage1 = nnx.List([pair(w1) for _ in range(pairs[0])])
     self.down1 = layers.ConvBN(w1 + e, w2, 3, stride=2, rngs=rngs)
-    self.stage2 = nnx.List([pair(w2) for _ in range(c.pairs[1])])
+    self.stage2 = nnx.List([pair(w2) for _ in range(pairs[1])])
     self.down2 = layers.ConvBN(w2 + e, w4, 3, stride=2, rngs=rngs)
-    self.stage3 = nnx.List([pair(w4) for _ in range(c.pairs[2])])
-    self.aspp = layers.ASPP(w4, c.aspp_width, w4, tuple(c.aspp_dilations), rngs=rngs)
+    self.stage3 = nnx.List([pair(w4) for _ in range(pairs[2])])
+    self.aspp = layers.ASPP(w4, aspp_width, w4, tuple(aspp_dilations), rngs=rngs)
     self.up1 = layers.ConvBN(w4, w2, 3, rngs=rngs)
     self.up1b = layers.ConvBN(w2, w2, 3, rngs=rngs)
     self.up2 = layers.ConvBN(w2, w1, 3, rngs=rngs)

@@ -1,6 +1,6 @@
 """PanoDepth: coarse depth -> DIBR novel views -> spherical stereo -> final depth, end to end.
 
-Modes (config `mode`), so that every one-stage/two-stage row of the paper is a switch:
+Modes, so that every one-stage/two-stage row of the paper is a switch:
   two_stage   the paper's pipeline; the stereo loss's gradient flows back through DIBR into
               the coarse network.
   coarse      CoordNet alone (the one-stage baseline).
@@ -11,29 +11,18 @@ Modes (config `mode`), so that every one-stage/two-stage row of the paper is a s
 stereo net gets scalar baselines and any warp mode works, otherwise warp must be "exact".
 """
 
+from collections.abc import Mapping, Sequence
+
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 from flax import nnx
 
-from panojax import dibr
-from panojax.models import coordnet, stereo
+from panojax import dibr, ops
+from panojax.models import coordnet
+from panojax.models.stereo import SphericalStereo
 
 MODES = ("two_stage", "coarse", "refine", "stereo")
-
-
-def paper_config():
-  c = ml_collections.ConfigDict()
-  c.mode = "two_stage"
-  c.coarse = coordnet.paper_config()
-  c.stereo = stereo.paper_config()
-  c.views = ((0.0, -0.24, 0.0), (0.0, 0.24, 0.0), (0.0, 0.4, 0.0))
-  c.tau = 0.1
-  c.min_splat_weight = 0.25
-  c.d_min = 0.2
-  c.d_max = 8.0
-  return c
 
 
 def view_baselines(views):
@@ -45,29 +34,49 @@ def view_baselines(views):
 
 
 class PanoDepth(nnx.Module):
-  def __init__(self, config=None, *, impl=None, rngs: nnx.Rngs):
-    c = config or paper_config()
-    if c.mode not in MODES:
-      raise ValueError(f"mode: expected one of {MODES}, got {c.mode!r}")
-    self.mode = c.mode
-    self.d_min, self.d_max = float(c.d_min), float(c.d_max)
-    self.tau, self.min_splat_weight = float(c.tau), float(c.min_splat_weight)
-    self.translations = np.asarray(c.views, np.float32).reshape(-1, 3)
+  """The whole model. `PanoDepth.from_config(config.model, rngs=...)` builds it from a config.
+
+  Args:
+    mode: one of `MODES` (see the module docstring).
+    coarse: CoordNet's keyword arguments (`coordnet.CoordNet`); unused in stereo mode.
+    stereo: SphericalStereo's keyword arguments but the depth range; unused in the coarse and
+      refine modes.
+    views: [M, 3] translations of the novel (two_stage) or given (stereo) views, metres.
+    tau, min_splat_weight: DIBR's soft z-buffer temperature and hole threshold.
+    d_min, d_max: metres, the depth range of DIBR and the stereo sweep.
+    kernels: the kernel policy the forward is traced with (`panojax.ops.policy`).
+  """
+
+  def __init__(self, *, mode: str, coarse: Mapping, stereo: Mapping,
+               views: Sequence[Sequence[float]], tau: float, min_splat_weight: float,
+               d_min: float, d_max: float, kernels: str = "auto", rngs: nnx.Rngs):
+    if mode not in MODES:
+      raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+    self.mode = mode
+    self.kernels = ops.policy.check(kernels)
+    self.d_min, self.d_max = float(d_min), float(d_max)
+    self.tau, self.min_splat_weight = float(tau), float(min_splat_weight)
+    self.translations = np.asarray(views, np.float32).reshape(-1, 3)
     self.baselines = view_baselines(self.translations)
-    if self.mode != "stereo":
-      self.coarse = coordnet.CoordNet(c.coarse, rngs=rngs)
-    if self.mode == "refine":
-      self.refine = coordnet.CoordNet(c.coarse, in_channels=4, rngs=rngs)
-    if self.mode in ("two_stage", "stereo"):
-      if self.baselines.ndim == 2 and c.stereo.warp != "exact":
+    if mode != "stereo":
+      self.coarse = coordnet.CoordNet(**coarse, rngs=rngs)
+    if mode == "refine":
+      self.refine = coordnet.CoordNet(**coarse, in_channels=4, rngs=rngs)
+    if mode in ("two_stage", "stereo"):
+      warp = stereo.get("warp", "linear")
+      if self.baselines.ndim == 2 and warp != "exact":
         raise ValueError(f"views: non-vertical views {self.translations.tolist()} need "
-                         f"stereo.warp='exact', got {c.stereo.warp!r}")
-      s = ml_collections.ConfigDict(c.stereo.to_dict())
-      s.d_min, s.d_max = c.d_min, c.d_max
-      self.stereo = stereo.SphericalStereo(s, impl=impl, rngs=rngs)
-      if self.stereo.use_prior and self.mode == "stereo":
+                         f"stereo.warp='exact', got {warp!r}")
+      if mode == "stereo" and stereo.get("level1") == "prior":
         raise ValueError("stereo.level1='prior' centres the stereo on the coarse depth; the "
                          "stereo-only mode has none (use level1='sweep')")
+      self.stereo = SphericalStereo(**stereo, d_min=d_min, d_max=d_max, rngs=rngs)
+
+  @classmethod
+  def from_config(cls, config: Mapping, *, rngs: nnx.Rngs) -> "PanoDepth":
+    """From a `config.model` ConfigDict (or dict) as configs/models.py writes it."""
+    c = config.to_dict() if hasattr(config, "to_dict") else dict(config)
+    return cls(**c, rngs=rngs)
 
   def __call__(self, images, views=None, *, coarse_only=False):
     """images [B, H, W, 3] in [0, 1]; views [B, M, H, W, 3] (stereo mode only). They are
@@ -84,54 +93,40 @@ class PanoDepth(nnx.Module):
     dtype = jax.tree.leaves(nnx.state(self, nnx.Param))[0].dtype
     images = jnp.asarray(images, dtype)
     views = None if views is None else jnp.asarray(views, dtype)
-    out = {}
-    if self.mode != "stereo":
+    with ops.use(self.kernels):
+      if self.mode == "stereo":
+        return self._stereo(images, self._given_views(views))
       coarse = self.coarse(images)
-      out["coarse"] = coarse
-      out["depth"] = coarse
-      if coarse_only:
+      out = {"coarse": coarse, "depth": coarse}
+      if coarse_only or self.mode == "coarse":
         return out
-    if self.mode == "refine":
-      rel = coordnet.clamped_depth(coarse, self.d_min, self.d_max) / self.d_max
-      out["depth"] = self.refine(jnp.concatenate([images, rel[..., None]], axis=-1))
-    if self.mode in ("two_stage", "stereo"):
-      if self.mode == "two_stage":
-        d = coordnet.clamped_depth(coarse, self.d_min, self.d_max)
-        render = lambda im, dd: dibr.render_views(im, dd, self.translations, tau=self.tau,
-                                                  min_weight=self.min_splat_weight)
-        views, masks = jax.vmap(render)(images, d)
-        out["synth"], out["synth_masks"] = views, masks
-      elif views is None:
-        raise ValueError("views: stereo mode needs the extra views [B, M, H, W, 3] (in "
-                         "training: config.data.with_views = True, and data.views = "
-                         "model.views)")
-      elif views.shape[1] != len(self.translations):
-        raise ValueError(f"views: expected {len(self.translations)} views, got {views.shape}")
-      prior = d if self.stereo.use_prior else None       # two_stage only (see __init__)
-      st = self.stereo(images, views, self.baselines, prior)
-      out.update(st)
-      out["depth"] = st["levels"][-1]
-    return out
+      if self.mode == "refine":
+        rel = coordnet.clamped_depth(coarse, self.d_min, self.d_max) / self.d_max
+        return {**out, "depth": self.refine(jnp.concatenate([images, rel[..., None]], -1))}
+      return {**out, **self._two_stage(images, coarse)}
+
+  def _two_stage(self, images, coarse):
+    """Novel views by DIBR from the coarse depth, then stereo on them."""
+    d = coordnet.clamped_depth(coarse, self.d_min, self.d_max)
+    render = lambda im, dd: dibr.render_views(im, dd, self.translations, tau=self.tau,
+                                              min_weight=self.min_splat_weight)
+    views, masks = jax.vmap(render)(images, d)
+    prior = d if self.stereo.use_prior else None
+    return {"synth": views, "synth_masks": masks, **self._stereo(images, views, prior)}
+
+  def _stereo(self, images, views, prior=None):
+    out = self.stereo(images, views, self.baselines, prior)
+    return {**out, "depth": out["levels"][-1]}
+
+  def _given_views(self, views):
+    if views is None:
+      raise ValueError("views: stereo mode needs the extra views [B, M, H, W, 3] (in "
+                       "training: config.data.with_views = True, and data.views = "
+                       "model.views)")
+    if views.shape[1] != len(self.translations):
+      raise ValueError(f"views: expected {len(self.translations)} views, got {views.shape}")
+    return views
 
 
-def tiny_config(mode="two_stage"):
-  """A few-thousand-parameter PanoDepth for tests and smoke runs (64x128 inputs)."""
-  c = paper_config()
-  c.mode = mode
-  c.coarse.width = 4
-  c.coarse.pairs = (1, 1, 1)
-  c.coarse.aspp_width = 8
-  c.coarse.aspp_dilations = (2, 4, 6)
-  s = c.stereo
-  s.width = 4
-  s.blocks = (1, 1, 1, 1)
-  s.feature_channels = (8, 4, 4)
-  s.spp_scales = (8, 4)
-  s.volume_channels = (4, 4, 4)
-  s.hourglasses = (1, 1, 1)
-  s.planes = (16, 8)
-  return c
-
-
-def num_params(module):
+def num_params(module: nnx.Module) -> int:
   return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(nnx.state(module, nnx.Param)))

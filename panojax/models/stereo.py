@@ -17,37 +17,16 @@ cost convolutions start at zero, so the untrained net (flat logits) returns the 
 """
 
 import functools
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 from flax import nnx
 
-from panojax import swl
+from panojax import ops, swl
 from panojax.models import layers
 
 LEVEL1_MODES = ("sweep", "prior")
-
-
-def paper_config():
-  """PSMNet's layer settings, two levels with D1 = 48, D2 = 24 (paper section 5.2)."""
-  c = ml_collections.ConfigDict()
-  c.width = 32                    # PSMNet's firstconv width; layers use 1x, 2x, 4x
-  c.blocks = (3, 16, 3, 3)        # BasicBlocks in layer1..layer4
-  c.feature_channels = (32, 16, 8)  # cost-volume features at levels 1, 2, 3
-  c.spp_scales = (64, 32, 16, 8)
-  c.volume_channels = (32, 16, 8)   # 3D aggregation width per level
-  c.hourglasses = (3, 3, 3)       # stacked hourglasses per level (PSMNet: 3)
-  c.planes = (48, 24)             # D_l; len = number of levels (1 to 3)
-  c.interval_ratio = (0.5, 0.25)  # level l > 1 interval / level-1 spacing (inverse depth)
-  c.plane_mode = "inverse"        # inverse | uniform | random (level 1)
-  c.plane_seed = 0                # for plane_mode = random
-  c.level1 = "sweep"              # sweep (paper) | prior (planes around a given depth map)
-  c.prior_interval_ratio = 0.25   # level1 = prior: its interval / the sweep's spacing
-  c.warp = "linear"               # linear | exact | disparity
-  c.d_min = 0.2
-  c.d_max = 8.0
-  return c
 
 
 class BasicBlock(nnx.Module):
@@ -71,8 +50,9 @@ class FeatureExtractor(nnx.Module):
   level 3 at full resolution.
   """
 
-  def __init__(self, c, num_levels, *, rngs: nnx.Rngs):
-    w = c.width
+  def __init__(self, *, width: int, blocks: Sequence[int], spp_scales: Sequence[int],
+               feature_channels: Sequence[int], num_levels: int, rngs: nnx.Rngs):
+    w = width
     self.num_levels = num_levels
     self.first = nnx.List([layers.ConvBN(3, w, 3, stride=2, rngs=rngs),
                            layers.ConvBN(w, w, 3, rngs=rngs), layers.ConvBN(w, w, 3, rngs=rngs)])
@@ -81,21 +61,21 @@ class FeatureExtractor(nnx.Module):
       return nnx.List([BasicBlock(cin if i == 0 else cout, cout, stride=stride if i == 0 else 1,
                                   dilation=dilation, rngs=rngs) for i in range(n)])
 
-    self.layer1 = stage(w, w, c.blocks[0])
-    self.layer2 = stage(w, 2 * w, c.blocks[1], stride=2)
-    self.layer3 = stage(2 * w, 4 * w, c.blocks[2])
-    self.layer4 = stage(4 * w, 4 * w, c.blocks[3], dilation=2)
+    self.layer1 = stage(w, w, blocks[0])
+    self.layer2 = stage(w, 2 * w, blocks[1], stride=2)
+    self.layer3 = stage(2 * w, 4 * w, blocks[2])
+    self.layer4 = stage(4 * w, 4 * w, blocks[3], dilation=2)
     spp_width = w
-    self.spp = layers.SPP(4 * w, spp_width, tuple(c.spp_scales), rngs=rngs)
-    cat = 2 * w + 4 * w + spp_width * len(c.spp_scales)
+    self.spp = layers.SPP(4 * w, spp_width, tuple(spp_scales), rngs=rngs)
+    cat = 2 * w + 4 * w + spp_width * len(spp_scales)
     self.last = layers.ConvBN(cat, 4 * w, 3, rngs=rngs)
-    self.out1 = layers.Conv2d(4 * w, c.feature_channels[0], 1, rngs=rngs)
+    self.out1 = layers.Conv2d(4 * w, feature_channels[0], 1, rngs=rngs)
     if num_levels >= 2:
-      self.lateral2 = layers.Conv2d(w, c.feature_channels[0], 1, rngs=rngs)
-      self.out2 = layers.ConvBN(c.feature_channels[0], c.feature_channels[1], 3, rngs=rngs)
+      self.lateral2 = layers.Conv2d(w, feature_channels[0], 1, rngs=rngs)
+      self.out2 = layers.ConvBN(feature_channels[0], feature_channels[1], 3, rngs=rngs)
     if num_levels >= 3:
-      self.stem3 = layers.ConvBN(3, c.feature_channels[1], 3, rngs=rngs)
-      self.out3 = layers.ConvBN(c.feature_channels[1], c.feature_channels[2], 3, rngs=rngs)
+      self.stem3 = layers.ConvBN(3, feature_channels[1], 3, rngs=rngs)
+      self.out3 = layers.ConvBN(feature_channels[1], feature_channels[2], 3, rngs=rngs)
 
   def __call__(self, x):
     image = (x - 0.5) / 0.25
@@ -117,11 +97,11 @@ class FeatureExtractor(nnx.Module):
     feats = [f1]
     if self.num_levels >= 2:
       b, h, w, _ = half.shape
-      up = layers.upsample_bilinear(f1, h, w) + self.lateral2(half)
+      up = ops.upsample_bilinear(f1, h, w) + self.lateral2(half)
       feats.append(self.out2(up))
     if self.num_levels >= 3:
       b, h, w, _ = image.shape
-      up = layers.upsample_bilinear(feats[1], h, w) + self.stem3(image)
+      up = ops.upsample_bilinear(feats[1], h, w) + self.stem3(image)
       feats.append(self.out3(up))
     return feats
 
@@ -129,14 +109,14 @@ class FeatureExtractor(nnx.Module):
 class Hourglass(nnx.Module):
   """PSMNet's 3D hourglass (with its pre/post connections between stacked hourglasses)."""
 
-  def __init__(self, c, *, impl=None, rngs: nnx.Rngs):
-    self.conv1 = layers.Conv3dBN(c, 2 * c, stride=2, impl=impl, rngs=rngs)
-    self.conv2 = layers.Conv3dBN(2 * c, 2 * c, relu=False, impl=impl, rngs=rngs)
-    self.conv3 = layers.Conv3dBN(2 * c, 2 * c, stride=2, impl=impl, rngs=rngs)
-    self.conv4 = layers.Conv3dBN(2 * c, 2 * c, impl=impl, rngs=rngs)
-    self.conv5 = layers.ConvTranspose3d(2 * c, 2 * c, impl=impl, rngs=rngs)
+  def __init__(self, c, *, rngs: nnx.Rngs):
+    self.conv1 = layers.Conv3dBN(c, 2 * c, stride=2, rngs=rngs)
+    self.conv2 = layers.Conv3dBN(2 * c, 2 * c, relu=False, rngs=rngs)
+    self.conv3 = layers.Conv3dBN(2 * c, 2 * c, stride=2, rngs=rngs)
+    self.conv4 = layers.Conv3dBN(2 * c, 2 * c, rngs=rngs)
+    self.conv5 = layers.ConvTranspose3d(2 * c, 2 * c, rngs=rngs)
     self.bn5 = layers.BatchNorm(2 * c, momentum=0.9, rngs=rngs)
-    self.conv6 = layers.ConvTranspose3d(2 * c, c, impl=impl, rngs=rngs)
+    self.conv6 = layers.ConvTranspose3d(2 * c, c, rngs=rngs)
     self.bn6 = layers.BatchNorm(c, momentum=0.9, rngs=rngs)
 
   def __call__(self, x, presqu=None, postsqu=None):
@@ -151,15 +131,15 @@ class Hourglass(nnx.Module):
 class Aggregation(nnx.Module):
   """PSMNet stacked hourglass: cost volume [B, D, h, w, C] -> list of logits [B, D, h, w]."""
 
-  def __init__(self, cin, c, num_hourglasses, *, impl=None, rngs: nnx.Rngs):
-    self.dres0 = nnx.List([layers.Conv3dBN(cin, c, impl=impl, rngs=rngs),
-                           layers.Conv3dBN(c, c, impl=impl, rngs=rngs)])
-    self.dres1 = nnx.List([layers.Conv3dBN(c, c, impl=impl, rngs=rngs),
-                           layers.Conv3dBN(c, c, relu=False, impl=impl, rngs=rngs)])
-    self.hourglasses = nnx.List([Hourglass(c, impl=impl, rngs=rngs)
+  def __init__(self, cin, c, num_hourglasses, *, rngs: nnx.Rngs):
+    self.dres0 = nnx.List([layers.Conv3dBN(cin, c, rngs=rngs),
+                           layers.Conv3dBN(c, c, rngs=rngs)])
+    self.dres1 = nnx.List([layers.Conv3dBN(c, c, rngs=rngs),
+                           layers.Conv3dBN(c, c, relu=False, rngs=rngs)])
+    self.hourglasses = nnx.List([Hourglass(c, rngs=rngs)
                                  for _ in range(num_hourglasses)])
-    self.heads = nnx.List([nnx.List([layers.Conv3dBN(c, c, impl=impl, rngs=rngs),
-                                     layers.Conv3d(c, 1, use_bias=True, impl=impl, rngs=rngs)])
+    self.heads = nnx.List([nnx.List([layers.Conv3dBN(c, c, rngs=rngs),
+                                     layers.Conv3d(c, 1, use_bias=True, rngs=rngs)])
                            for _ in range(num_hourglasses)])
 
   def __call__(self, volume):
@@ -185,39 +165,59 @@ class SphericalStereo(nnx.Module):
   Call with images [B, H, W, 3], sources [B, M, H, W, 3] and the sources' baselines: [M]
   vertical (metres, + = up) or [M, 3] translations (needs warp="exact"); with
   `level1="prior"` also `prior` [B, H, W], metres.
+
+  Args (the paper's values are in configs/models.py):
+    width, blocks: PSMNet's first width (its layers use 1x, 2x, 4x) and BasicBlocks per layer.
+    feature_channels, volume_channels, hourglasses: per level, the cost volume's features, the
+      3D aggregation's width and its stacked hourglasses.
+    spp_scales: SPP pooling windows (pixels of the 1/4-resolution map).
+    planes: D_l per level (1 to 3 levels, each divisible by 4).
+    interval_ratio: level l > 1's inverse-depth interval over level 1's plane spacing.
+    d_min, d_max: metres, the sweep's range.
+    plane_mode, plane_seed: level 1's planes ("inverse", "uniform" or "random").
+    level1, prior_interval_ratio: "sweep" (paper) or "prior" (see the module docstring).
+    warp: "linear" (paper), "exact" or "disparity" (`swl.spherical_warp`).
   """
 
-  def __init__(self, config=None, *, impl=None, rngs: nnx.Rngs):
-    c = config or paper_config()
-    self.config = c
-    self.num_levels = len(c.planes)
+  def __init__(self, *, width: int, blocks: Sequence[int], feature_channels: Sequence[int],
+               spp_scales: Sequence[int], volume_channels: Sequence[int],
+               hourglasses: Sequence[int], planes: Sequence[int],
+               interval_ratio: Sequence[float], d_min: float, d_max: float,
+               plane_mode: str = "inverse", plane_seed: int = 0, level1: str = "sweep",
+               prior_interval_ratio: float = 0.25, warp: str = "linear", rngs: nnx.Rngs):
+    self.planes = tuple(int(d) for d in planes)
+    self.num_levels = len(self.planes)
     if not 1 <= self.num_levels <= 3:
-      raise ValueError(f"planes: 1 to 3 cascade levels, got {tuple(c.planes)}")
-    if c.warp not in swl.WARP_MODES:
-      raise ValueError(f"warp: expected one of {swl.WARP_MODES}, got {c.warp!r}")
-    level1 = c.get("level1", "sweep")
+      raise ValueError(f"planes: 1 to 3 cascade levels, got {self.planes}")
+    if warp not in swl.WARP_MODES:
+      raise ValueError(f"warp: expected one of {swl.WARP_MODES}, got {warp!r}")
     if level1 not in LEVEL1_MODES:
       raise ValueError(f"level1: expected one of {LEVEL1_MODES}, got {level1!r}")
-    self.use_prior = level1 == "prior"
-    for d in c.planes:
+    for d in self.planes:
       if d % 4:
         raise ValueError(f"planes: each D_l must be divisible by 4 (hourglass), got {d}")
-    self.features = FeatureExtractor(c, self.num_levels, rngs=rngs)
+    self.use_prior = level1 == "prior"
+    self.interval_ratio = tuple(float(r) for r in interval_ratio)
+    self.prior_interval_ratio = float(prior_interval_ratio)
+    self.warp = warp
+    self.d_min, self.d_max = float(d_min), float(d_max)
+    self.features = FeatureExtractor(width=width, blocks=blocks, spp_scales=spp_scales,
+                                     feature_channels=feature_channels,
+                                     num_levels=self.num_levels, rngs=rngs)
     self.aggregations = nnx.List([
-        Aggregation(c.feature_channels[l], c.volume_channels[l], c.hourglasses[l], impl=impl,
-                    rngs=rngs) for l in range(self.num_levels)])
+        Aggregation(feature_channels[l], volume_channels[l], hourglasses[l], rngs=rngs)
+        for l in range(self.num_levels)])
     if self.use_prior:
       # Zero final cost convolutions: flat logits, so the untrained net returns the prior and
       # the corrections grow from there (their gradients are not zero).
       for agg in self.aggregations:
         for head in agg.heads:
           head[1].kernel[...] = jnp.zeros_like(head[1].kernel[...])
-    key = jax.random.key(c.plane_seed)
-    self.level1_planes = nnx.Variable(swl.hypothesis_planes(c.d_min, c.d_max, c.planes[0],
-                                                            c.plane_mode, key=key))
+    key = jax.random.key(plane_seed)
+    self.level1_planes = nnx.Variable(swl.hypothesis_planes(
+        self.d_min, self.d_max, self.planes[0], plane_mode, key=key))
 
   def __call__(self, images, sources, baselines, prior=None):
-    c = self.config
     b, h, w, _ = images.shape
     m = sources.shape[1]
     if h % 16 or w != 2 * h:
@@ -227,18 +227,18 @@ class SphericalStereo(nnx.Module):
     baselines = jnp.asarray(baselines, jnp.float32)
     if baselines.shape not in ((m,), (m, 3)):
       raise ValueError(f"baselines: expected [{m}] or [{m}, 3], got {baselines.shape}")
-    if baselines.ndim == 2 and c.warp != "exact":
-      raise ValueError(f"baselines: 3-vector translations need warp='exact', got {c.warp!r}")
+    if baselines.ndim == 2 and self.warp != "exact":
+      raise ValueError(f"baselines: 3-vector translations need warp='exact', got {self.warp!r}")
     use_prior = self.use_prior
     if use_prior and (prior is None or prior.shape != (b, h, w)):
       raise ValueError(f"prior: level1='prior' needs a depth map [{b}, {h}, {w}], got "
                        f"{None if prior is None else prior.shape}")
     feats = self.features(jnp.concatenate([images[:, None], sources], 1).reshape(-1, h, w, 3))
-    spacing = (1 / c.d_min - 1 / c.d_max) / (c.planes[0] - 1)
+    spacing = (1 / self.d_min - 1 / self.d_max) / (self.planes[0] - 1)
     if use_prior:
-      spacing *= c.prior_interval_ratio
-      estimate = 1.0 / jax.lax.stop_gradient(jnp.clip(prior, c.d_min, c.d_max))  # inverse
-    volume = functools.partial(swl.variance_cost_volume, mode=c.warp)
+      spacing *= self.prior_interval_ratio
+      estimate = 1.0 / jax.lax.stop_gradient(jnp.clip(prior, self.d_min, self.d_max))  # inverse
+    volume = functools.partial(swl.variance_cost_volume, mode=self.warp)
     regress = jax.vmap(swl.regress_depth, in_axes=(0, None))
     levels, intermediates, prev, last = [], [], None, None
     for l in range(self.num_levels):
@@ -253,11 +253,11 @@ class SphericalStereo(nnx.Module):
         if use_prior:       # centred on the estimate so far (its block mean, inverse depth)
           centre = 1.0 / estimate.reshape(b, fh, h // fh, fw, w // fw).mean(axis=(2, 4))
         else:
-          centre = layers.upsample_bilinear(jax.lax.stop_gradient(prev)[..., None], fh,
+          centre = ops.upsample_bilinear(jax.lax.stop_gradient(prev)[..., None], fh,
                                             fw)[..., 0]
-        interval = spacing * (c.interval_ratio[l - 1] if l else 1.0)
-        planes = jax.vmap(lambda p, n=c.planes[l], iv=interval: swl.cascade_planes(
-            p, n, iv, c.d_min, c.d_max))(centre)                    # [B, D, fh, fw]
+        interval = spacing * (self.interval_ratio[l - 1] if l else 1.0)
+        planes = jax.vmap(lambda p, n=self.planes[l], iv=interval: swl.cascade_planes(
+            p, n, iv, self.d_min, self.d_max))(centre)                    # [B, D, fh, fw]
         cost = jax.vmap(volume, in_axes=(0, 0, None, 0))(f[:, 0], f[:, 1:], baselines, planes)
         logits = self.aggregations[l](cost)
         depths = [jax.vmap(swl.regress_depth)(lg, planes) for lg in logits]
@@ -266,14 +266,14 @@ class SphericalStereo(nnx.Module):
         # The level's correction: its expected inverse depth minus that of flat logits (so
         # an untrained level changes nothing, even where the window is clipped at a bound).
         flat = jnp.mean(1.0 / planes, axis=1)
-        full = [1.0 / jnp.clip(estimate + layers.upsample_bilinear(
-            (1.0 / d - flat)[..., None], h, w)[..., 0], 1 / c.d_max, 1 / c.d_min)
+        full = [1.0 / jnp.clip(estimate + ops.upsample_bilinear(
+            (1.0 / d - flat)[..., None], h, w)[..., 0], 1 / self.d_max, 1 / self.d_min)
             for d in depths]
         estimate = jax.lax.stop_gradient(1.0 / full[-1])
       else:
-        full = [layers.upsample_bilinear(d[..., None], h, w)[..., 0] for d in depths]
+        full = [ops.upsample_bilinear(d[..., None], h, w)[..., 0] for d in depths]
       levels.append(full[-1])
       intermediates.append(full)
     peak = jax.vmap(swl.peak_probability)(last)
-    confidence = layers.upsample_bilinear(peak[..., None], h, w)[..., 0]
+    confidence = ops.upsample_bilinear(peak[..., None], h, w)[..., 0]
     return {"levels": levels, "intermediates": intermediates, "confidence": confidence}

@@ -1,6 +1,6 @@
 """Ablation tables: run a suite's rows (resumable), evaluate each on the test split, report.
 
-A suite is a dict (see configs/ablations.py `SUITES`): a title, its rows (row name -> the
+A suite is a dict (see experiments/ablations.py `SUITES`): a title, its rows (row name -> the
 paper's matching row, or None) and claims, pairs (better, worse) on Abs Rel. Rows live in
 `workdir/rows/NAME/` (a bin/train.py workdir plus `row.json`), so a row shared by several
 suites is trained once and a finished row is never re-run.
@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
-COLUMNS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
-HEADERS = ("Abs Rel", "Sq Rel", "RMSE", "RMSElog", "δ<1.25", "δ<1.25²", "δ<1.25³")
+from panojax.metrics import HEADERS
+from panojax.metrics import NAMES as COLUMNS
 
 
 def row_dir(workdir, row):
@@ -32,16 +32,18 @@ def run_row(row, config, workdir, *, progress=True):
   writes row.json: the test metrics (both protocols), #params and the seconds it took."""
   from flax import nnx
 
-  from panojax import evaluation, train
+  from panojax import training
   from panojax.models import panodepth
+  from panojax.training import evaluation
 
   d = row_dir(workdir, row)
   t0 = time.perf_counter()
-  train.train(config, d, progress=progress)
+  training.train(config, d, progress=progress)
   t1 = time.perf_counter()
   res = evaluation.evaluate_workdir(d, split="test")
   t2 = time.perf_counter()
-  model = nnx.eval_shape(lambda: panodepth.PanoDepth(config.model, rngs=nnx.Rngs(0)))
+  model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(config.model,
+                                                                 rngs=nnx.Rngs(0)))
   record = {"row": row, "steps": int(config.train.num_steps),
             "params": panodepth.num_params(model), "train_seconds": t1 - t0,
             "eval_seconds": t2 - t1, "test": {k: v for k, v in res.items()
@@ -168,7 +170,7 @@ def write_report(workdir, suites, descriptions, *, out=None, command=None):
   out.mkdir(parents=True, exist_ok=True)
   lines = ["# panojax ablations: the paper's claims at CPU scale", "",
            "Every row is trained here on the embedded synthetic scenes at 64x128 (see "
-           "`configs/ablations.py`) and evaluated on the same 64 held-out test scenes. The "
+           "`experiments/ablations.py`) and evaluated on the same 64 held-out test scenes. The "
            "paper's numbers are beside ours for orientation only: they were measured on "
            "other data (3D60, Stanford2D3D) at 256x512 with full-width networks and hundreds of "
            "epochs, so only the orderings are comparable, not the values. Each row is one "

@@ -1,14 +1,68 @@
-"""Evaluation of a trained workdir on any split / dataset, and simple baselines."""
+"""Evaluation, one loop for every caller: the training run's periodic evaluation, a workdir's
+checkpoint on any split or dataset (`bin/evaluate.py`), and the ablation rows.
+
+Metrics are per image, averaged over images (`metrics.Accumulator`), under both protocols
+("metric" and "median"), for the final depth and, where the model has one, the coarse depth.
+"""
 
 import functools
+import itertools
 import json
 import pathlib
 
 import jax
 import numpy as np
 
-from panojax import io, metrics, run, train, viz
+from panojax import checkpoint, inference, io, metrics, parallel, viz
 from panojax.data import pipeline, sources
+from panojax.training import step as step_lib
+
+MODEL_INPUTS = ("rgb", "depth", "mask", "views")
+
+
+def model_inputs(batch):
+  """The arrays of a loader batch that the steps take (the loader adds others, e.g. names)."""
+  return {k: v for k, v in batch.items() if k in MODEL_INPUTS}
+
+
+def pad_batch(batch, size):
+  """Pads every array of a (last, short) batch to `size` along axis 0; returns (batch, n)."""
+  n = len(next(iter(batch.values())))
+  if n == size:
+    return batch, n
+  pad = lambda x: np.concatenate([x, np.zeros((size - n,) + x.shape[1:], x.dtype)])
+  return {k: pad(np.asarray(v)) for k, v in batch.items()}, n
+
+
+def eval_batches(eval_step, variables, source_ds, mesh, batch_size, *, max_batches=None):
+  """Runs `eval_step` over `source_ds`; yields (inputs, outputs, per_image) of each batch:
+  the loader's arrays, a function giving the model's outputs, and the per-image metrics, as
+  numpy, this process's rows (a short last batch is padded for the step and cut back after
+  it). The outputs are maps, copied to the host only by the callers that call for them.
+
+  With several processes each one feeds the whole of `source_ds` as its part of the global
+  batch and reads back its own rows: every process evaluates every image (an evaluation is a
+  small part of a run) and gets the same metrics, with no gather."""
+  for batch in itertools.islice(source_ds, max_batches):
+    inputs = model_inputs(batch)
+    padded, n = pad_batch(inputs, batch_size)
+    out, per_image = eval_step(variables, parallel.shard_batch(padded, mesh))
+    rows = functools.partial(jax.tree.map, lambda v, n=n: parallel.process_rows(v)[:n])
+    yield inputs, functools.partial(rows, out), rows(per_image)
+
+
+def evaluate(eval_step, variables, source_ds, mesh, batch_size, *, max_batches=None,
+             keep_first=False):
+  """One pass of `eval_batches`; returns (averaged metrics, (outputs, inputs) of the first
+  batch, or None)."""
+  acc = metrics.Accumulator()
+  first = None
+  for inputs, out, per_image in eval_batches(eval_step, variables, source_ds, mesh, batch_size,
+                                             max_batches=max_batches):
+    acc.add(per_image)
+    if keep_first and first is None:
+      first = (out(), inputs)
+  return acc.result(), first
 
 
 def constant_prediction(train_source, num=64):
@@ -49,30 +103,30 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
   Writes out/eval_{split}.json (out: the workdir by default); returns its dict, with "table"
   (Markdown) and "path".
   """
-  workdir = run.find_workdir(workdir)
+  workdir = checkpoint.find_workdir(workdir)
   if data_overrides:    # checked before the checkpoint is restored
-    known = run.load_config(workdir).data.keys()
+    known = checkpoint.load_config(workdir).data.keys()
     unknown = sorted(set(data_overrides) - set(known))
     if unknown:       # ConfigDict.update would add them, and a misspelt key would do nothing
       raise ValueError(f"data overrides: unknown keys {unknown}; config.data has "
                        f"{sorted(known)}")
-  config, graphdef, state, step = run.load_state(workdir, step)
+  config, graphdef, variables, step = inference.load_model(workdir, step)
   if data_overrides:
     config.data.update(data_overrides)
   out = pathlib.Path(out) if out else workdir
   out.mkdir(parents=True, exist_ok=True)
   bs = config.eval.batch_size if batch_size is None else batch_size
-  mesh = train.make_mesh()
-  state = train.replicate(state, mesh)
+  mesh = parallel.make_mesh()
+  variables = parallel.replicate(variables, mesh)
   source = sources.make_source(config.data, split)
-  eval_step = train.jitted_steps(graphdef, config)[1]    # the training run's, if in this process
+  eval_step = step_lib.eval_step(graphdef, config)    # the training run's, if in this process
   ds = pipeline.eval_dataset(source, batch_size=bs, max_images=max_images)
   acc = metrics.Accumulator()
   pred_dir = out / "predictions"
   if save_predictions:
     pred_dir.mkdir(parents=True, exist_ok=True)
   count = 0
-  for inputs, outputs, per_image in train.eval_batches(eval_step, state, ds, mesh, bs):
+  for inputs, outputs, per_image in eval_batches(eval_step, variables, ds, mesh, bs):
     acc.add(per_image)
     n = len(inputs["rgb"])
     if save_predictions or lat_weighted:

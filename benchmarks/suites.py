@@ -174,9 +174,9 @@ def foundation_suite():
 
 
 def _model_config(name):
-  from panojax.models import panodepth
+  from configs import models
 
-  c = panodepth.paper_config()
+  c = models.panodepth()
   if name == "reference-equivalent":
     # What the public PyTorch code effectively computes: 12 planes per level, three stacked
     # hourglasses per level, one synthesised view.
@@ -199,7 +199,7 @@ def _model_functions(name):
   rng = np.random.default_rng(0)
   images = jnp.asarray(rng.uniform(size=(1, 256, 512, 3)), jnp.float32)
   gt = jnp.asarray(rng.uniform(0.5, 8.0, (1, 256, 512)), jnp.float32)
-  model = panodepth.PanoDepth(_model_config(name), rngs=nnx.Rngs(0))
+  model = panodepth.PanoDepth.from_config(_model_config(name), rngs=nnx.Rngs(0))
   graphdef, state = nnx.split(model)
   eval_graphdef = nnx.split(nnx.view(model, use_running_average=True))[0]
 
@@ -222,7 +222,8 @@ def models_suite(configs=("reference-equivalent", "paper")):
   """Whole-model forward and training step at 256x512, batch 1, and the 3D aggregation alone."""
   from flax import nnx
 
-  from panojax.models import layers, stereo
+  from panojax import ops
+  from panojax.models import stereo
 
   out = []
   rng = np.random.default_rng(0)
@@ -247,7 +248,7 @@ def models_suite(configs=("reference-equivalent", "paper")):
   fwd = lambda st, v: nnx.merge(gd, st)(v)[-1]
   # 5 forward calls (about 2 s each) and 3 of the backward (6-8 s): they carry two targets.
   out.append(time_jitted("3D aggregation L1 (48x64x128x32, 3 HG) fwd", fwd, st, vol, repeat=5,
-                         min_time=0, impl=layers.default_impl(32)))
+                         min_time=0, kernels=ops.resolve()))
   bwd = lambda st, v: jax.grad(lambda s, vv: jnp.sum(nnx.merge(gd, s)(vv)[-1]),
                                argnums=(0, 1))(st, v)
   out.append(time_jitted("3D aggregation L1 fwd+bwd", bwd, st, vol, repeat=3, min_time=0))
@@ -276,14 +277,14 @@ def check_torch_python(python):
 
 
 class TorchWorker:
-  """`bin/torch_reference.py --serve` in a subprocess: `call(name)` runs one "forward" or
+  """`benchmarks/torch_reference.py --serve` in a subprocess: `call(name)` runs one "forward" or
   "step" there and returns its {"wall_s", "cpu_s"}; `info` is its first line (torch version,
   threads, parameter counts), printed after its warm-up."""
 
   def __init__(self, python, script=None):
     import subprocess
 
-    script = script or str(_repo_root() / "bin" / "torch_reference.py")
+    script = script or str(pathlib.Path(__file__).with_name("torch_reference.py"))
     self.proc = subprocess.Popen([python, script, "--serve"], stdin=subprocess.PIPE,
                                  stdout=subprocess.PIPE, text=True)
     self.info = self._read()
@@ -291,7 +292,7 @@ class TorchWorker:
   def _read(self):
     line = self.proc.stdout.readline()
     if not line:
-      raise RuntimeError(f"bin/torch_reference.py stopped (exit code {self.proc.wait()})")
+      raise RuntimeError(f"benchmarks/torch_reference.py stopped (exit code {self.proc.wait()})")
     return json.loads(line)
 
   def call(self, name):
@@ -334,7 +335,7 @@ def _paired_result(name, calls, **extra):
 
 def torch_suite(python, rounds=None):
   """The reference-equivalent model, panojax against the same layers in eager PyTorch
-  (`bin/torch_reference.py`, run by `python`), call for call in alternation: 9 rounds of the
+  (`benchmarks/torch_reference.py`, run by `python`), call for call in alternation: 9 rounds of the
   forward (BatchNorm on the batch's statistics, both sides; about 7 s a round), 9 of inference
   (eval mode, both sides) and 3 of the training step (about 30 s). Refuses a PyTorch model with
   another parameter count."""
@@ -349,9 +350,9 @@ def torch_suite(python, rounds=None):
   try:
     got = sum(worker.info["params"].values())
     if got != params:
-      raise ValueError(f"bin/torch_reference.py: {got} parameters ({worker.info['params']}), "
-                       f"but panojax's reference-equivalent model has {params}: not the "
-                       f"same network")
+      raise ValueError(f"benchmarks/torch_reference.py: {got} parameters "
+                       f"({worker.info['params']}), but panojax's reference-equivalent model "
+                       f"has {params}: not the same network")
     res = paired_rounds(ours, worker, rounds)
   finally:
     worker.close()
@@ -392,17 +393,20 @@ def components_suite():
   feature extractor on the 4 views, and DIBR + the level-1 cost volume at the paper's sizes."""
   from flax import nnx
 
-  from panojax.models import coordnet, panodepth, stereo
+  from configs import models
+  from panojax.models import coordnet, stereo
 
-  c = panodepth.paper_config()
+  c = models.panodepth()
   rng = np.random.default_rng(0)
   images = jnp.asarray(rng.uniform(size=(1, 256, 512, 3)), jnp.float32)
-  out = _module_timings("CoordNet paper 256x512 b1", coordnet.CoordNet(c.coarse,
+  out = _module_timings("CoordNet paper 256x512 b1", coordnet.CoordNet(**c.coarse,
                                                                       rngs=nnx.Rngs(0)), images)
   views = jnp.asarray(rng.uniform(size=(4, 256, 512, 3)), jnp.float32)
-  out += _module_timings("feature extractor paper, 4 views 256x512",
-                         stereo.FeatureExtractor(c.stereo, len(c.stereo.planes),
-                                                 rngs=nnx.Rngs(0)), views)
+  s = c.stereo
+  extractor = stereo.FeatureExtractor(width=s.width, blocks=s.blocks, spp_scales=s.spp_scales,
+                                      feature_channels=s.feature_channels,
+                                      num_levels=len(s.planes), rngs=nnx.Rngs(0))
+  out += _module_timings("feature extractor paper, 4 views 256x512", extractor, views)
   return out
 
 
@@ -422,13 +426,12 @@ def time_train_step(step, state, batch, *, repeat):
 def training_suite():
   """Training throughput (examples/s) of the quickstart config, the input pipeline, and
   checkpoint saves (the quickstart and the paper models' train states)."""
-  import importlib
-
-  from panojax import train
+  from configs import panodepth_3d60, quickstart
   from panojax.data import pipeline, sources
+  from panojax.training import state as state_lib
+  from panojax.training import step as step_lib
 
-  sys.path.insert(0, str(_repo_root()))
-  qs = importlib.import_module("configs.quickstart").get_config()
+  qs = quickstart.get_config()
   out = []
   src = sources.make_source(qs.data, "train")
   for workers in (0, 2):
@@ -444,8 +447,8 @@ def training_suite():
     out.append(Result(f"input pipeline quickstart ({workers} workers)",
                       1e3 * dt / n, extra={"examples_per_s": round(n * qs.train.batch_size / dt,
                                                                    1)}))
-  graphdef, state = train.create_state(qs)
-  step = train.make_train_step(graphdef, qs)
+  graphdef, state = state_lib.create_state(qs)
+  step = step_lib.make_train_step(graphdef, qs)
   batch = next(pipeline.to_iterator(pipeline.train_dataset(src, batch_size=qs.train.batch_size,
                                                            seed=0)))
   batch = {k: jnp.asarray(v) for k, v in batch.items() if k in ("rgb", "depth", "mask")}
@@ -453,7 +456,7 @@ def training_suite():
   out.append(Result("train step quickstart (two-stage, 64x128, batch 4)", ms,
                     extra={"examples_per_s": round(qs.train.batch_size / (ms / 1e3), 2)}))
   out += data_parallel_speedup()
-  paper = importlib.import_module("configs.panodepth_3d60").get_config()
+  paper = panodepth_3d60.get_config()
   out += checkpoint_rows({"quickstart": qs, "paper": paper})
   return out
 
@@ -462,10 +465,10 @@ def checkpoint_rows(configs, repeat=3):
   """Synchronous saves (median of `repeat`, after one) and a restore of each config's fresh
   train state as `panojax.checkpoint` writes it (packed), and the saves with one orbax array
   per leaf (orbax's StandardCheckpointHandler) for comparison."""
-  from panojax import train
+  from panojax.training import state as state_lib
 
   return [r for name, config in configs.items()
-          for r in _checkpoint_rows(name, train.create_state(config)[1], repeat)]
+          for r in _checkpoint_rows(name, state_lib.create_state(config)[1], repeat)]
 
 
 def _checkpoint_rows(name, state, repeat):
@@ -515,7 +518,7 @@ def data_parallel_speedup(devices=2):
 
   env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
              + f" --xla_force_host_platform_device_count={devices}")
-  code = "from panojax import benchmark; benchmark._data_parallel_child()"
+  code = "from benchmarks import suites; suites._data_parallel_child()"
   r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                      cwd=str(_repo_root()))
   if r.returncode:
@@ -532,13 +535,16 @@ def _repo_root():
 
 
 def _data_parallel_child():
-  import importlib
+  from panojax import cpu_setup
 
-  from panojax import train
+  cpu_setup.apply()
+  from configs import quickstart
+  from panojax import parallel
   from panojax.data import synthetic
+  from panojax.training import state as state_lib
+  from panojax.training import step as step_lib
 
-  sys.path.insert(0, str(_repo_root()))
-  qs = importlib.import_module("configs.quickstart").get_config()
+  qs = quickstart.get_config()
   ds = synthetic.SyntheticScenes(seed=5, height=qs.data.height, width=2 * qs.data.height,
                                  length=qs.train.batch_size)
   batch = {k: np.stack([ds[i][k] for i in range(len(ds))]) for k in ("rgb", "depth", "mask")}
@@ -546,27 +552,28 @@ def _data_parallel_child():
   for n in (1, jax.device_count()):
     mesh = jax.make_mesh((n,), ("data",), devices=jax.devices()[:n],
                          axis_types=(jax.sharding.AxisType.Auto,))
-    graphdef, state = train.create_state(qs)
-    state = train.replicate(state, mesh)
-    step = train.make_train_step(graphdef, qs)
-    res[str(n)] = time_train_step(step, state, train.shard_batch(batch, mesh), repeat=4)
+    graphdef, state = state_lib.create_state(qs)
+    state = parallel.replicate(state, mesh)
+    step = step_lib.make_train_step(graphdef, qs)
+    res[str(n)] = time_train_step(step, state, parallel.shard_batch(batch, mesh), repeat=4)
   print(json.dumps(res))
 
 
 def inference_suite():
   """Predictor latency (first call with compile, then steady) and images/s over 16 images, for
   the quickstart model (freshly initialised weights: the timing does not depend on them)."""
-  import importlib
+  from flax import nnx
 
-  from panojax import inference, train
+  from configs import quickstart
+  from panojax import inference
+  from panojax.models import panodepth
 
-  sys.path.insert(0, str(_repo_root()))
-  qs = importlib.import_module("configs.quickstart").get_config()
+  qs = quickstart.get_config()
   out = []
   for h in (256, 512):
     qs.data.height = h
-    graphdef, state = train.create_state(qs)
-    pred = inference.Predictor(qs, graphdef, state, 0)
+    model = panodepth.PanoDepth.from_config(qs.model, rngs=nnx.Rngs(0))
+    pred = inference.Predictor(qs, *nnx.split(model), 0)
     image = np.random.default_rng(0).uniform(size=(h, 2 * h, 3)).astype(np.float32)
     t = time.perf_counter()
     pred(image)
@@ -581,7 +588,7 @@ def inference_suite():
       pred(image)
     rate = 16 / (time.perf_counter() - t)
     model_in = jnp.asarray(image[None])
-    peak = compiled_peak_mb(pred.fn.lower(pred.params, model_in).compile())
+    peak = compiled_peak_mb(pred.fn.lower(pred.variables, model_in).compile())
     out.append(Result(f"predictor quickstart model {h}x{2 * h}", 1e3 * float(np.median(times)),
                       compile_s=first, peak_mb=peak, min_ms=1e3 * min(times),
                       extra={"first_call_s": round(first, 2), "images_per_s_16": round(rate, 2),

@@ -10,21 +10,15 @@ channels, relative to the largest output, 2.5-4.0e-6 against 2.5-3.0e-7 (three r
 tests/test_winograd.py). The interpolation points 0, 1, -1, 2, -1/2 (and infinity) give about
 2.4x less error than Lavin's 0, +-1, +-2 (6.0-8.5e-6 on the same inputs).
 
-On this 2-core CPU (XLA:CPU with YNNPACK's dots, Eigen's convolutions) it is faster from
-128 x 128 channels: at 2x64x128, 128 -> 128, forward 42.2 against 32.8 ms (medians of 15,
-interleaved); 64 -> 64 it is slower (12.4-14.3 against 14.2-17.2 ms): the small matmuls run at
-about half the rate of a large one, and at one 64x128 image, 128 -> 128, it was no faster (24.3
-against 26.0 ms). `layers.conv2d` uses it where Cin * Cout >=
-`MIN_CHANNEL_PRODUCT` and there are at least `MIN_TILES` output tiles (two 64x128 images): in
-the default models, PSMNet's 128-channel layers (`layer3`, `layer4`, `last`) on the M + 1
-views.
+Under the "cpu" kernel policy `ops.conv2d` uses it where Cin * Cout >= `MIN_CHANNEL_PRODUCT`
+and there are at least `MIN_TILES` output tiles (two 64x128 images): in the default models,
+PSMNet's 128-channel layers on the M + 1 views. Below that the small matmuls run at a fraction
+of a large one's rate and the direct form is faster (docs/benchmarks.md, "Kernel choices").
 
 The gradient is a custom VJP: the input gradient is the same Winograd convolution of the padded
 cotangent with the flipped, transposed kernel; the kernel gradient is XLA's (a transform of it
 would need a different tiling).
 """
-
-import os
 
 import jax
 import jax.numpy as jnp
@@ -64,11 +58,6 @@ def transforms(points=POINTS, out=OUT, taps=TAPS):
 
 
 _BT, _G, _AT = transforms()
-
-
-def enabled():
-  """False where PANOJAX_WINOGRAD=0 (read when a function is traced)."""
-  return os.environ.get("PANOJAX_WINOGRAD", "1") != "0"
 
 
 def _combine(coefs, arrays):
@@ -153,11 +142,11 @@ def conv2d_dilated2(x, kernel):
 
 
 def applies(x_shape, kernel_shape, stride, dilation):
-  """Whether `layers.conv2d` takes the Winograd form for a VALID convolution of x_shape
+  """Whether `ops.conv2d` takes the Winograd form for a VALID convolution of x_shape
   [B, H, W, Cin] with kernel_shape [kh, kw, Cin, Cout] (see the module docstring)."""
   b, h, w, _ = x_shape
   kh, kw, cin, cout = kernel_shape
   oh, ow = h - 2 * dilation, w - 2 * dilation
-  return (enabled() and stride == 1 and dilation in (1, 2) and (kh, kw) == (TAPS, TAPS)
+  return (stride == 1 and dilation in (1, 2) and (kh, kw) == (TAPS, TAPS)
           and cin * cout >= MIN_CHANNEL_PRODUCT and min(oh, ow) >= 2 * OUT
           and b * -(-oh // OUT) * -(-ow // OUT) >= MIN_TILES)

@@ -1,7 +1,7 @@
 """The paper's ablations at CPU scale, one named variant per table row (synthetic scenes).
 
   python bin/ablate.py --suite swl --workdir runs/ablations          # a whole table
-  python bin/train.py --config configs/ablations.py:row=swl_1level --workdir runs/one_row
+  python bin/train.py --config experiments/ablations.py:row=swl_1level --workdir runs/one_row
   python bin/report.py runs/ablations                                # -> REPORT.md
 
 Every row: 64x128 panoramas, the same 2000 training scenes, the same held-out test split
@@ -158,7 +158,7 @@ def _cpu_base(steps):
 def row_config(row):
   """The training config of one ablation row (a key of `ROWS`)."""
   if row not in ROWS:
-    raise ValueError(f"configs/ablations.py: unknown row {row!r}; rows: {', '.join(ROWS)}")
+    raise ValueError(f"experiments/ablations.py: unknown row {row!r}; rows: {', '.join(ROWS)}")
   _, overrides = ROWS[row]
   if row in STAGES_ROWS:
     c = _cpu_base(STAGES_STEPS)
@@ -184,8 +184,8 @@ def row_config(row):
 def get_config(arg=None):
   """`row=NAME` (big_vision style) or just `NAME`; see `ROWS`."""
   if not arg:
-    raise ValueError("configs/ablations.py needs a row: configs/ablations.py:row=NAME; rows: "
-                     + ", ".join(ROWS))
+    raise ValueError("experiments/ablations.py needs a row: experiments/ablations.py:row=NAME; "
+                     "rows: " + ", ".join(ROWS))
   row = arg.split("=", 1)[1] if arg.startswith("row=") else arg
   c = row_config(row)
   c.ablation_row = row

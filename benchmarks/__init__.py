@@ -1,0 +1,1 @@
+"""Benchmark suites behind bin/bench.py (not part of the installed package)."""

@@ -1,0 +1,72 @@
+"""The model settings: the paper's (section 5.2 and the appendix) and the tiny test model.
+
+Each function returns a ConfigDict whose fields are the keyword arguments of the module it
+names (`PanoDepth.from_config(config.model)`); these are the only copies of the defaults.
+"""
+
+import ml_collections
+
+
+def coordnet():
+  """CoordNet with ASPP as the appendix table prints it (1.68M parameters)."""
+  c = ml_collections.ConfigDict()
+  c.width = 16                    # first stage; the later stages have 2x and 4x
+  c.pairs = (1, 3, 13)            # residual pairs at full, 1/2 and 1/4 resolution
+  c.aspp_width = 256
+  c.aspp_dilations = (6, 12, 18)
+  c.init_depth = 2.5              # metres, the untrained net's depth
+  c.coords = True                 # False drops the coordinate channels (yaw-equivariant net)
+  return c
+
+
+def stereo():
+  """PSMNet's layer settings, two cascade levels with D1 = 48, D2 = 24."""
+  c = ml_collections.ConfigDict()
+  c.width = 32                    # PSMNet's firstconv width; layers use 1x, 2x, 4x
+  c.blocks = (3, 16, 3, 3)        # BasicBlocks in layer1..layer4
+  c.feature_channels = (32, 16, 8)  # cost-volume features at levels 1, 2, 3
+  c.spp_scales = (64, 32, 16, 8)
+  c.volume_channels = (32, 16, 8)   # 3D aggregation width per level
+  c.hourglasses = (3, 3, 3)       # stacked hourglasses per level (PSMNet: 3)
+  c.planes = (48, 24)             # D_l; len = number of levels (1 to 3)
+  c.interval_ratio = (0.5, 0.25)  # level l > 1 interval / level-1 spacing (inverse depth)
+  c.plane_mode = "inverse"        # inverse | uniform | random (level 1)
+  c.plane_seed = 0                # for plane_mode = random
+  c.level1 = "sweep"              # sweep (paper) | prior (planes around the coarse depth)
+  c.prior_interval_ratio = 0.25   # level1 = prior: its interval / the sweep's spacing
+  c.warp = "linear"               # linear (paper) | exact | disparity
+  return c
+
+
+def panodepth():
+  """The paper's two-stage model."""
+  c = ml_collections.ConfigDict()
+  c.mode = "two_stage"            # two_stage | coarse | refine | stereo
+  c.coarse = coordnet()
+  c.stereo = stereo()
+  c.views = ((0.0, -0.24, 0.0), (0.0, 0.24, 0.0), (0.0, 0.4, 0.0))   # metres
+  c.tau = 0.1                     # DIBR soft z-buffer temperature, metres
+  c.min_splat_weight = 0.25       # DIBR: less splat weight than this is a hole
+  c.d_min = 0.2
+  c.d_max = 8.0
+  c.kernels = "auto"              # auto | xla | cpu (panojax.ops.policy)
+  return c
+
+
+def tiny(mode="two_stage"):
+  """A few-thousand-parameter PanoDepth for tests and smoke runs (64x128 inputs)."""
+  c = panodepth()
+  c.mode = mode
+  c.coarse.width = 4
+  c.coarse.pairs = (1, 1, 1)
+  c.coarse.aspp_width = 8
+  c.coarse.aspp_dilations = (2, 4, 6)
+  s = c.stereo
+  s.width = 4
+  s.blocks = (1, 1, 1, 1)
+  s.feature_channels = (8, 4, 4)
+  s.spp_scales = (8, 4)
+  s.volume_channels = (4, 4, 4)
+  s.hourglasses = (1, 1, 1)
+  s.planes = (16, 8)
+  return c

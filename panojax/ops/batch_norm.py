@@ -1,0 +1,83 @@
+"""Training-mode BatchNorm (+ ReLU) as one fused function with a closed-form VJP."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from panojax.ops import policy
+
+_HALVING_MIN_SIZE = 1 << 18
+
+
+def channel_sum(a: jax.Array, kernels: str = "xla") -> jax.Array:
+  """Sum of [..., W, C] over all axes but the last: [C].
+
+  "cpu": rows of W*C values added pairwise (the two halves of the rows while their number is
+  even), then the rest, then over W. XLA:CPU turns one long reduction into a reduce-window it
+  does not vectorise; the halving adds are vector adds fused with the producer. Arrays under
+  2^18 values keep the one sum (little to gain there, longer compiles). "xla": one `jnp.sum`.
+  """
+  c = a.shape[-1]
+  if kernels == "xla":
+    return jnp.sum(a.reshape(-1, c), axis=0)
+  rows = a.reshape(-1, a.shape[-2] * c)
+  if a.size >= _HALVING_MIN_SIZE:
+    while rows.shape[0] > 1 and rows.shape[0] % 2 == 0:
+      half = rows.shape[0] // 2
+      rows = rows[:half] + rows[half:]
+  return rows.sum(axis=0).reshape(-1, c).sum(axis=0)
+
+
+def batch_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, epsilon: float = 1e-5,
+               relu: bool = False, *, kernels: str | None = None):
+  """Training-mode BatchNorm over all axes but the last, optionally followed by ReLU.
+
+  Args:
+    x: [..., W, C]; scale, bias: [C].
+    kernels: the policy of the statistics' sums (`channel_sum`), resolved here so that the
+      backward pass, traced later, uses the same.
+  Returns:
+    (y [..., W, C], mean [C], var [C]): the batch's mean and (biased) variance, two-pass
+    (E[(x - mean)^2]: one pass, E[x^2] - E[x]^2, cancels catastrophically for large means).
+    The VJP is the closed form (two passes over x), with the gradients of mean and var.
+  """
+  return _batch_norm(x, scale, bias, float(epsilon), bool(relu), policy.resolve(kernels))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
+def _batch_norm(x, scale, bias, epsilon, relu, kernels):
+  return _batch_norm_fwd(x, scale, bias, epsilon, relu, kernels)[0]
+
+
+def _batch_norm_fwd(x, scale, bias, epsilon, relu, kernels):
+  if x.ndim < 2 or scale.shape != x.shape[-1:] or bias.shape != x.shape[-1:]:
+    raise ValueError(f"batch_norm: expected x [..., W, C] with scale and bias [C], got x "
+                     f"{x.shape}, scale {scale.shape}, bias {bias.shape}")
+  n = x.size // x.shape[-1]
+  mean = channel_sum(x, kernels) / n
+  centred = x - mean
+  var = channel_sum(jnp.square(centred), kernels) / n
+  rstd = jax.lax.rsqrt(var + epsilon)
+  y = centred * (rstd * scale) + bias
+  if relu:
+    y = jax.nn.relu(y)
+  return (y, mean, var), (x, mean, rstd, scale, bias)
+
+
+def _batch_norm_bwd(epsilon, relu, kernels, residuals, cotangents):
+  x, mean, rstd, scale, bias = residuals
+  g, g_mean, g_var = cotangents
+  n = x.size // x.shape[-1]
+  centred = x - mean
+  if relu:      # the forward's pre-activation, recomputed (same expression, same mask)
+    g = jnp.where(centred * (rstd * scale) + bias > 0, g, 0.0)
+  xhat = centred * rstd
+  d_bias = channel_sum(g, kernels)
+  d_scale = channel_sum(g * xhat, kernels)
+  dx = (scale * rstd) * (g - d_bias / n - xhat * (d_scale / n))
+  dx = dx + g_mean / n + centred * (2.0 * g_var / n)
+  return dx, d_scale, d_bias
+
+
+_batch_norm.defvjp(_batch_norm_fwd, _batch_norm_bwd)

@@ -1,0 +1,49 @@
+"""The kernel policy: which exact formulation of a convolution or reduction the ops trace.
+
+  "xla"   the plain `lax` ops (native 3D and transposed convolutions, `jnp.sum` statistics):
+          what GPUs and TPUs run best, and the reference every other form is tested against.
+  "cpu"   the forms that XLA:CPU runs several times faster (3D convolutions as sums of 2D
+          ones over the depth taps, transposed convolutions by their sub-pixel phases,
+          Winograd for the wide 3x3 layers, space-to-depth for stride 2, matmuls for 1x1 and
+          one-channel outputs, halving row sums). Same maths; tested for equality.
+  "auto"  "cpu" when the default backend is the CPU, "xla" otherwise (the default).
+
+The model config names a policy (`model.kernels`) and `PanoDepth` traces its forward inside
+`use(kernels)`; an op called directly takes `kernels=` or follows the innermost `use`. The
+choice is made when a function is traced, from these arguments alone (no environment variable):
+a model's policy is part of its static config, so jit's cache sees it.
+"""
+
+import contextlib
+import contextvars
+
+import jax
+
+KERNELS = ("auto", "xla", "cpu")
+
+_current = contextvars.ContextVar("panojax_kernels", default="auto")
+
+
+def check(kernels):
+  if kernels not in KERNELS:
+    raise ValueError(f"kernels: expected one of {KERNELS}, got {kernels!r}")
+  return kernels
+
+
+@contextlib.contextmanager
+def use(kernels):
+  """Traces the ops called inside with `kernels` ("auto", "xla" or "cpu")."""
+  token = _current.set(check(kernels))
+  try:
+    yield
+  finally:
+    _current.reset(token)
+
+
+def resolve(kernels=None):
+  """"xla" or "cpu": `kernels` (None: the innermost `use`, else "auto") with "auto" resolved for
+  the default backend."""
+  kernels = check(_current.get() if kernels is None else kernels)
+  if kernels == "auto":
+    return "cpu" if jax.default_backend() == "cpu" else "xla"
+  return kernels

@@ -1,0 +1,162 @@
+"""The training loop: `train(config, workdir)`.
+
+A step whose loss or gradient is not finite leaves the state unchanged; the loop then stops
+with a clear message (the last checkpoint on disk is the last good one), or counts and goes on
+if `config.train.on_nonfinite == "skip"`. With several processes
+(`parallel.maybe_initialize_distributed`), each host reads its own shard of the training data,
+every host evaluates the whole validation split, and process 0 writes the run's files.
+"""
+
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import time
+
+import jax
+
+from panojax import checkpoint, inference, io, parallel, viz
+from panojax.data import pipeline, sources
+from panojax.training import evaluation
+from panojax.training import state as state_lib
+from panojax.training import step as step_lib
+from panojax.training import workdir as wd
+
+
+class NonFiniteLossError(FloatingPointError):
+  pass
+
+
+@dataclasses.dataclass
+class RunResult:
+  step: int
+  final_eval: dict
+  history: list
+  workdir: pathlib.Path
+  skipped_steps: int
+
+
+def _train_data(config, proc, nproc):
+  """(train iterator, validation source), checked before the run's first step."""
+  src = sources.make_source(config.data, "train")
+  if config.model.mode == "stereo" and "views" not in src[0]:   # else: when traced
+    raise ValueError(f"model.mode='stereo' takes real extra views, and data {config.data.name!r}"
+                     " gives none: data.with_views=True for synthetic scenes, "
+                     "data.extra_views=('Up',) for 3D60")
+  ds = pipeline.train_dataset(src, batch_size=config.train.batch_size // nproc,
+                              seed=config.seed,
+                              augment=pipeline.augment_from_config(config.data.augment),
+                              shard_index=proc, shard_count=nproc)
+  return pipeline.to_iterator(ds, num_workers=config.data.num_workers), \
+      sources.make_source(config.data, "val")
+
+
+def _initial_state(config, ckpt, it, resume):
+  """(graphdef, state, start step): the latest checkpoint's when resuming, else a fresh state
+  (with `train.init_from`'s matching arrays)."""
+  graphdef, state = state_lib.create_state(config)
+  latest = ckpt.latest_step()
+  if resume and latest is not None:
+    state, data_state = ckpt.restore(latest, state_lib.abstract_state(config))
+    it.set_state(data_state)
+    return graphdef, state, latest
+  if config.train.init_from:
+    _, _, source, source_step = state_lib.load_state(config.train.init_from)
+    state, copied, n = state_lib.warm_start(state, source)
+    print(f"init_from: {copied} of {n} state arrays from {config.train.init_from} (step "
+          f"{source_step})", flush=True)
+  return graphdef, state, 0
+
+
+def train(config, workdir, *, resume=None, max_steps=None, progress=True) -> RunResult:
+  """Trains `config` in `workdir` (created); resumes from its latest checkpoint by default.
+
+  resume: None resumes where there are checkpoints; False refuses a workdir that has some (a
+  fresh run would mix with them); True resumes if there are any. A resumed run may change any
+  setting but config.model (see `workdir.resume_changes`). Writes the files `training.workdir`
+  lists; returns a `RunResult`.
+  """
+  wd.check_loop_config(config)
+  workdir = pathlib.Path(workdir)
+  workdir.mkdir(parents=True, exist_ok=True)
+  proc, nproc = jax.process_index(), jax.process_count()
+  tc = config.train
+  resume = wd.claim(workdir, config, resume, write=proc == 0)
+  mesh = parallel.make_mesh()
+  if tc.batch_size % jax.device_count():
+    raise ValueError(f"train.batch_size {tc.batch_size} must be divisible by the "
+                     f"{jax.device_count()} devices")
+  it, val_src = _train_data(config, proc, nproc)
+  ckpt = checkpoint.Checkpoints(workdir / "checkpoints", save_every=tc.checkpoint_every,
+                                keep_latest=tc.keep_latest, keep_best=tc.keep_best)
+  graphdef, state, start = _initial_state(config, ckpt, it, resume)
+  state = parallel.replicate(state, mesh)
+  steps = step_lib.train_steps(graphdef, config)
+  eval_step = step_lib.eval_step(inference.abstract_model(config.model)[0], config)
+  coarse_steps = tc.coarse_only_steps if config.model.mode in ("two_stage", "refine") else 0
+  total = tc.num_steps if max_steps is None else min(tc.num_steps, max_steps)
+  history, skipped, last_eval = [], 0, {}
+  log = wd.open_log(workdir / "metrics.jsonl", start) if proc == 0 else open(os.devnull, "w")
+
+  def run_eval(step):
+    ds = pipeline.eval_dataset(val_src, batch_size=config.eval.batch_size)
+    t0 = time.perf_counter()
+    res, first = evaluation.evaluate(eval_step, state[0], ds, mesh, config.eval.batch_size,
+                                     max_batches=config.eval.max_batches, keep_first=True)
+    res = {"kind": "eval", "step": step, "seconds": time.perf_counter() - t0, **res}
+    log.write(json.dumps(wd.jsonable(res)) + "\n")
+    log.flush()
+    if first is not None and proc == 0:
+      out, inp = first
+      io.write_image(workdir / "samples" / f"step_{step:07d}.png",
+                     viz.training_panel(inp, out, d_max=config.model.d_max))
+    return res
+
+  bar = None
+  if progress and proc == 0:
+    from tqdm import tqdm
+    bar = tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True)
+  t_last, n_last = time.perf_counter(), start
+  try:
+    for step in range(start, total):
+      batch = evaluation.model_inputs(next(it))
+      state, m = steps[step < coarse_steps](state, parallel.shard_batch(batch, mesh))
+      if int(m["skipped"]):
+        skipped += 1
+        if tc.on_nonfinite == "stop":
+          raise NonFiniteLossError(
+              f"non-finite loss or gradient at step {step + 1} (loss={float(m['loss'])}); "
+              f"the state was not updated and the run stops. Last good checkpoint: step "
+              f"{ckpt.latest_step()} in {ckpt.directory}. Set train.on_nonfinite='skip' to "
+              "skip such steps instead.")
+      done = step + 1
+      if done % tc.log_every == 0 or done == total:
+        now = time.perf_counter()
+        rate = (done - n_last) / max(now - t_last, 1e-9)
+        t_last, n_last = now, done
+        rec = {"kind": "train", "step": done, "steps_per_s": rate, "skipped_total": skipped,
+               "stage": "coarse" if step < coarse_steps else "full",
+               **{k: float(v) for k, v in m.items()}}
+        history.append(rec)
+        log.write(json.dumps(rec) + "\n")
+        log.flush()
+        if bar is not None:
+          bar.set_postfix(loss=f"{rec['loss']:.4f}", sps=f"{rate:.2f}")
+      metrics_for_ckpt = None
+      if done % config.eval.every == 0 or done == total:
+        last_eval = run_eval(done)
+        metrics_for_ckpt = {"abs_rel": float(last_eval.get("metric/abs_rel", math.inf))}
+      ckpt.save(done, state, it.get_state(), metrics=metrics_for_ckpt, force=done == total)
+      if bar is not None:
+        bar.update(1)
+  finally:
+    if bar is not None:
+      bar.close()
+    ckpt.close()
+    log.close()
+  if not last_eval and start >= total:
+    last_eval = run_eval(total)
+  if proc == 0:
+    wd.write_summary(workdir, config, last_eval, history, skipped)
+  return RunResult(total, last_eval, history, workdir, skipped)

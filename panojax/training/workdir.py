@@ -1,0 +1,135 @@
+"""A training run's workdir: claiming it (fresh or resumed, consistent with its checkpoints),
+the loop's settings checked before anything is written, metrics.jsonl and summary.md.
+
+  workdir/config.json      the resolved config (what the predictor and evaluation build from)
+  workdir/checkpoints/     orbax, `panojax.checkpoint`
+  workdir/metrics.jsonl    one object per log step and per evaluation
+  workdir/samples/         a panel per evaluation
+  workdir/summary.md       the last evaluation's tables
+"""
+
+import json
+import pathlib
+
+import jax.numpy as jnp
+import numpy as np
+
+from panojax import checkpoint, metrics
+
+
+def jsonable(d):
+  return {k: (float(v) if isinstance(v, (np.floating, np.integer, float, int, jnp.ndarray,
+                                         np.ndarray)) else v) for k, v in d.items()}
+
+
+def check_loop_config(config):
+  """Raises ValueError naming the first bad field of the loop's settings (config.train,
+  config.eval).
+
+  Checked before anything is written: a zero interval would stop the run with a
+  ZeroDivisionError after its first step, and a misspelt on_nonfinite would skip bad steps.
+  """
+  tc, ev = config.train, config.eval
+  fields = (("train.batch_size", tc.batch_size, 1), ("train.num_steps", tc.num_steps, 0),
+            ("train.coarse_only_steps", tc.coarse_only_steps, 0),
+            ("train.log_every", tc.log_every, 1),
+            ("train.checkpoint_every", tc.checkpoint_every, 1),
+            ("eval.every", ev.every, 1), ("eval.batch_size", ev.batch_size, 1))
+  if ev.max_batches is not None:
+    fields += (("eval.max_batches", ev.max_batches, 1),)
+  for name, value, least in fields:
+    if isinstance(value, bool) or not isinstance(value, int) or value < least:
+      raise ValueError(f"{name}: need an integer >= {least}, got {value!r}")
+  if tc.on_nonfinite not in ("stop", "skip"):
+    raise ValueError(f"train.on_nonfinite: expected 'stop' or 'skip', got {tc.on_nonfinite!r}")
+  if not 0 <= ev.d_min < ev.d_max:
+    raise ValueError(f"eval.d_min, eval.d_max: need 0 <= d_min < d_max, got {ev.d_min}, "
+                     f"{ev.d_max}")
+
+
+def _flat(d, prefix=""):
+  out = {}
+  for k, v in d.items():
+    if isinstance(v, dict):
+      out.update(_flat(v, f"{prefix}{k}."))
+    else:
+      out[f"{prefix}{k}"] = v
+  return out
+
+
+def resume_changes(saved, config):
+  """[(key, saved value, new value)] where `config` differs from a run's saved config.json dict.
+
+  Raises ValueError if config.model differs: the checkpoints hold that model's parameters, and
+  the run's config.json must go on describing them (the predictor and the evaluation build the
+  model from it). Other settings (the number of steps, learning rates, evaluation) may change.
+  """
+  old, new = _flat(saved), _flat(json.loads(config.to_json_best_effort()))
+  changed = [(k, old.get(k), new.get(k)) for k in sorted(old.keys() | new.keys())
+             if old.get(k) != new.get(k)]
+  model = [c for c in changed if c[0].startswith("model.")]
+  if model:
+    listed = "; ".join(f"{k}: {a!r} in config.json, {b!r} now" for k, a, b in model[:5])
+    raise ValueError(f"resume: the workdir's checkpoints are of another model ({listed}). Use "
+                     "a new workdir (train.init_from copies the parameters that match)")
+  return changed
+
+
+def claim(workdir, config, resume, *, write):
+  """Whether the run resumes; writes `config` as the workdir's config.json where `write` (the
+  run's files are process 0's; checkpoints are orbax's). Raises ValueError before anything is
+  written where the workdir's files would no longer match its checkpoints (`train`'s resume)."""
+  steps_there = checkpoint.saved_steps(workdir / "checkpoints")
+  if resume is None:
+    resume = bool(steps_there)
+  if steps_there and not resume:
+    raise ValueError(f"resume=False, but {workdir / 'checkpoints'} holds checkpoints at steps "
+                     f"{steps_there}: a new run there would mix with them (and stop at the "
+                     "first step that exists). Use a new workdir, or delete that folder to "
+                     "start over")
+  saved = workdir / "config.json"
+  changed = (resume_changes(json.loads(saved.read_text()), config)
+             if steps_there and saved.is_file() else [])
+  if write:
+    if changed:
+      print("resuming with changed settings: " + "; ".join(
+          f"{k} {a!r} -> {b!r}" for k, a, b in changed), flush=True)
+    tmp = saved.with_name("config.json.tmp")    # replaced whole: other processes read it
+    tmp.write_text(config.to_json_best_effort(indent=2))
+    tmp.replace(saved)
+  return resume
+
+
+def open_log(path, start):
+  """metrics.jsonl for appending, holding only the records up to step `start` (all of them at a
+  fresh start are dropped): an interrupted run logged steps after its last checkpoint, which the
+  resumed run logs again."""
+  kept = []
+  if start and path.is_file():
+    for line in path.read_text().splitlines():
+      try:
+        if json.loads(line)["step"] <= start:
+          kept.append(line + "\n")
+      except (ValueError, KeyError, TypeError):    # a line cut off by the interruption
+        continue
+  log = path.open("w")
+  log.writelines(kept)
+  log.flush()
+  return log
+
+
+def write_summary(workdir, config, final_eval, history, skipped):
+  lines = [f"# Run summary: {workdir}", "",
+           f"mode `{config.model.mode}`, data `{config.data.name}`, "
+           f"{config.train.num_steps} steps, batch {config.train.batch_size}, "
+           f"skipped steps {skipped}", ""]
+  if final_eval:
+    lines += [f"Validation at step {final_eval.get('step')} "
+              f"({final_eval.get('num_images')} images):", "",
+              "Final depth:", "", metrics.table(final_eval), ""]
+    if "coarse/metric/abs_rel" in final_eval:
+      lines += ["Coarse depth:", "", metrics.table(final_eval, prefix="coarse/"), ""]
+  if history:
+    lines += [f"Last training loss: {history[-1]['loss']:.4f} "
+              f"({history[-1]['steps_per_s']:.2f} steps/s)"]
+  (pathlib.Path(workdir) / "summary.md").write_text("\n".join(lines) + "\n")
