@@ -4,7 +4,7 @@
   python bin/train.py                                   # quickstart, workdir runs/quickstart
   python bin/train.py --config configs/tiny.py --workdir /tmp/tiny
   python bin/train.py --config experiments/ablations.py:row=coarse_only --workdir runs/x
-  python bin/train.py --config.train.num_steps=200      # any field can be overridden
+  python bin/train.py --config.train.num_steps=2000     # any field: here, train on to 2000
   python bin/train.py --resume=false                    # a fresh run only
 
 A run resumes from the latest checkpoint in its workdir, with the settings given now (the number
@@ -13,28 +13,53 @@ of steps, learning rates, evaluation; it lists what changed). A different model,
 --workdir.
 """
 
+import argparse
 import pathlib
 import sys
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+_ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(_ROOT))
 
 from panojax import cpu_setup  # noqa: E402
 
 cpu_setup.apply()    # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
 
-from absl import app, flags  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
-
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
-config_flags.DEFINE_config_file("config", str(_ROOT / "configs" / "quickstart.py"),
-                                "experiment config file[:variant]", lock_config=False)
-flags.DEFINE_string("workdir", None, "output folder (default: runs/<config name>)")
-flags.DEFINE_boolean("resume", None, "resume from the workdir's latest checkpoint "
-                     "(default: yes when there is one; false refuses a workdir that has one)")
+import configs  # noqa: E402
 
 
-def main(argv):
-  del argv
+def _bool(text):
+  if text.lower() in ("true", "1", "yes"):
+    return True
+  if text.lower() in ("false", "0", "no"):
+    return False
+  raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
+def parse_args(argv=None):
+  """(args, config): the flags, and the config file with its --config.FIELD=VALUE overrides."""
+  p = argparse.ArgumentParser(description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--config", default=str(_ROOT / "configs" / "quickstart.py"),
+                 help="experiment config file[:variant]")
+  p.add_argument("--workdir", default=None, help="output folder (default: runs/<config name>)")
+  p.add_argument("--resume", type=_bool, default=None,
+                 help="resume from the workdir's latest checkpoint (default: yes when there is "
+                 "one; false refuses a workdir that has one)")
+  args, rest = p.parse_known_args(argv)
+  try:
+    config = configs.load(args.config)
+    for item in rest:
+      name, eq, value = item.partition("=")
+      if not (name.startswith("--config.") and eq):
+        p.error(f"unrecognized argument {item!r} (fields are set as --config.FIELD=VALUE)")
+      configs.override(config, name[len("--config."):], value)
+  except (FileNotFoundError, ValueError, TypeError) as e:
+    p.error(str(e))
+  return args, config
+
+
+def main():
+  args, config = parse_args()
   import jax
   from absl import logging
 
@@ -43,12 +68,8 @@ def main(argv):
   logging.set_verbosity(logging.WARNING)   # orbax logs every save step at INFO
 
   parallel.maybe_initialize_distributed()
-  config = flags.FLAGS.config
-  workdir = flags.FLAGS.workdir
-  if workdir is None:
-    name = pathlib.Path(flags.FLAGS["config"].config_filename.split(":")[0]).stem
-    workdir = str(_ROOT / "runs" / name)
-  result = training.train(config, workdir, resume=flags.FLAGS.resume)
+  workdir = args.workdir or str(_ROOT / "runs" / pathlib.Path(args.config.split(":")[0]).stem)
+  result = training.train(config, workdir, resume=args.resume)
   if jax.process_index() == 0:      # process 0 writes the run's files
     print((pathlib.Path(workdir) / "summary.md").read_text())
     print(f"workdir: {workdir}")
@@ -56,4 +77,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  sys.exit(main())

@@ -1,11 +1,14 @@
 """Every shipped config (and variant) builds its model; the data fields are consistent."""
 
 import importlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 from flax import nnx
 
+import configs
 from panojax.models import panodepth
 from panojax.training import workdir as wd
 
@@ -21,10 +24,42 @@ def test_config_builds(name, arg):
   assert panodepth.num_params(model) > 0
   np.testing.assert_allclose(np.asarray(c.data.views, np.float32).reshape(-1, 3),
                              np.asarray(c.model.views, np.float32).reshape(-1, 3))
-  wd.check_loop_config(c)
+  wd.check_config(c)
   assert c.train.num_steps > 0
 
 
 def test_unknown_variant_is_refused():
   with pytest.raises(ValueError, match="unknown variant"):
     importlib.import_module("configs.quickstart").get_config("bogus")
+
+
+def test_load_and_override_parse_fields_as_their_types():
+  c = configs.load("configs/quickstart.py:coarse_only")
+  assert c.model.mode == "coarse"
+  for name, text, want in (("train.num_steps", "200", 200), ("optim.lr_stereo", "1e-3", 1e-3),
+                           ("data.augment.flip", "false", False), ("data.name", "3d60", "3d60"),
+                           ("model.stereo.planes", "(16, 8)", (16, 8)),
+                           ("model.views", "[[0, 0.3, 0]]", ([0, 0.3, 0],)),
+                           ("eval.max_batches", "3", 3)):
+    configs.override(c, name, text)
+    node = c
+    for key in name.split("."):
+      node = node[key]
+    assert node == want, (name, node)
+  np.testing.assert_allclose(np.asarray(c.data.views), [[0, 0.3, 0]])   # a shared reference
+  for name, text, match in (("train.num_stpes", "1", "no such field"),
+                            ("trian.num_steps", "1", "no field 'trian'"),
+                            ("train.num_steps", "2.5", "expected an integer"),
+                            ("data.augment.flip", "maybe", "expected true or false")):
+    with pytest.raises(ValueError, match=match):
+      configs.override(c, name, text)
+  with pytest.raises(FileNotFoundError, match="no config file"):
+    configs.load("configs/nope.py")
+
+
+def test_train_cli_refuses_a_bad_field_before_training(tmp_path):
+  res = subprocess.run([sys.executable, "bin/train.py", "--config", "configs/tiny.py",
+                        "--workdir", str(tmp_path / "run"), "--config.train.num_stpes=3"],
+                       capture_output=True, text=True, timeout=120)
+  assert res.returncode == 2 and "no such field" in res.stderr, res.stderr[-2000:]
+  assert not (tmp_path / "run").exists()
