@@ -133,9 +133,12 @@ class Checkpoints:
     self.directory = pathlib.Path(directory).absolute()
     self.metric = metric
     cm = ocp.checkpoint_managers
+    # Exactly the `keep_latest` newest and the `keep_best` best of the evaluated ones: orbax's
+    # BestN would otherwise keep every checkpoint that has no metrics.
     policies = [cm.LatestN(keep_latest)]
     if keep_best:
-      policies.append(cm.BestN(get_metric_fn=lambda m: m[metric], reverse=True, n=keep_best))
+      policies.append(cm.BestN(get_metric_fn=lambda m: m[metric], reverse=True, n=keep_best,
+                               keep_checkpoints_without_metrics=False))
     options = ocp.CheckpointManagerOptions(
         save_decision_policy=cm.FixedIntervalPolicy(save_every),
         preservation_policy=cm.AnyPreservationPolicy(policies),

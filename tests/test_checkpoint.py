@@ -90,6 +90,22 @@ def test_save_restore_and_the_interval(tmp_path, async_save):
   ck.close()
 
 
+def test_retention_keeps_the_latest_and_the_best_evaluated_only(tmp_path):
+  tree = train_state()
+  ck = checkpoint.Checkpoints(tmp_path, save_every=1, keep_latest=1, keep_best=1,
+                              async_save=False)
+  abs_rel = {5 * k: 0.5 - 0.01 * k for k in range(1, 11)}     # evaluated every 5th step
+  abs_rel[15] = 0.01                                          # the best, long past
+  for step in range(1, 51):
+    metrics = {"abs_rel": abs_rel[step]} if step in abs_rel else None
+    ck.save(step, tree, {"pos": step}, metrics=metrics)
+    ck.wait()
+    on_disk = sorted(int(p.name) for p in tmp_path.iterdir() if p.name.isdigit())
+    assert len(on_disk) <= 2 and on_disk[-1] == step, (step, on_disk)
+  assert on_disk == [15, 50] and ck.best_step() == 15
+  ck.close()
+
+
 def test_restore_of_another_model_is_a_checkpoint_error(tmp_path):
   tree = train_state()
   ck = checkpoint.Checkpoints(tmp_path, save_every=1)

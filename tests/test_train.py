@@ -7,6 +7,8 @@ import jax
 import numpy as np
 import pytest
 
+import configs
+from configs import models
 from configs.tiny import get_config
 from panojax import checkpoint, inference, training
 from panojax.data import sources
@@ -50,6 +52,35 @@ def test_bad_loop_settings_are_refused_before_anything_is_written(tmp_path, fiel
   assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.parametrize("overrides,match", [
+    ({"model.mode": "bogus"}, "config.model: mode: expected one of"),
+    ({"model.kernels": "gpu"}, "config.model: kernels: expected one of"),
+    ({"data.height": "40"}, "data.height: the stereo network needs a multiple of 16, got 40"),
+    ({"model.mode": "coarse", "data.height": "8"}, r"model.coarse.aspp_dilations: \(2, 4, 6\)"),
+    ({"data.name": "nope"}, "data.name: unknown dataset 'nope'"),
+    ({"train.coarse_only_steps": "6"}, r"train.coarse_only_steps \(6\) >= train.num_steps \(6\)")])
+def test_bad_model_and_data_settings_are_refused_before_anything_is_written(tmp_path, overrides,
+                                                                            match):
+  c = tiny()
+  for name, text in overrides.items():
+    configs.override(c, name, text)
+  with pytest.raises(ValueError, match=match):
+    training.train(c, tmp_path / "run", progress=False)
+  assert not (tmp_path / "run").exists()
+
+
+def test_the_paper_model_at_32x64_is_refused_by_name(tmp_path):
+  # It failed with an unclear TypeError from a concatenate, deep in the ASPP.
+  c = tiny()
+  c.model = models.panodepth()
+  c.data.views = c.model.views
+  c.data.height = 32
+  with pytest.raises(ValueError, match=r"aspp_dilations: \(6, 12, 18\) need .* at least 18 "
+                                       r"pixels wide; data.height 32 gives 16"):
+    training.train(c, tmp_path / "run", progress=False)
+  assert not (tmp_path / "run").exists()
+
+
 def test_a_stereo_model_without_real_views_is_a_clear_error(tmp_path):
   c = tiny(2, mode="stereo")
   c.data.with_views = False
@@ -57,6 +88,7 @@ def test_a_stereo_model_without_real_views_is_a_clear_error(tmp_path):
     training.train(c, tmp_path / "run", progress=False)
 
 
+@pytest.mark.slow
 def test_a_few_dozen_steps_lower_the_loss(tmp_path):
   c = tiny(30)
   # The tiny net (4-channel layers) at these rates: the mean of the last 5 losses over that of
@@ -108,6 +140,10 @@ def test_resume_continues_exactly(tmp_path):
   records = [json.loads(line) for line in (stopped / "metrics.jsonl").read_text().splitlines()]
   assert 999.0 not in [r.get("loss") for r in records]               # the step-5 record dropped
   assert len({(r["kind"], r["step"]) for r in records}) == len(records)
+  c.train.num_steps = 4              # fewer steps than the checkpoints hold: refused
+  with pytest.raises(ValueError, match="train.num_steps: 4, but .* already holds step 6"):
+    training.train(c, stopped, progress=False)
+  c.train.num_steps = 6
   a, data_a = final_params(tmp_path / "straight", c)
   b, data_b = final_params(tmp_path / "stopped", c)
   assert data_a == data_b

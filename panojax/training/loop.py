@@ -77,17 +77,17 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True) -> Run
   setting but config.model (see `workdir.resume_changes`). Writes the files `training.workdir`
   lists; returns a `RunResult`.
   """
-  wd.check_loop_config(config)
-  workdir = pathlib.Path(workdir)
-  workdir.mkdir(parents=True, exist_ok=True)
-  proc, nproc = jax.process_index(), jax.process_count()
+  wd.check_config(config)           # nothing is written before the config and data are checked
   tc = config.train
-  resume = wd.claim(workdir, config, resume, write=proc == 0)
-  mesh = parallel.make_mesh()
   if tc.batch_size % jax.device_count():
     raise ValueError(f"train.batch_size {tc.batch_size} must be divisible by the "
                      f"{jax.device_count()} devices")
+  proc, nproc = jax.process_index(), jax.process_count()
   it, val_src = _train_data(config, proc, nproc)
+  workdir = pathlib.Path(workdir)
+  workdir.mkdir(parents=True, exist_ok=True)
+  resume = wd.claim(workdir, config, resume, write=proc == 0)
+  mesh = parallel.make_mesh()
   ckpt = checkpoint.Checkpoints(workdir / "checkpoints", save_every=tc.checkpoint_every,
                                 keep_latest=tc.keep_latest, keep_best=tc.keep_best)
   graphdef, state, start = _initial_state(config, ckpt, it, resume)

@@ -47,6 +47,35 @@ def check_loop_config(config):
                      f"{ev.d_max}")
 
 
+def check_config(config):
+  """Raises ValueError naming the first bad field of `config`, before a run writes anything:
+  the loop's settings (`check_loop_config`), the model (built abstractly, so every
+  constructor's check runs) and the input size the network can take."""
+  from panojax import inference
+
+  check_loop_config(config)
+  m, tc, h = config.model, config.train, config.data.height
+  try:
+    inference.abstract_model(m)
+  except (ValueError, TypeError) as e:
+    raise ValueError(f"config.model: {e}") from None
+  stereo = m.mode in ("two_stage", "stereo")
+  if stereo and h % 16:
+    raise ValueError(f"data.height: the stereo network needs a multiple of 16, got {h}")
+  if m.mode != "stereo":
+    if h % 4:
+      raise ValueError(f"data.height: CoordNet needs a multiple of 4, got {h}")
+    if max(m.coarse.aspp_dilations) > h // 2:    # wider than the 1/4-resolution map's width
+      raise ValueError(f"model.coarse.aspp_dilations: {tuple(m.coarse.aspp_dilations)} need a "
+                       f"1/4-resolution map at least {max(m.coarse.aspp_dilations)} pixels "
+                       f"wide; data.height {h} gives {h // 2} (use a larger height or smaller "
+                       "dilations)")
+  if m.mode in ("two_stage", "refine") and 0 < tc.num_steps <= tc.coarse_only_steps:
+    raise ValueError(f"train.coarse_only_steps ({tc.coarse_only_steps}) >= train.num_steps "
+                     f"({tc.num_steps}): the run would train the coarse stage only; lower "
+                     "train.coarse_only_steps, or train model.mode='coarse'")
+
+
 def _flat(d, prefix=""):
   out = {}
   for k, v in d.items():
@@ -87,6 +116,10 @@ def claim(workdir, config, resume, *, write):
                      f"{steps_there}: a new run there would mix with them (and stop at the "
                      "first step that exists). Use a new workdir, or delete that folder to "
                      "start over")
+  if resume and steps_there and steps_there[-1] > config.train.num_steps:
+    raise ValueError(f"train.num_steps: {config.train.num_steps}, but {workdir / 'checkpoints'} "
+                     f"already holds step {steps_there[-1]}: the run is past it. Give "
+                     "num_steps beyond it to train on, or evaluate that checkpoint")
   saved = workdir / "config.json"
   changed = (resume_changes(json.loads(saved.read_text()), config)
              if steps_there and saved.is_file() else [])
