@@ -176,7 +176,8 @@ def foundation_suite():
 def _model_config(name):
   from configs import models
 
-  c = models.panodepth()
+  # The reference-equivalent model has the table's widths, as benchmarks/torch_reference.py.
+  c = models.panodepth("table" if name == "reference-equivalent" else "paper")
   if name == "reference-equivalent":
     # What the public PyTorch code effectively computes: 12 planes per level, three stacked
     # hourglasses per level, one synthesised view.

@@ -4,7 +4,7 @@
 panojax's speed targets compare it with the public PyTorch code (3.2 s per forward and 14.9 s
 per training step at 256x512 on the machine the targets were set on). Machines differ, so this
 script computes the same thing in PyTorch on the machine at hand: the layers, widths and shapes
-of panojax's reference-equivalent configuration (`panojax.benchmark._model_config`; the
+of panojax's reference-equivalent configuration (`benchmarks.suites._model_config`; the
 parameter counts are checked against it), written as conventional PyTorch code does it, as the
 public code is: NCHW, nn.Conv2d / Conv3d / ConvTranspose3d with their own zero padding (no
 seam wrap-around, which only makes it cheaper), F.grid_sample for the warps, a scatter for
@@ -14,7 +14,7 @@ and widens its hourglasses to 4C, but its eval mode runs only the last of the cl
 heads. Not part of the package, and torch is not a dependency:
 
   pip install torch                      # a CPU build
-  python bin/torch_reference.py          # its own timings
+  python benchmarks/torch_reference.py   # its own timings
   python bin/bench.py --suite torch --torch python   # paired with panojax's, call by call
 
 Alone it prints the median and fastest of `--fwd-calls` forward calls (no_grad, BatchNorm on

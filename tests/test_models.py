@@ -9,6 +9,7 @@ from panojax import dibr, losses, metrics
 from panojax.models import coordnet, panodepth, stereo
 
 H, W = 64, 128
+QUICKSTART_COUNTS = (124_227, 156_538, 280_765)    # its CPU-scale widths: unchanged
 
 
 @pytest.fixture(scope="module")
@@ -23,16 +24,30 @@ def stereo_net(c, seed=0):
   return stereo.SphericalStereo(**c, d_min=0.2, d_max=8.0, rngs=nnx.Rngs(seed))
 
 
-def test_paper_parameter_counts():
-  model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(models.panodepth(),
-                                                                 rngs=nnx.Rngs(0)))
-  coarse = panodepth.num_params(model.coarse)
-  st = panodepth.num_params(model.stereo)
-  print(f"\nparameters: coarse {coarse / 1e6:.2f}M (paper 6.1M), stereo {st / 1e6:.2f}M, "
-        f"total {(coarse + st) / 1e6:.2f}M (paper 16.6M)")
-  assert coarse == 1_680_419
-  assert st == 5_668_470
-  assert panodepth.num_params(model) == coarse + st
+def _counts(model_config):
+  model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(model_config, rngs=nnx.Rngs(0)))
+  return (panodepth.num_params(model.coarse), panodepth.num_params(model.stereo),
+          panodepth.num_params(model))
+
+
+def test_parameter_counts():
+  from benchmarks import suites
+  from configs import quickstart
+
+  counts = {"paper": _counts(models.panodepth()), "table": _counts(models.panodepth("table")),
+            "reference-equivalent": _counts(suites._model_config("reference-equivalent")),
+            "quickstart": _counts(quickstart.get_config().model)}
+  for name, (coarse, st, total) in counts.items():
+    print(f"\n{name}: CoordNet {coarse:,}, stereo {st:,}, total {total:,}")
+    assert total == coarse + st
+  coarse, st, total = counts["paper"]                # the paper's text: 6.1M and 16.6M
+  assert abs(coarse / 6.1e6 - 1) < 0.1 and abs(total / 16.6e6 - 1) < 0.1
+  assert counts["paper"] == (6_068_451, 10_404_666, 16_473_117)
+  assert counts["table"] == (1_680_419, 5_668_470, 7_348_889)        # the appendix table
+  assert counts["reference-equivalent"] == counts["table"]   # planes and views hold no weights
+  assert counts["quickstart"] == QUICKSTART_COUNTS
+  with pytest.raises(ValueError, match="width: expected one of"):
+    models.panodepth("wide")
 
 
 @pytest.mark.parametrize("mode", panodepth.MODES)
@@ -144,16 +159,23 @@ def test_yaw_roll_of_input_rolls_output(batch):
     np.testing.assert_allclose(np.roll(lvl, 32, axis=2), lvl_rolled, rtol=1e-4, atol=1e-5)
 
 
-def test_stereo_loss_gradient_reaches_coarse_through_dibr(batch):
-  images, gt = batch
+@pytest.fixture(scope="module")
+def tiny_loss_and_grad():
+  """The tiny two-stage model and one compiled (loss, gradient) of it, the loss weights an
+  argument, shared by the gradient tests (each compile takes most of half a minute)."""
   model = panodepth.PanoDepth.from_config(models.tiny(), rngs=nnx.Rngs(0))
 
-  def stereo_only(m):
-    out = m(images)
-    loss, _ = losses.total_loss(out, gt, gt > 0, coarse_weight=0.0, stereo_weight=1.0)
-    return loss
+  def loss_fn(m, images, gt, valid, weights):
+    return losses.total_loss(m(images), gt, valid, coarse_weight=weights[0],
+                             stereo_weight=weights[1])[0]
 
-  grads = nnx.jit(nnx.grad(stereo_only))(model)
+  return model, nnx.jit(nnx.value_and_grad(loss_fn))
+
+
+def test_stereo_loss_gradient_reaches_coarse_through_dibr(batch, tiny_loss_and_grad):
+  images, gt = batch
+  model, loss_and_grad = tiny_loss_and_grad
+  _, grads = loss_and_grad(model, images, gt, gt > 0, jnp.array([0.0, 1.0]))   # stereo only
   g = jax.tree.leaves(nnx.state(grads.coarse, nnx.Param))
   total = sum(float(jnp.sum(jnp.abs(x))) for x in g)
   assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
@@ -168,17 +190,13 @@ def test_dibr_of_coarse_depth_is_differentiable_in_depth():
   assert float(jnp.abs(g).sum()) > 0
 
 
-def test_loss_is_finite_with_holes_and_invalid_depth(batch):
+def test_loss_is_finite_with_holes_and_invalid_depth(batch, tiny_loss_and_grad):
   images, gt = batch
   gt = gt.at[:, :10].set(0.0).at[:, -5:].set(20.0)       # invalid (0) and out-of-range depth
   images = images.at[:, 20:30, 40:60].set(0.0)           # and black holes in the image
-  model = panodepth.PanoDepth.from_config(models.tiny(), rngs=nnx.Rngs(0))
+  model, loss_and_grad = tiny_loss_and_grad
   valid = metrics.valid_depth(gt, 0.2, 8.0)
-
-  def loss_fn(m):
-    return losses.total_loss(m(images), gt, valid)[0]
-
-  loss, grads = nnx.jit(nnx.value_and_grad(loss_fn))(model)
+  loss, grads = loss_and_grad(model, images, gt, valid, jnp.array([1.0, 0.02]))
   assert np.isfinite(float(loss))
   assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(grads))
 

@@ -19,9 +19,9 @@ no ReLU) -> + input. "+ coords" appends the spherical coordinates (lat / (pi/2),
 Output parameterisation: the last layer predicts log depth around `init_depth`,
 depth = exp(clip(x) + log(init_depth)) > 0; `clamped_depth` clamps it to [d_min, d_max] for DIBR.
 
-Parameters: the table's setting (width 16, pairs (1, 3, 13), ASPP width 256; `configs/models.py`)
-has 1,680,419 parameters (pinned in tests/test_models.py). The paper reports 6.1M for its
-CoordNet; docs/design.md says where the two differ.
+Parameters: the table's setting (width 16, pairs (1, 3, 13), ASPP width 256) has 1.68M; the
+paper's text reports 6.1M, which `configs/models.py` reaches with width 32 and ASPP width 384
+(6.07M; docs/design.md, section 7, says where they differ).
 """
 
 from collections.abc import Sequence
