@@ -6,6 +6,12 @@ import pathlib
 from panojax import cpu_setup
 
 cpu_setup.apply()    # as the bin/ entry points do: the tests run the kernels users run
+# The tests' shapes are tiny, so XLA's compile time is most of their time: backend optimisation
+# level 0 compiles about twice as fast (the tiny train step 45 -> 23 s) and computes the same
+# programs. The CLI tests' subprocesses inherit it. A level the user set is kept.
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                             + " --xla_backend_optimization_level=0").strip()
 
 import hypothesis  # noqa: E402
 import jax  # noqa: E402

@@ -45,7 +45,7 @@ def test_every_row_builds(row):
   np.testing.assert_allclose(np.asarray(c.data.views).reshape(-1, 3),
                              np.asarray(c.model.views).reshape(-1, 3))
   assert c.data.with_views == (c.model.mode == "stereo")
-  wd.check_loop_config(c)
+  wd.check_config(c)
 
 
 def test_rows_of_a_table_share_budget_data_and_seed():
@@ -104,24 +104,31 @@ def test_runner_skips_finished_rows_and_runs_the_rest(tmp_path, monkeypatch):
   write_fake(tmp_path, "disparity_1level", 0.2)
   write_fake(tmp_path, "stereo_base", 0.1)
   trained = []
-  real_run_row = runner.run_row
 
-  def spy(row, config, workdir, **kw):
+  def fake_run_row(row, config, workdir, **kw):      # the training itself: the slow test below
     trained.append(row)
-    return real_run_row(row, config, workdir, **kw)
+    write_fake(workdir, row, 0.15)
+    return runner.row_result(workdir, row)
 
-  monkeypatch.setattr(runner, "run_row", spy)
+  monkeypatch.setattr(runner, "run_row", fake_run_row)
   out = runner.run_suite("swl", suite, tiny_row, tmp_path, progress=False, log=lambda s: None)
   assert trained == ["swl_1level"]
-  rec = json.loads((runner.row_dir(tmp_path, "swl_1level") / "row.json").read_text())
-  assert rec["steps"] == 2 and rec["test"]["num_images"] == 2
-  assert np.isfinite(rec["test"]["metric/abs_rel"]) and np.isfinite(rec["test"]["median/rmse"])
   assert out["stereo_base"]["test"]["metric/abs_rel"] == pytest.approx(0.1)
+  assert out["swl_1level"]["test"]["metric/abs_rel"] == pytest.approx(0.15)
   # A second invocation trains nothing.
   trained.clear()
   runner.run_suite("swl", suite, tiny_row, tmp_path, progress=False, log=lambda s: None)
   assert trained == []
   assert json.loads((tmp_path / "suites" / "swl.json").read_text())["rows"] == list(suite["rows"])
+
+
+@pytest.mark.slow
+def test_run_row_trains_evaluates_and_records_a_row(tmp_path):
+  rec = runner.run_row("swl_1level", tiny_row("swl_1level"), tmp_path, progress=False)
+  saved = json.loads((runner.row_dir(tmp_path, "swl_1level") / "row.json").read_text())
+  assert saved == rec
+  assert rec["steps"] == 2 and rec["test"]["num_images"] == 2 and rec["params"] > 0
+  assert np.isfinite(rec["test"]["metric/abs_rel"]) and np.isfinite(rec["test"]["median/rmse"])
 
 
 def test_report_tables_and_verdicts(tmp_path):
