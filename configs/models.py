@@ -75,16 +75,8 @@ def tiny(mode="two_stage"):
   """A few-thousand-parameter PanoDepth for tests and smoke runs (64x128 inputs)."""
   c = panodepth()
   c.mode = mode
-  c.coarse.width = 4
-  c.coarse.pairs = (1, 1, 1)
-  c.coarse.aspp_width = 8
-  c.coarse.aspp_dilations = (2, 4, 6)
-  s = c.stereo
-  s.width = 4
-  s.blocks = (1, 1, 1, 1)
-  s.feature_channels = (8, 4, 4)
-  s.spp_scales = (8, 4)
-  s.volume_channels = (4, 4, 4)
-  s.hourglasses = (1, 1, 1)
-  s.planes = (16, 8)
+  c.coarse.update(dict(width=4, pairs=(1, 1, 1), aspp_width=8, aspp_dilations=(2, 4, 6)))
+  c.stereo.update(dict(width=4, blocks=(1, 1, 1, 1), feature_channels=(8, 4, 4),
+                       spp_scales=(8, 4), volume_channels=(4, 4, 4), hourglasses=(1, 1, 1),
+                       planes=(16, 8)))
   return c

@@ -12,11 +12,13 @@ offset it cannot underflow for small tau. The mask is 1 where a pixel received a
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from panojax import geometry, validate
 
 
-def render_view(image, depth, translation, *, tau=0.1, min_weight=0.25):
+def render_view(image: ArrayLike, depth: ArrayLike, translation: ArrayLike, *,
+                tau: float = 0.1, min_weight: float = 0.25) -> tuple[jax.Array, jax.Array]:
   """Renders the panorama seen from a camera moved by `translation`.
 
   Args:
@@ -67,7 +69,8 @@ def render_view(image, depth, translation, *, tau=0.1, min_weight=0.25):
   return out * mask[..., None], mask
 
 
-def render_views(image, depth, translations, *, tau=0.1, min_weight=0.25):
+def render_views(image: ArrayLike, depth: ArrayLike, translations: ArrayLike, *,
+                 tau: float = 0.1, min_weight: float = 0.25) -> tuple[jax.Array, jax.Array]:
   """`render_view` for M translations [M, 3] -> (images [M, H, W, C], masks [M, H, W])."""
   translations = jnp.asarray(translations, jnp.float32)
   if translations.ndim != 2 or translations.shape[-1] != 3:

@@ -10,13 +10,16 @@ Depth is the Euclidean distance to the camera centre, in metres.
 
 import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from panojax import sampling, validate
 
 
-def pixel_to_angles(i, j, height, width):
+def pixel_to_angles(i: ArrayLike, j: ArrayLike, height: int,
+                    width: int) -> tuple[jax.Array, jax.Array]:
   """Continuous pixel coordinates -> (lat, lon) radians.
 
   Args:
@@ -30,7 +33,8 @@ def pixel_to_angles(i, j, height, width):
   return lat, lon
 
 
-def angles_to_pixel(lat, lon, height, width):
+def angles_to_pixel(lat: ArrayLike, lon: ArrayLike, height: int,
+                    width: int) -> tuple[jax.Array, jax.Array]:
   """(lat, lon) radians -> continuous (i, j); the inverse of `pixel_to_angles`.
 
   Columns are not wrapped: lon in [-pi, pi) gives j in [-0.5, W - 0.5).
@@ -40,7 +44,7 @@ def angles_to_pixel(lat, lon, height, width):
   return i, j
 
 
-def angles_to_rays(lat, lon):
+def angles_to_rays(lat: ArrayLike, lon: ArrayLike) -> jax.Array:
   """(lat, lon) [...] -> unit rays [..., 3]."""
   lat, lon = validate.as_float(lat), validate.as_float(lon)
   c = jnp.cos(lat)
@@ -74,7 +78,7 @@ def atan2(y, x):
                              jnp.sign(y) * (jnp.pi / 2)))
 
 
-def rays_to_angles(xyz):
+def rays_to_angles(xyz: ArrayLike) -> tuple[jax.Array, jax.Array]:
   """Vectors [..., 3] (any length > 0) -> (lat, lon), lon in (-pi, pi]."""
   x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
   return atan2(y, jnp.sqrt(x * x + z * z)), atan2(x, z)
@@ -91,25 +95,26 @@ def _grid_np(height, width):
 
 # The grids are constants of the (static) size, computed once in numpy: inside jit they are
 # embedded, rather than recomputed with XLA's (scalar, slow on CPU) sin and cos on every call.
-def erp_grid(height, width):
+def erp_grid(height: int, width: int) -> tuple[jax.Array, jax.Array]:
   """(lat, lon) of every pixel centre, each [H, W]."""
   lat, lon, _ = _grid_np(int(height), int(width))
   return jnp.asarray(lat), jnp.asarray(lon)
 
 
-def erp_rays(height, width):
+def erp_rays(height: int, width: int) -> jax.Array:
   """Unit rays of every pixel centre, [H, W, 3]."""
   return jnp.asarray(_grid_np(int(height), int(width))[2])
 
 
-def depth_to_points(depth):
+def depth_to_points(depth: ArrayLike) -> jax.Array:
   """Depth map [H, W] (metres) -> camera-frame points [H, W, 3]; invalid depth 0 -> origin."""
   validate.check_depth(depth)
   h, w = depth.shape
   return erp_rays(h, w) * depth[..., None]
 
 
-def points_to_pixel(points, height, width):
+def points_to_pixel(points: ArrayLike, height: int,
+                    width: int) -> tuple[jax.Array, jax.Array]:
   """Points [..., 3] -> (i, j, radius), continuous pixel coordinates in an ERP of that size."""
   lat, lon = rays_to_angles(points)
   i, j = angles_to_pixel(lat, lon, height, width)

@@ -13,6 +13,7 @@ optimizer state is read, and no training code is imported.
 """
 
 import pathlib
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -55,7 +56,7 @@ def abstract_model(model_config):
   return nnx.split(model)
 
 
-def load_model(path, step=None):
+def load_model(path, step: int | str | None = None):
   """(config, graphdef, variables, step): a workdir's model at a checkpoint.
 
   path: a bin/train.py workdir or its checkpoints/ folder. step: None or "latest", "best"
@@ -159,7 +160,7 @@ class Predictor:
     return path
 
 
-def load_exported(path):
+def load_exported(path) -> Callable[[jax.Array], jax.Array]:
   """A callable images [B, H, W, 3] float32 (the exported size) -> depth [B, H, W]."""
   from jax import export
 
@@ -174,7 +175,8 @@ def load_exported(path):
   return exported.call
 
 
-def load_predictor(checkpoint_dir, *, step=None, resolution=None):
+def load_predictor(checkpoint_dir, *, step: int | str | None = None,
+                   resolution: int | None = None) -> "Predictor":
   """A `Predictor` from a bin/train.py workdir (or its checkpoints/ folder).
 
   step: None (latest), "best" (best validation AbsRel) or a step number.

@@ -1,6 +1,10 @@
-"""Image and depth files. The one module that imports OpenCV (so the EXR switch is set first).
+"""Image, depth and point-cloud files, and the few OpenCV drawing calls `viz` uses.
 
-Images in memory are RGB float32 in [0, 1]; OpenCV's BGR order stays inside this module.
+The one module that imports OpenCV: 3D60's depth is EXR, which OpenCV 4.x reads only when
+OPENCV_IO_ENABLE_OPENEXR=1 is in the environment before cv2 is first imported, so this module
+sets it where it is absent. That is the one environment default panojax sets, and why OpenCV's
+drawing helpers live here rather than in `viz`. Images in memory are RGB float32 in [0, 1];
+OpenCV's BGR order stays inside this module.
 """
 
 import os

@@ -12,6 +12,7 @@ are inf, and so is their average, so that a diverged model cannot look better by
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from panojax import geometry
 
@@ -20,7 +21,8 @@ HEADERS = ("Abs Rel", "Sq Rel", "RMSE", "RMSElog", "δ<1.25", "δ<1.25²", "δ<1
 PROTOCOLS = ("metric", "median")
 
 
-def valid_depth(gt, d_min, d_max, mask=None):
+def valid_depth(gt: ArrayLike, d_min: float, d_max: float,
+                mask: ArrayLike | None = None) -> jax.Array:
   """The pixels with ground truth: d_min < gt <= d_max, and the reader's mask if given."""
   valid = (gt > d_min) & (gt <= d_max)
   return valid if mask is None else valid & mask.astype(bool)

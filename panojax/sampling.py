@@ -6,7 +6,9 @@ edge row ("clamp") or read as zeros ("zeros"). Everything is gathers on a flatte
 gradients flow to the values and, through the interpolation weights, to the positions.
 """
 
+import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from panojax import validate
 
@@ -28,7 +30,8 @@ def _row_taps(rows, height, poles):
   return jnp.clip(r0, 0, height - 1), jnp.clip(r1, 0, height - 1), w0, w1
 
 
-def sample_bilinear(image, rows, cols, *, poles="clamp"):
+def sample_bilinear(image: ArrayLike, rows: ArrayLike, cols: ArrayLike, *,
+                    poles: str = "clamp") -> jax.Array:
   """Samples `image` at continuous (rows, cols).
 
   Args:
@@ -55,7 +58,7 @@ def sample_bilinear(image, rows, cols, *, poles="clamp"):
   return top * wr0[..., None] + bottom * wr1[..., None]
 
 
-def sample_rows(image, rows, *, poles="clamp"):
+def sample_rows(image: ArrayLike, rows: ArrayLike, *, poles: str = "clamp") -> jax.Array:
   """Samples each column of `image` at its own continuous rows (no horizontal displacement).
 
   This is the vertical-baseline warp: half the taps of `sample_bilinear`.

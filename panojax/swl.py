@@ -10,6 +10,7 @@ camera, onto the reference pixels for each hypothesised depth (docs/design.md, s
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from panojax import geometry, sampling, validate
 from panojax.ops import policy
@@ -49,7 +50,8 @@ def hypothesis_planes(d_min, d_max, num, mode="inverse", *, key=None, noise=0.25
   return 1.0 / inv
 
 
-def cascade_planes(prev_depth, num, interval, d_min, d_max):
+def cascade_planes(prev_depth: ArrayLike, num: int, interval: float, d_min: float,
+                   d_max: float) -> jax.Array:
   """Per-pixel planes of a cascade level around the previous level's depth (appendix eq.).
 
   The window is [1/d~ - num * interval / 2, 1/d~ + num * interval / 2] in inverse depth, clipped
@@ -96,7 +98,8 @@ def _vertical_source_rows(depth, baseline, mode, lat, rows, h):
   return rows + scale * baseline * inv * h / jnp.pi
 
 
-def spherical_warp(source, depth, baseline, *, mode="linear", poles="clamp"):
+def spherical_warp(source: ArrayLike, depth: ArrayLike, baseline: ArrayLike, *,
+                   mode: str = "linear", poles: str = "clamp") -> jax.Array:
   """Resamples a source view (camera at `baseline`) onto the reference pixels.
 
   Args:
@@ -136,7 +139,8 @@ def spherical_warp(source, depth, baseline, *, mode="linear", poles="clamp"):
                                   poles=poles)
 
 
-def variance_cost_volume(ref, sources, baselines, planes, *, mode="linear"):
+def variance_cost_volume(ref: ArrayLike, sources: ArrayLike, baselines: ArrayLike,
+                         planes: ArrayLike, *, mode: str = "linear") -> jax.Array:
   """MVSNet variance over the reference and M warped source views.
 
   Args:
@@ -208,18 +212,18 @@ def _shifted_exp(cost_logits):
   return jnp.exp(cost_logits - peak)
 
 
-def plane_probabilities(cost_logits):
+def plane_probabilities(cost_logits: ArrayLike) -> jax.Array:
   """Softmax over the plane axis of [D, H, W] logits."""
   e = _shifted_exp(cost_logits)
   return e / _reduce_planes(jnp.add, e)
 
 
-def peak_probability(cost_logits):
+def peak_probability(cost_logits: ArrayLike) -> jax.Array:
   """[H, W]: the largest plane probability of [D, H, W] logits (the softmax's max)."""
   return 1.0 / _reduce_planes(jnp.add, _shifted_exp(cost_logits))
 
 
-def regress_depth(cost_logits, planes):
+def regress_depth(cost_logits: ArrayLike, planes: ArrayLike) -> jax.Array:
   """Softmax expectation in inverse depth (paper eq. 4), returned as depth.
 
   Args:
