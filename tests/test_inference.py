@@ -31,6 +31,11 @@ def _images(n=2, h=64):
   return rng.uniform(size=(n, h, 2 * h, 3)).astype(np.float32)
 
 
+def test_the_summary_names_the_split_that_chose_the_checkpoint(workdir):
+  assert ("chosen (`best`) on the validation split: synthetic scenes 16-19, disjoint from the "
+          "train and test scenes") in (workdir / "summary.md").read_text()
+
+
 def test_single_batch_uint8_and_compile_once(predictor):
   images = _images()
   batch = predictor(images)

@@ -1,5 +1,7 @@
 """Readers on tiny fake trees written in each dataset's real layout."""
 
+import pathlib
+
 import cv2
 import numpy as np
 import pytest
@@ -112,20 +114,21 @@ def test_corrupt_file_raises_with_its_path_or_is_skipped_and_counted(tmp_path):
   assert ds.skipped == 1 and ex["rgb"].shape == (16, 32, 3)
 
 
-def make_stanford(root, areas=("area_1", "area_5a"), size=(16, 32)):
+def make_stanford(root, areas=("area_1", "area_5a"), size=(16, 32), per_area=1):
   h, w = size
   truth = {}
   for a in areas:
     (root / a / "pano" / "rgb").mkdir(parents=True)
     (root / a / "pano" / "depth").mkdir(parents=True)
-    name = f"camera_{a}_office_1_frame_equirectangular_domain"
-    rgb = _rgb(h, w)
-    raw = RNG.integers(100, 4000, (h, w)).astype(np.uint16)
-    raw[:2] = 65535                                  # blank top rows: invalid
-    io.write_image(root / a / "pano" / "rgb" / f"{name}_rgb.png", rgb)
-    io.write_depth_png(root / a / "pano" / "depth" / f"{name}_depth.png", raw, scale=1.0)
-    truth[a] = (rgb, raw)
-  return truth
+    for k in range(per_area):
+      name = f"camera_{a}_office_{k:02d}_frame_equirectangular_domain"
+      rgb = _rgb(h, w)
+      raw = RNG.integers(100, 4000, (h, w)).astype(np.uint16)
+      raw[:2] = 65535                                  # blank top rows: invalid
+      io.write_image(root / a / "pano" / "rgb" / f"{name}_rgb.png", rgb)
+      io.write_depth_png(root / a / "pano" / "depth" / f"{name}_depth.png", raw, scale=1.0)
+      truth[a] = truth.get(a, ()) + ((rgb, raw),)
+  return {a: v[0] for a, v in truth.items()}
 
 
 def test_stanford_units_invalid_and_nearest_resize(tmp_path):
@@ -144,6 +147,30 @@ def test_stanford_units_invalid_and_nearest_resize(tmp_path):
   src = truth["area_1"][1]
   valid_vals = set((src[src != 65535] / 512.0).astype(np.float32).tolist()) | {0.0}
   assert set(d.ravel().tolist()) <= valid_vals
+
+
+def test_stanford_validation_is_held_out_of_the_training_areas(tmp_path):
+  # It was the test areas (5a + 5b), so the "best" checkpoint was chosen on the test split.
+  make_stanford(tmp_path, areas=(*stanford2d3d.TRAIN_AREAS, "area_5a", "area_5b"), size=(8, 16),
+                per_area=12)
+  split = {s: stanford2d3d.Stanford2D3D(tmp_path, s, height=8).entries
+           for s in ("train", "val", "test")}
+  names = {s: {pathlib.Path(rgb).name for rgb, _ in e} for s, e in split.items()}
+  assert len(names["val"]) == 5 and len(names["train"]) == 5 * 11 and len(names["test"]) == 24
+  assert all("office_09" in n for n in names["val"])            # the 10th of each area
+  assert not names["val"] & names["train"] and not names["val"] & names["test"]
+  assert all("area_5" not in n for n in names["val"] | names["train"])
+
+
+def test_a_validation_list_that_is_the_test_list_is_refused(tmp_path):
+  import ml_collections
+  (tmp_path / "list.txt").write_text("x\n")
+  cfg = ml_collections.ConfigDict(dict(name="3d60", root=str(tmp_path), train_list="list.txt",
+                                       val_list="list.txt", test_list=str(tmp_path / "list.txt"),
+                                       height=16, extra_views=(), on_error="raise"))
+  with pytest.raises(ValueError, match="data.val_list: the same file as data.test_list"):
+    sources.make_source(cfg, "val")
+  assert "the list list.txt" in sources.describe_validation(cfg)
 
 
 def test_stanford_missing_areas(tmp_path):

@@ -1,5 +1,7 @@
 """Builds the data source named by a config (`config.data`), for every supported dataset."""
 
+import pathlib
+
 import numpy as np
 
 from panojax.data import synthetic
@@ -33,6 +35,19 @@ def _require(cfg, key):
                      f"(--config.data.{key}=...)")
 
 
+def describe_validation(cfg):
+  """What the "val" split of `cfg` is: the split that evaluations during training, and so the
+  "best" checkpoint, are chosen on (never the test split)."""
+  if cfg.name == "synthetic":
+    return (f"synthetic scenes {cfg.num_train}-{cfg.num_train + cfg.num_val - 1}, disjoint "
+            "from the train and test scenes")
+  if cfg.name == "stanford2d3d":
+    from panojax.data import stanford2d3d
+    return (f"every {stanford2d3d.VAL_EVERY}th panorama of the training areas, held out of "
+            "training (the test areas 5a, 5b are not used)")
+  return f"the list {cfg.val_list}"
+
+
 def make_source(cfg, split):
   """The random-access source for `split` of `cfg.name` (synthetic | 3d60 | stanford2d3d |
   matterport3d)."""
@@ -44,6 +59,12 @@ def make_source(cfg, split):
     raise ValueError(f"data.name: unknown dataset {name!r} "
                      "(synthetic, 3d60, stanford2d3d, matterport3d)")
   _require(cfg, _NEEDS[name].format(split=split))
+  if split == "val" and name in ("3d60", "matterport3d") and cfg.test_list and (
+      pathlib.Path(cfg.root, cfg.val_list).resolve() == pathlib.Path(cfg.root,
+                                                                     cfg.test_list).resolve()):
+    raise ValueError(f"data.val_list: the same file as data.test_list ({cfg.val_list}): the "
+                     "best checkpoint would be chosen on the test split. Hold out a validation "
+                     "list from the training list")
   if name == "3d60":
     from panojax.data import threed60
     return threed60.ThreeD60(cfg.root, cfg[f"{split}_list"], height=cfg.height,

@@ -1,7 +1,9 @@
 """Stanford2D3D panoramas: `area_N/pano/rgb/*_rgb.png` + `area_N/pano/depth/*_depth.png`.
 
 Depth is uint16, metres = value / 512, 65535 = invalid. The official fold 1: areas 1, 2, 3, 4
-and 6 train, 5a + 5b test (373 panoramas); "val" is the test areas too (the usual practice).
+and 6 train, 5a + 5b test (373 panoramas). Model selection never sees the test areas: "val" is
+every `VAL_EVERY`-th panorama of each training area (by sorted file name, the 10th, 20th, ...),
+held out of "train" (common code selects on the test areas; we don't).
 Images are resized to (height, 2 height): RGB by area averaging, depth by nearest neighbour (an
 area or linear resize would mix the invalid 65535 into valid pixels). The blank top and bottom
 rows of the panoramas have invalid depth, so they stay masked.
@@ -12,8 +14,9 @@ import pathlib
 from panojax import io
 from panojax.data import readers
 
-FOLD1 = {"train": ("area_1", "area_2", "area_3", "area_4", "area_6"),
-         "val": ("area_5a", "area_5b"), "test": ("area_5a", "area_5b")}
+TRAIN_AREAS = ("area_1", "area_2", "area_3", "area_4", "area_6")
+FOLD1 = {"train": TRAIN_AREAS, "val": TRAIN_AREAS, "test": ("area_5a", "area_5b")}
+VAL_EVERY = 10
 DEPTH_SCALE = 512.0
 INVALID = 65535
 
@@ -33,7 +36,10 @@ class Stanford2D3D(readers.FileDataset):
                               f"{readers._first(str(root / a / 'pano' / 'rgb') for a in missing)}"
                               " (expected area_N/pano/rgb and area_N/pano/depth)")
     for a in areas:
-      for rgb in sorted((root / a / "pano" / "rgb").glob("*_rgb.png")):
+      for i, rgb in enumerate(sorted((root / a / "pano" / "rgb").glob("*_rgb.png"))):
+        held_out = i % VAL_EVERY == VAL_EVERY - 1
+        if split in ("train", "val") and held_out != (split == "val"):
+          continue
         depth = root / a / "pano" / "depth" / rgb.name.replace("_rgb.png", "_depth.png")
         self.entries.append((str(rgb), str(depth)))
     readers.check_exist([d for _, d in self.entries], f"Stanford2D3D depth ({split})")

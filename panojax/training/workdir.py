@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from panojax import checkpoint, metrics
+from panojax.data import sources
 
 
 def jsonable(d):
@@ -156,6 +157,8 @@ def write_summary(workdir, config, final_eval, history, skipped):
            f"mode `{config.model.mode}`, data `{config.data.name}`, "
            f"{config.train.num_steps} steps, batch {config.train.batch_size}, "
            f"skipped steps {skipped}", ""]
+  lines += [f"Checkpoints are chosen (`best`) on the validation split: "
+            f"{sources.describe_validation(config.data)}.", ""]
   if final_eval:
     lines += [f"Validation at step {final_eval.get('step')} "
               f"({final_eval.get('num_images')} images):", "",
