@@ -24,7 +24,10 @@ def main():
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--index", type=int, default=0)
   parser.add_argument("--height", type=int, default=256)
+  parser.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
   args = parser.parse_args()
+  if pathlib.Path(args.out).exists() and not args.overwrite:
+    parser.error(f"{args.out} exists; --overwrite replaces it")
 
   import numpy as np
 

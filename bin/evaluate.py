@@ -7,8 +7,8 @@
   python bin/evaluate.py runs/quickstart --baseline constant  # the constant-depth predictor
   python bin/evaluate.py runs/quickstart --lat-weighted       # also pixels weighted by cos(lat)
 
-Prints the paper-style table and writes eval.json (and predictions/) into --out (default: the
-workdir).
+Prints the paper-style table and writes eval_SPLIT.json (and predictions/) into --out (default:
+the workdir); existing ones are kept unless --overwrite.
 """
 
 import argparse
@@ -50,20 +50,27 @@ def main():
   p.add_argument("--baseline", choices=["constant"], default=None,
                  help="also evaluate a constant predictor (mean GT depth of 64 train images)")
   p.add_argument("--out", default=None)
+  p.add_argument("--overwrite", action="store_true",
+                 help="replace an earlier evaluation's eval_SPLIT.json and predictions/")
   args = p.parse_args()
 
   from absl import logging
   logging.set_verbosity(logging.WARNING)
   from panojax.training import evaluation
 
-  result = evaluation.evaluate_workdir(
-      args.workdir, split=args.split, step=args.step, data_overrides=args.data,
-      batch_size=args.batch_size, max_images=args.max_images,
-      save_predictions=args.save_predictions, lat_weighted=args.lat_weighted,
-      baseline=args.baseline, out=args.out)
+  try:
+    result = evaluation.evaluate_workdir(
+        args.workdir, split=args.split, step=args.step, data_overrides=args.data,
+        batch_size=args.batch_size, max_images=args.max_images,
+        save_predictions=args.save_predictions, lat_weighted=args.lat_weighted,
+        baseline=args.baseline, out=args.out, overwrite=args.overwrite)
+  except (OSError, ValueError) as e:        # a missing run or step, existing outputs, bad data
+    print(f"bin/evaluate.py: {e}", file=sys.stderr)
+    return 1
   print(result["table"])
   print(f"wrote {result['path']}")
+  return 0
 
 
 if __name__ == "__main__":
-  main()
+  sys.exit(main())

@@ -30,9 +30,13 @@ def main():
   p.add_argument("--tau", type=float, default=0.1)
   p.add_argument("--out", required=True)
   p.add_argument("--mask", help="also write the hole mask here")
+  p.add_argument("--overwrite", action="store_true", help="replace existing output files")
   args = p.parse_args()
   if (args.depth is None) == (args.checkpoint is None):
     p.error("give exactly one of --depth or --checkpoint")
+  existing = [f for f in (args.out, args.mask) if f and pathlib.Path(f).exists()]
+  if existing and not args.overwrite:
+    p.error(f"{existing[0]} exists; --overwrite replaces it")
 
   import numpy as np
 

@@ -40,7 +40,7 @@ def run_row(row, config, workdir, *, progress=True):
   t0 = time.perf_counter()
   training.train(config, d, progress=progress)
   t1 = time.perf_counter()
-  res = evaluation.evaluate_workdir(d, split="test")
+  res = evaluation.evaluate_workdir(d, split="test", overwrite=True)   # a rerun row's own
   t2 = time.perf_counter()
   model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(config.model,
                                                                  rngs=nnx.Rngs(0)))

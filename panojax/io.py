@@ -7,6 +7,8 @@ drawing helpers live here rather than in `viz`. Images in memory are RGB float32
 OpenCV's BGR order stays inside this module.
 """
 
+import contextlib
+import json
 import os
 import pathlib
 
@@ -16,6 +18,37 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 DEPTH_PNG_SCALE = 1000.0   # panojax's own 16-bit depth PNGs store millimetres
+
+
+@contextlib.contextmanager
+def atomic_path(path):
+  """Yields a temporary path beside `path` (same suffix, so writers pick the same format) and
+  renames it onto `path` only when the block succeeds: a killed or failed write leaves no
+  half-written file that a rerun would then keep."""
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(f".{path.stem}.{os.getpid()}.partial{path.suffix}")
+  try:
+    yield tmp
+    os.replace(tmp, path)
+  finally:
+    tmp.unlink(missing_ok=True)
+
+
+def _imwrite(path, array, what):
+  with atomic_path(path) as tmp:
+    if not cv2.imwrite(str(tmp), array):
+      raise OSError(f"could not write {what}: {path}")
+
+
+def write_npy(path, array):
+  with atomic_path(path) as tmp:
+    np.save(tmp, array)
+
+
+def write_json(path, obj):
+  with atomic_path(path) as tmp:
+    tmp.write_text(json.dumps(obj, indent=2))
 
 
 class ImageReadError(IOError):
@@ -48,9 +81,7 @@ def write_image(path, rgb):
   rgb = np.asarray(rgb)
   if rgb.dtype != np.uint8:
     rgb = np.clip(np.round(np.nan_to_num(rgb) * 255.0), 0, 255).astype(np.uint8)
-  pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
-  if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1])):
-    raise OSError(f"could not write image: {path}")
+  _imwrite(path, np.ascontiguousarray(rgb[..., ::-1]), "image")
 
 
 def read_raw(path, flags=cv2.IMREAD_UNCHANGED):
@@ -109,17 +140,13 @@ def read_exr_depth(path):
 
 
 def write_exr_depth(path, depth):
-  pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
-  if not cv2.imwrite(str(path), np.asarray(depth, np.float32)):
-    raise OSError(f"could not write EXR (is OPENCV_IO_ENABLE_OPENEXR set?): {path}")
+  _imwrite(path, np.asarray(depth, np.float32), "EXR (is OPENCV_IO_ENABLE_OPENEXR set?)")
 
 
 def write_depth_png(path, depth, scale=DEPTH_PNG_SCALE):
   """16-bit PNG of depth * scale (default millimetres); 0 = invalid; saturates at 65535."""
   d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-  pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
-  if not cv2.imwrite(str(path), np.clip(np.round(d * scale), 0, 65535).astype(np.uint16)):
-    raise OSError(f"could not write depth PNG: {path}")
+  _imwrite(path, np.clip(np.round(d * scale), 0, 65535).astype(np.uint16), "depth PNG")
 
 
 def read_depth_png(path, scale=DEPTH_PNG_SCALE, invalid=None):
@@ -176,9 +203,7 @@ def write_ply(path, points, colours=None):
     data["red"], data["green"], data["blue"] = c.T
     header += ["property uchar red", "property uchar green", "property uchar blue"]
   header.append("end_header")
-  path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  with path.open("wb") as f:
+  with atomic_path(path) as tmp, tmp.open("wb") as f:
     f.write(("\n".join(header) + "\n").encode("ascii"))
     f.write(data.tobytes())
 

@@ -2,6 +2,7 @@
 
 import dataclasses
 import glob
+import os
 import pathlib
 
 import numpy as np
@@ -39,6 +40,20 @@ def collect_inputs(inputs):
       seen.add(p)
       out.append(p)
   return out, unmatched
+
+
+def output_stems(paths):
+  """{input path: its outputs' stem relative to the output folder}: the inputs' tree below their
+  common folder, so `a/x.png` and `b/x.png` write `a/x_*` and `b/x_*`; inputs that would still
+  share a stem (`x.png`, `x.jpg`) keep their suffix in it (`x_png`, `x_jpg`)."""
+  absolute = [p.absolute() for p in paths]
+  root = pathlib.Path(os.path.commonpath([p.parent for p in absolute])) if paths else None
+  stems = {p: a.relative_to(root).with_suffix("") for p, a in zip(paths, absolute, strict=True)}
+  counts = {}
+  for stem in stems.values():
+    counts[stem] = counts.get(stem, 0) + 1
+  return {p: (s.with_name(f"{s.name}_{p.suffix.lstrip('.').lower()}") if counts[s] > 1 else s)
+          for p, s in stems.items()}
 
 
 def fit_to_erp(image, allow_resize):
@@ -79,10 +94,12 @@ class Options:
 
 
 def outputs_for(stem, out_dir, formats):
-  names = {"npy": f"{stem}_depth.npy", "png16": f"{stem}_depth.png", "exr": f"{stem}_depth.exr",
-           "color": f"{stem}_depth_color.png", "ply": f"{stem}.ply",
-           "views": f"{stem}_view0.png", "panel": f"{stem}_panel.png"}
-  return {f: out_dir / names[f] for f in formats}
+  """{format: output path} for an input whose outputs' stem is `stem` (a relative path)."""
+  stem = pathlib.Path(stem)
+  names = {"npy": "_depth.npy", "png16": "_depth.png", "exr": "_depth.exr",
+           "color": "_depth_color.png", "ply": ".ply", "views": "_view0.png",
+           "panel": "_panel.png"}
+  return {f: out_dir / stem.parent / f"{stem.name}{names[f]}" for f in formats}
 
 
 def write_prediction(stem, image, result, out_dir, opts):
@@ -91,7 +108,7 @@ def write_prediction(stem, image, result, out_dir, opts):
   written = []
   paths = outputs_for(stem, out_dir, opts.formats)
   if "npy" in paths:
-    np.save(paths["npy"], depth.astype(np.float32))
+    io.write_npy(paths["npy"], depth.astype(np.float32))
   if "png16" in paths:
     io.write_depth_png(paths["png16"], depth)
   if "exr" in paths:
@@ -111,7 +128,7 @@ def write_prediction(stem, image, result, out_dir, opts):
     io.write_ply(paths["ply"], pts[keep], cols[keep])
   if "views" in paths and "synth" in result:
     for m, view in enumerate(result["synth"]):
-      p = out_dir / f"{stem}_view{m}.png"
+      p = paths["views"].with_name(f"{pathlib.Path(stem).name}_view{m}.png")
       io.write_image(p, view)
       written.append(p)
   if "panel" in paths:
@@ -126,7 +143,8 @@ def write_prediction(stem, image, result, out_dir, opts):
 
 
 def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
-  """Predicts every input (see `collect_inputs`), writing `opts.formats` into `out_dir`.
+  """Predicts every input (see `collect_inputs`), writing `opts.formats` into `out_dir`, the
+  inputs' folder tree mirrored there (`output_stems`); every file is written whole or not at all.
 
   Returns {"written": [paths], "failed": [(input, reason)], "skipped_existing": [inputs]}: an
   unreadable or non-2:1 image, a missing file and a folder or glob with no image each fail on
@@ -137,6 +155,7 @@ def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
   paths, unmatched = collect_inputs(inputs)
+  stems = output_stems(paths)
   want = ["depth"]
   if "views" in opts.formats:
     want.append("synth")
@@ -152,7 +171,7 @@ def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
     try:
       if not path.is_file():
         raise FileNotFoundError("no such file")
-      targets = outputs_for(path.stem, out_dir, opts.formats)
+      targets = outputs_for(stems[path], out_dir, opts.formats)
       todo = tuple(f for f, p in targets.items() if opts.overwrite or not p.exists())
       if not todo:
         report["skipped_existing"].append(str(path))
@@ -161,7 +180,7 @@ def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
       result = predictor(image, outputs=outputs)
       if outputs == ("depth",):     # the predictor gives the depth map itself for depth alone
         result = {"depth": result}
-      written = write_prediction(path.stem, image, result, out_dir,
+      written = write_prediction(stems[path], image, result, out_dir,
                                  dataclasses.replace(opts, formats=todo))
       report["written"] += [str(p) for p in written]
     except (OSError, ValueError) as e:

@@ -80,11 +80,17 @@ def test_evaluate_workdir_matches_the_predictor_and_writes_its_files(workdir, pr
   saved = json.loads((tmp_path / "eval_val.json").read_text())
   assert saved["metric/abs_rel"] == res["metric/abs_rel"] and "table" in saved
   assert "constant" in res["table"] and res["constant"]["value_m"] > 0
+  # An earlier evaluation's files are not replaced silently (it overwrote them).
+  with pytest.raises(FileExistsError, match=r"eval_val.json exists .*--overwrite"):
+    evaluation.evaluate_workdir(workdir, max_images=1, out=tmp_path)
+  assert json.loads((tmp_path / "eval_val.json").read_text()) == saved
+  assert not list(tmp_path.glob(".*partial*"))             # no temporary left behind
   with pytest.raises(ValueError, match="unknown keys"):      # a misspelt key did nothing
-    evaluation.evaluate_workdir(workdir, data_overrides={"nmae": "stanford2d3d"}, out=tmp_path)
+    evaluation.evaluate_workdir(workdir, data_overrides={"nmae": "stanford2d3d"}, out=tmp_path,
+                                overwrite=True)
   for bad in ({"batch_size": 0}, {"max_images": 0}):
     with pytest.raises(ValueError, match=next(iter(bad))):
-      evaluation.evaluate_workdir(workdir, out=tmp_path, **bad)
+      evaluation.evaluate_workdir(workdir, out=tmp_path, overwrite=True, **bad)
 
 
 def test_other_resolutions_in_and_out(predictor):
@@ -194,6 +200,45 @@ def test_predict_files_with_the_default_formats(predictor, tmp_path):
       "no files match this pattern"]
 
 
+def test_predict_mirrors_the_input_tree_so_outputs_never_collide(predictor, tmp_path):
+  # By file stem alone, a/x.png and b/x.jpg collided: the second was skipped and only counted.
+  images = _images(3)
+  for name, im in zip(("a/x.png", "b/x.jpg", "b/x.png"), images, strict=True):
+    io.write_image(tmp_path / "in" / name, im)
+  report = predict.predict_files(predictor, [tmp_path / "in" / "a", tmp_path / "in" / "b"],
+                                 tmp_path / "out", predict.Options(formats=("npy",)),
+                                 progress=False)
+  assert report["failed"] == [] and report["skipped_existing"] == []
+  out = tmp_path / "out"
+  assert sorted(report["written"]) == [str(out / "a" / "x_depth.npy"),
+                                       str(out / "b" / "x_jpg_depth.npy"),
+                                       str(out / "b" / "x_png_depth.npy")]
+  for src, dst in (("a/x.png", "a/x"), ("b/x.jpg", "b/x_jpg"), ("b/x.png", "b/x_png")):
+    np.testing.assert_allclose(np.load(out / f"{dst}_depth.npy"),
+                               predictor(io.read_image(tmp_path / "in" / src)), rtol=1e-5,
+                               atol=1e-5)
+  assert not list(out.rglob(".*partial*"))
+
+
+def test_writes_are_atomic(tmp_path, monkeypatch):
+  target = tmp_path / "d" / "x.png"
+  io.write_image(target, np.zeros((4, 8, 3)))
+  before = target.read_bytes()
+  monkeypatch.setattr(io.cv2, "imwrite", lambda path, a: False)    # e.g. a full disk
+  with pytest.raises(OSError, match="could not write image"):
+    io.write_image(target, np.ones((4, 8, 3)))
+  assert target.read_bytes() == before and sorted(p.name for p in target.parent.iterdir()) == [
+      "x.png"]
+
+  def cut(*args, **kwargs):
+    raise OSError(28, "No space left on device")
+
+  monkeypatch.setattr(io.np, "save", cut)
+  with pytest.raises(OSError, match="No space left"):
+    io.write_npy(tmp_path / "d" / "x.npy", np.zeros(3))
+  assert sorted(p.name for p in target.parent.iterdir()) == ["x.png"]
+
+
 def test_predict_options_are_checked_before_the_checkpoint_is_loaded(tmp_path):
   for bad, match in (({"formats": ("npy", "jpg")}, r"formats: unknown \['jpg'\]"),
                      ({"formats": ()}, "formats: none given"),
@@ -262,6 +307,12 @@ def test_render_cli_and_example_script(workdir, tmp_path):
                         str(tmp_path / "m.png")], capture_output=True, text=True, timeout=300)
   assert res.returncode == 0, res.stderr[-2000:]
   assert io.read_image(tmp_path / "m.png").shape == (64, 128, 3)
+  before = (tmp_path / "m.png").read_bytes()               # an existing output is not replaced
+  res = subprocess.run([sys.executable, "bin/render.py", str(img), "--depth",
+                        str(tmp_path / "d.npy"), "--translation", "0", "0.2", "0", "--out",
+                        str(tmp_path / "m.png")], capture_output=True, text=True, timeout=300)
+  assert res.returncode == 2 and "m.png exists; --overwrite replaces it" in res.stderr
+  assert (tmp_path / "m.png").read_bytes() == before
   res = subprocess.run([sys.executable, "examples/quickstart.py", str(workdir)],
                        capture_output=True, text=True, timeout=600)
   assert res.returncode == 0, res.stderr[-2000:]

@@ -7,7 +7,6 @@ Metrics are per image, averaged over images (`metrics.Accumulator`), under both 
 
 import functools
 import itertools
-import json
 import pathlib
 
 import jax
@@ -92,7 +91,7 @@ def _lat_weighted_metrics(pred, gt, mask, *, d_min, d_max, protocol):
 
 def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, batch_size=None,
                      max_images=None, save_predictions=False, lat_weighted=False, baseline=None,
-                     out=None):
+                     out=None, overwrite=False):
   """Evaluates a checkpoint of `workdir` on `split` under both protocols (`bin/evaluate.py`).
 
   step: None (latest), "best" or a step number. data_overrides: keys of the run's config.data
@@ -101,9 +100,16 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
   lat_weighted: also the final depth's metrics with each pixel weighted by cos(latitude), its
   area on the sphere ("lat/..." keys). baseline "constant": also the constant predictor.
   Writes out/eval_{split}.json (out: the workdir by default); returns its dict, with "table"
-  (Markdown) and "path".
+  (Markdown) and "path". Existing outputs are an error unless `overwrite` (checked first);
+  every file is written whole or not at all.
   """
   workdir = checkpoint.find_workdir(workdir)
+  out = pathlib.Path(out) if out else workdir
+  existing = [p for p in (out / f"eval_{split}.json", out / "predictions")
+              if p.exists() and (save_predictions or p.suffix == ".json")]
+  if existing and not overwrite:
+    raise FileExistsError(f"{existing[0]} exists (from an earlier evaluation); pass "
+                          "overwrite=True (--overwrite) to replace it, or choose another out")
   if data_overrides:    # checked before the checkpoint is restored
     known = checkpoint.load_config(workdir).data.keys()
     unknown = sorted(set(data_overrides) - set(known))
@@ -113,7 +119,6 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
   config, graphdef, variables, step = inference.load_model(workdir, step)
   if data_overrides:
     config.data.update(data_overrides)
-  out = pathlib.Path(out) if out else workdir
   out.mkdir(parents=True, exist_ok=True)
   bs = config.eval.batch_size if batch_size is None else batch_size
   mesh = parallel.make_mesh()
@@ -138,7 +143,7 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
                                       protocol=protocol), prefix=f"lat/{protocol}/")
     if save_predictions:
       for i in range(n):
-        np.save(pred_dir / f"{count + i:05d}_depth.npy", outputs["depth"][i])
+        io.write_npy(pred_dir / f"{count + i:05d}_depth.npy", outputs["depth"][i])
         single_in = {k: v[i:i + 1] for k, v in inputs.items()}
         single_out = {k: v[i:i + 1] for k, v in outputs.items()}
         io.write_image(pred_dir / f"{count + i:05d}_panel.png",
@@ -161,6 +166,6 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
     tables += ["", f"constant {value:.3f} m:", metrics.table(base)]
   res["table"] = "\n".join(tables)
   path = out / f"eval_{split}.json"
-  path.write_text(json.dumps(res, indent=2))
+  io.write_json(path, res)
   res["path"] = str(path)
   return res
