@@ -11,26 +11,26 @@ from panojax.models import layers
 RNG = np.random.default_rng(0)
 
 
-@pytest.mark.parametrize("impl", ["cpu"])
+@pytest.mark.parametrize("kernels", ["cpu"])   # each tested against "xla"
 @pytest.mark.parametrize("stride", [1, 2])
-def test_conv3d_fast_forms_equal_xla(stride, impl):
+def test_conv3d_fast_forms_equal_xla(stride, kernels):
   x = jnp.asarray(RNG.normal(size=(2, 8, 8, 16, 3)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, 5)), jnp.float32)
   xp = ops.pad_depth(ops.pad_erp(x, 1, 1), 1, 1)
   s = (stride,) * 3
-  f = lambda impl: lambda a, b: ops.conv3d_valid(a, b, stride=s, kernels=impl)
-  np.testing.assert_allclose(f(impl)(xp, k), f("xla")(xp, k), rtol=1e-4, atol=1e-4)
-  loss = lambda impl: lambda a, b: jnp.sum(jnp.sin(f(impl)(a, b)))
-  ga = jax.grad(loss(impl), argnums=(0, 1))(xp, k)
+  f = lambda kernels: lambda a, b: ops.conv3d_valid(a, b, stride=s, kernels=kernels)
+  np.testing.assert_allclose(f(kernels)(xp, k), f("xla")(xp, k), rtol=1e-4, atol=1e-4)
+  loss = lambda kernels: lambda a, b: jnp.sum(jnp.sin(f(kernels)(a, b)))
+  ga = jax.grad(loss(kernels), argnums=(0, 1))(xp, k)
   gb = jax.grad(loss("xla"), argnums=(0, 1))(xp, k)
   for a, b in zip(ga, gb, strict=True):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("impl", ["cpu"])
+@pytest.mark.parametrize("kernels", ["cpu"])   # each tested against "xla"
 @pytest.mark.parametrize("cout", [1, 5])
 @pytest.mark.parametrize("stride,depth", [(1, 6), (2, 6), (2, 5), (2, 1)])
-def test_erp_conv3d_forms_equal_xla_on_the_padded_volume(stride, depth, cout, impl):
+def test_erp_conv3d_forms_equal_xla_on_the_padded_volume(stride, depth, cout, kernels):
   # conv3d_erp's own paths (depth taps summed shifted, stride-2 parity split, one output
   # channel by tap outputs) against the plain convolution of the explicitly padded volume:
   # values and gradients.
@@ -38,7 +38,7 @@ def test_erp_conv3d_forms_equal_xla_on_the_padded_volume(stride, depth, cout, im
   k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, cout)), jnp.float32)
   ref = lambda a, b: ops.conv3d_valid(ops.pad_depth(ops.pad_erp(a, 1, 1), 1, 1), b,
                                          stride=(stride,) * 3, kernels="xla")
-  fast = lambda a, b: ops.conv3d_erp(a, b, stride=stride, kernels=impl)
+  fast = lambda a, b: ops.conv3d_erp(a, b, stride=stride, kernels=kernels)
   assert fast(x, k).shape == (2, -(-depth // stride), 8 // stride, 16 // stride, cout)
   np.testing.assert_allclose(jax.jit(fast)(x, k), ref(x, k), rtol=1e-4, atol=1e-4)
   loss = lambda f: lambda a, b: jnp.sum(jnp.sin(f(a, b)))
@@ -73,17 +73,17 @@ def test_erp_conv3d_rejects_other_kernels_and_strides():
     ops.conv3d_erp(x, jnp.zeros((3, 3, 3, 3, 4)), stride=3)
 
 
-@pytest.mark.parametrize("impl", ["cpu"])
-def test_conv_transpose_phases_equal_xla(impl):
+@pytest.mark.parametrize("kernels", ["cpu"])   # each tested against "xla"
+def test_conv_transpose_phases_equal_xla(kernels):
   x = jnp.asarray(RNG.normal(size=(2, 4, 4, 8, 3)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, 5)), jnp.float32)
-  a = ops.conv_transpose3d_x2(x, k, kernels=impl)
+  a = ops.conv_transpose3d_x2(x, k, kernels=kernels)
   b = ops.conv_transpose3d_x2(x, k, kernels="xla")
   assert a.shape == (2, 8, 8, 16, 5)
   np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
-  loss = lambda impl: lambda xx, kk: jnp.sum(jnp.sin(ops.conv_transpose3d_x2(xx, kk,
-                                                                                kernels=impl)))
-  ga = jax.grad(loss(impl), argnums=(0, 1))(x, k)
+  loss = lambda kernels: lambda xx, kk: jnp.sum(jnp.sin(ops.conv_transpose3d_x2(xx, kk,
+                                                                                kernels=kernels)))
+  ga = jax.grad(loss(kernels), argnums=(0, 1))(x, k)
   gb = jax.grad(loss("xla"), argnums=(0, 1))(x, k)
   for u, v in zip(ga, gb, strict=True):
     np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-4)

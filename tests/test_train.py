@@ -1,7 +1,10 @@
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 
 import jax
 import numpy as np
@@ -318,3 +321,54 @@ def test_warm_start_takes_the_coarse_net_and_its_adam_state_only():
   assert counts and all(v == (7 if "['coarse']" in k else 0) for k, v in counts.items()), counts
   with pytest.raises(ValueError, match="shares no parameter"):
     state_lib.warm_start(fresh, {"other": np.zeros(3)})
+
+
+def _logged_step(workdir):
+  """The last training step metrics.jsonl records (0 before any)."""
+  path = workdir / "metrics.jsonl"
+  steps = [0]
+  if path.is_file():
+    for line in path.read_text().splitlines():
+      try:
+        rec = json.loads(line)
+      except ValueError:            # a line being written
+        continue
+      if rec.get("kind") == "train":
+        steps.append(rec["step"])
+  return max(steps)
+
+
+@pytest.mark.slow
+def test_killed_three_times_then_resumed_equals_an_uninterrupted_run_bit_for_bit(tmp_path):
+  """`kill -9` of bin/train.py right after steps 2, 4 and 6 are logged (each step's async
+  checkpoint save is then in flight), then a run to the end: the final weights and input
+  position equal an uninterrupted run's exactly."""
+  overrides = {"train.num_steps": "8", "train.log_every": "1", "train.checkpoint_every": "1",
+               "eval.every": "8"}
+  c = tiny()
+  for name, text in overrides.items():
+    configs.override(c, name, text)
+  training.train(c, tmp_path / "straight", progress=False)
+  killed = tmp_path / "killed"
+  cmd = [sys.executable, "bin/train.py", "--config", "configs/tiny.py", "--workdir", str(killed),
+         *(f"--config.{k}={v}" for k, v in overrides.items())]
+  for kill_after in (2, 4, 6):
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 600
+    while proc.poll() is None and _logged_step(killed) < kill_after:
+      assert time.monotonic() < deadline, "the run made no progress"
+      time.sleep(0.02)
+    assert proc.poll() is None, proc.stderr.read().decode()[-2000:]   # still running: kill it
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    proc.stderr.close()
+  done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+  assert done.returncode == 0, done.stderr[-2000:]
+  a, data_a = final_params(tmp_path / "straight", c)
+  b, data_b = final_params(killed, c)
+  assert data_a == data_b
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+    np.testing.assert_array_equal(x, y)
+  steps = [json.loads(line)["step"] for line in (killed / "metrics.jsonl").read_text().splitlines()
+           if json.loads(line)["kind"] == "train"]
+  assert steps == list(range(1, 9))          # each step logged once, none lost
