@@ -220,6 +220,36 @@ def test_predict_mirrors_the_input_tree_so_outputs_never_collide(predictor, tmp_
   assert not list(out.rglob(".*partial*"))
 
 
+def test_odd_inputs_are_predicted_or_refused_by_name(predictor, tmp_path):
+  """Inputs a user's folders hold: a 1x2 image, 16-bit, grayscale and RGBA PNGs are predicted;
+  an empty folder, a folder of non-images and an undecodable file are refused by name."""
+  import cv2
+
+  good = tmp_path / "good"
+  good.mkdir()
+  rng = np.random.default_rng(3)
+  cv2.imwrite(str(good / "tiny.png"), rng.integers(0, 255, (1, 2, 3), dtype=np.uint8))
+  cv2.imwrite(str(good / "deep.png"), rng.integers(0, 65535, (64, 128, 3), dtype=np.uint16))
+  cv2.imwrite(str(good / "gray.png"), rng.integers(0, 255, (32, 64), dtype=np.uint8))
+  cv2.imwrite(str(good / "rgba.png"), rng.integers(0, 255, (64, 128, 4), dtype=np.uint8))
+  (tmp_path / "empty").mkdir()
+  (tmp_path / "notes").mkdir()
+  (tmp_path / "notes" / "readme.txt").write_text("not an image")
+  (tmp_path / "broken.png").write_bytes(b"\x89PNG cut")
+  report = predict.predict_files(predictor, [good, tmp_path / "empty", tmp_path / "notes",
+                                             tmp_path / "broken.png"], tmp_path / "out",
+                                 predict.Options(formats=("npy",)), progress=False)
+  failed = dict(report["failed"])
+  assert sorted(failed) == sorted(str(p) for p in (tmp_path / "empty", tmp_path / "notes",
+                                                   tmp_path / "broken.png"))
+  assert "a folder with no images" in failed[str(tmp_path / "notes")]
+  assert "cannot decode image" in failed[str(tmp_path / "broken.png")]
+  for name, shape in (("tiny", (1, 2)), ("deep", (64, 128)), ("gray", (32, 64)),
+                      ("rgba", (64, 128))):
+    depth = np.load(tmp_path / "out" / "good" / f"{name}_depth.npy")
+    assert depth.shape == shape and np.all(np.isfinite(depth)) and np.all(depth > 0), name
+
+
 def test_writes_are_atomic(tmp_path, monkeypatch):
   target = tmp_path / "d" / "x.png"
   io.write_image(target, np.zeros((4, 8, 3)))

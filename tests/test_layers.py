@@ -146,13 +146,14 @@ def test_upsample_wraps_at_the_seam():
 
 def test_modules_run_and_keep_shapes():
   rngs = nnx.Rngs(0)
+  run = nnx.jit(lambda m, a: m(a))          # one compile per module, not one per op
   x = jnp.ones((2, 16, 32, 4))
-  assert layers.ConvBN(4, 8, 3, stride=2, rngs=rngs)(x).shape == (2, 8, 16, 8)
-  assert layers.ASPP(4, 8, 6, (1, 2, 3), rngs=rngs)(x).shape == (2, 16, 32, 6)
-  assert [t.shape for t in layers.SPP(4, 3, (8, 4), rngs=rngs)(x)] == [(2, 16, 32, 3)] * 2
+  assert run(layers.ConvBN(4, 8, 3, stride=2, rngs=rngs), x).shape == (2, 8, 16, 8)
+  assert run(layers.ASPP(4, 8, 6, (1, 2, 3), rngs=rngs), x).shape == (2, 16, 32, 6)
+  assert [t.shape for t in run(layers.SPP(4, 3, (8, 4), rngs=rngs), x)] == [(2, 16, 32, 3)] * 2
   v = jnp.ones((1, 8, 8, 16, 4))
-  assert layers.Conv3dBN(4, 6, stride=2, rngs=rngs)(v).shape == (1, 4, 4, 8, 6)
-  assert layers.ConvTranspose3d(4, 6, rngs=rngs)(v).shape == (1, 16, 16, 32, 6)
+  assert run(layers.Conv3dBN(4, 6, stride=2, rngs=rngs), v).shape == (1, 4, 4, 8, 6)
+  assert run(layers.ConvTranspose3d(4, 6, rngs=rngs), v).shape == (1, 16, 16, 32, 6)
 
 
 @pytest.mark.parametrize("kh,kw,h,w", [(4, 4, 8, 16), (3, 5, 10, 17), (8, 8, 8, 16), (1, 1, 3, 6)])

@@ -117,19 +117,19 @@ def test_a_few_dozen_steps_lower_the_loss(tmp_path):
 
 
 def test_resume_continues_exactly(tmp_path):
-  c = tiny(6)
-  c.train.checkpoint_every = 4      # straight: 4 and 6; stopped: 4; resumed: 6
-  c.eval.every = 6
+  c = tiny(4)
+  c.train.checkpoint_every = 2      # straight: 2 and 4; stopped: 2; resumed: 4
+  c.eval.every = 4
   training.train(c, tmp_path / "straight", progress=False)
-  training.train(c, tmp_path / "stopped", progress=False, max_steps=4)   # "killed" after step 4
+  training.train(c, tmp_path / "stopped", progress=False, max_steps=2)   # "killed" after step 2
   assert checkpoint.Checkpoints(tmp_path / "stopped" / "checkpoints",
-                                save_every=2).latest_step() == 4
+                                save_every=2).latest_step() == 2
   stopped = tmp_path / "stopped"
   saved = (stopped / "config.json").read_text()
-  with open(stopped / "metrics.jsonl", "a") as f:     # as if killed after logging step 5
-    f.write(json.dumps({"kind": "train", "step": 5, "loss": 999.0}) + "\n" + '{"kind": "tr')
+  with open(stopped / "metrics.jsonl", "a") as f:     # as if killed after logging step 3
+    f.write(json.dumps({"kind": "train", "step": 3, "loss": 999.0}) + "\n" + '{"kind": "tr')
   # Refused before anything is written: a fresh run over these checkpoints, another model.
-  with pytest.raises(ValueError, match="resume=False, but .* holds checkpoints at steps \\[4\\]"):
+  with pytest.raises(ValueError, match="resume=False, but .* holds checkpoints at steps \\[2\\]"):
     training.train(c, stopped, progress=False, resume=False)
   other = tiny(6)
   other.model.coarse.width *= 2
@@ -137,16 +137,16 @@ def test_resume_continues_exactly(tmp_path):
     training.train(other, stopped, progress=False)
   assert (stopped / "config.json").read_text() == saved
   c.train.keep_latest = 3                                              # may change on resume
-  res = training.train(c, stopped, progress=False)                       # resumes at 4
-  assert res.history[0]["step"] == 6
+  res = training.train(c, stopped, progress=False)                       # resumes at 2
+  assert res.history[0]["step"] == 4
   assert json.loads((stopped / "config.json").read_text())["train"]["keep_latest"] == 3
   records = [json.loads(line) for line in (stopped / "metrics.jsonl").read_text().splitlines()]
-  assert 999.0 not in [r.get("loss") for r in records]               # the step-5 record dropped
+  assert 999.0 not in [r.get("loss") for r in records]               # the step-3 record dropped
   assert len({(r["kind"], r["step"]) for r in records}) == len(records)
-  c.train.num_steps = 4              # fewer steps than the checkpoints hold: refused
-  with pytest.raises(ValueError, match="train.num_steps: 4, but .* already holds step 6"):
+  c.train.num_steps = 3              # fewer steps than the checkpoints hold: refused
+  with pytest.raises(ValueError, match="train.num_steps: 3, but .* already holds step 4"):
     training.train(c, stopped, progress=False)
-  c.train.num_steps = 6
+  c.train.num_steps = 4
   a, data_a = final_params(tmp_path / "straight", c)
   b, data_b = final_params(tmp_path / "stopped", c)
   assert data_a == data_b
