@@ -177,16 +177,17 @@ def test_corrupt_checkpoint_is_a_clear_error_and_newer_good_one_resumes(tmp_path
   training.train(c, tmp_path / "run", progress=False)
   ckdir = tmp_path / "run" / "checkpoints"
   # Corrupt the older checkpoint (step 2): resuming uses the newer, good one (step 4).
-  for f in (ckdir / "2" / "state").rglob("*"):
-    if f.is_file():
-      f.write_bytes(b"garbage")
+  corrupted = [f for f in (ckdir / "2").rglob("*") if f.is_file() and f.parent.name != "2"]
+  assert corrupted                   # the item folders hold files to corrupt
+  for f in corrupted:
+    f.write_bytes(b"garbage")
   c8 = tiny(6)
   res = training.train(c8, tmp_path / "run", progress=False)
   assert res.history[0]["step"] == 6
   # Now corrupt the newest: a clear error naming it.
   latest = max(int(p.name) for p in ckdir.iterdir() if p.name.isdigit())
-  shutil.rmtree(ckdir / str(latest) / "state")
-  (ckdir / str(latest) / "state").mkdir()
+  shutil.rmtree(ckdir / str(latest) / "model")
+  (ckdir / str(latest) / "model").mkdir()
   with pytest.raises(checkpoint.CheckpointError, match=f"step {latest}.*cannot be restored"):
     training.train(tiny(8), tmp_path / "run", progress=False)
 
