@@ -6,6 +6,13 @@ import pathlib
 from panojax import cpu_setup
 
 cpu_setup.apply()    # as the bin/ entry points do: the tests run the kernels users run
+# The tests' shapes are tiny, so XLA's compile time is most of their time: backend optimisation
+# level 0 compiles about twice as fast (the tiny train step 45 -> 23 s) the same programs. The
+# CLI tests' subprocesses inherit it; the one execution-bound test (test_stereo_training)
+# trains in a child with full optimisation. A level the user set is kept.
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                             + " --xla_backend_optimization_level=0").strip()
 
 import hypothesis  # noqa: E402
 import jax  # noqa: E402
@@ -19,17 +26,6 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 # without it, 13-23 s with it).
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-
-def pytest_configure(config):
-  """The default run (`-m 'not slow'`): its shapes are tiny, so XLA's compile time is most of
-  its time, and backend optimisation level 0 compiles about twice as fast (the tiny train step
-  45 -> 23 s) the same programs. The slow tests train for hundreds of steps, where the
-  optimised code pays. Set before the first computation; the CLI tests' subprocesses inherit
-  it; a level the user set is kept."""
-  flags = os.environ.get("XLA_FLAGS", "")
-  if config.option.markexpr.strip() == "not slow" and "--xla_backend_optimization_level" not in flags:
-    os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
-
 
 hypothesis.settings.register_profile("panojax", deadline=None, max_examples=25,
                                      derandomize=True, print_blob=True)

@@ -11,8 +11,15 @@ One short run is chaotic: a change of float rounding alone (a fused BatchNorm) m
 exact/disparity ratio of held-out AbsRel from 0.72 to 0.85, and initialisation seeds 0-2 gave
 0.78-0.93 on 4 held-out scenes; on 8 held-out scenes, seeds 0-2 gave 0.81, 0.84 and 0.76. So
 the check averages two seeds on 8 held-out scenes and asks for a 10% lower error. About ten
-minutes on 2 cores: `slow`.
+minutes on 2 cores: `slow`. The training runs in a child process compiled with XLA's full
+optimisation (the test process compiles at level 0, see conftest.py, which would make these
+1440 steps take half as long again).
 """
+
+import json
+import os
+import subprocess
+import sys
 
 import jax.numpy as jnp
 import numpy as np
@@ -42,8 +49,7 @@ def small_stereo_config(warp):
   return c
 
 
-@pytest.fixture(scope="module")
-def scenes():
+def make_scenes():
   c = get_config("stereo")
   n = NUM_TRAIN + NUM_HELD_OUT
   ds = synthetic.SyntheticScenes(seed=11, height=64, width=128, length=n,
@@ -67,12 +73,30 @@ def train_and_eval(scenes, warp, seed):
   return float(np.mean(per_image["metric/abs_rel"]))
 
 
+def held_out_abs_rel():
+  """{warp: [held-out AbsRel per seed]} of the three warps."""
+  scenes = make_scenes()
+  return {w: [train_and_eval(scenes, w, seed) for seed in SEEDS]
+          for w in ("exact", "linear", "disparity")}
+
+
 @pytest.mark.slow
-def test_spherical_warp_beats_disparity_sampling(scenes):
-  per_seed = {w: [train_and_eval(scenes, w, seed) for seed in SEEDS]
-              for w in ("exact", "linear", "disparity")}
+def test_spherical_warp_beats_disparity_sampling():
+  env = dict(os.environ)
+  env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
+  child = subprocess.run([sys.executable, "-m", "tests.test_stereo_training"], env=env,
+                         capture_output=True, text=True, timeout=3000)
+  assert child.returncode == 0, child.stderr[-3000:]
+  per_seed = json.loads(child.stdout.strip().splitlines()[-1])
   print(f"\nheld-out AbsRel after {STEPS} steps, seeds {SEEDS}:",
         {k: [round(v, 4) for v in vs] for k, vs in per_seed.items()})
   results = {w: float(np.mean(vs)) for w, vs in per_seed.items()}
   for w in ("exact", "linear"):
     assert results[w] < 0.9 * results["disparity"], per_seed
+
+
+if __name__ == "__main__":
+  from panojax import cpu_setup
+
+  cpu_setup.apply()
+  print(json.dumps(held_out_abs_rel()))
