@@ -15,8 +15,9 @@ import pathlib
 import time
 
 import jax
+from flax import nnx
 
-from panojax import checkpoint, inference, io, parallel, viz
+from panojax import checkpoint, io, parallel, viz
 from panojax.data import pipeline, sources
 from panojax.training import evaluation
 from panojax.training import state as state_lib
@@ -93,7 +94,7 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True) -> Run
   graphdef, state, start = _initial_state(config, ckpt, it, resume)
   state = parallel.replicate(state, mesh)
   steps = step_lib.train_steps(graphdef, config)
-  eval_step = step_lib.eval_step(inference.abstract_model(config.model)[0], config)
+  eval_step = step_lib.eval_step(nnx.graphdef(nnx.merge(graphdef, state)[0]), config)
   coarse_steps = tc.coarse_only_steps if config.model.mode in ("two_stage", "refine") else 0
   total = tc.num_steps if max_steps is None else min(tc.num_steps, max_steps)
   history, skipped, last_eval = [], 0, {}
