@@ -17,6 +17,7 @@ every process holds all of it.
 A workdir (`bin/train.py`'s output) is config.json + checkpoints/ + the run's logs.
 """
 
+import contextlib
 import json
 import math
 import pathlib
@@ -114,6 +115,21 @@ def step_choice(step):
   if isinstance(step, (int, np.integer)) or (isinstance(step, str) and step.isdigit()):
     return int(step)
   raise ValueError(f"step: expected 'latest', 'best' or a step number, got {step!r}")
+
+
+@contextlib.contextmanager
+def open_run(path, step=None):
+  """Yields (config, Checkpoints, the chosen step) of a workdir (or its checkpoints/ folder);
+  `step` as `Checkpoints.choose` takes it, checked before anything is read. The manager is
+  closed after the block."""
+  step = step_choice(step)
+  workdir = find_workdir(path)
+  config = load_config(workdir)
+  ck = Checkpoints(workdir / "checkpoints", save_every=1)
+  try:
+    yield config, ck, ck.choose(step)
+  finally:
+    ck.close()
 
 
 def saved_steps(directory):

@@ -63,16 +63,9 @@ def load_model(path, step: int | str | None = None):
   (best validation AbsRel; the latest when none was recorded), or a step number (an int, or its
   digits as a string, as a command line gives it).
   """
-  step = checkpoint.step_choice(step)
-  workdir = checkpoint.find_workdir(path)
-  config = checkpoint.load_config(workdir)
-  ck = checkpoint.Checkpoints(workdir / "checkpoints", save_every=1)
-  try:
-    step = ck.choose(step)
+  with checkpoint.open_run(path, step) as (config, ck, step):
     graphdef, abstract = abstract_model(config.model)
     variables = ck.restore_model(step, abstract)
-  finally:
-    ck.close()
   return config, graphdef, variables, int(step)
 
 

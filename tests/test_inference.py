@@ -10,6 +10,7 @@ from configs.tiny import get_config
 from panojax import inference, io, predict, training
 from panojax.data import sources
 from panojax.training import evaluation
+from panojax.training import state as state_lib
 
 
 @pytest.fixture(scope="module")
@@ -145,6 +146,11 @@ def test_checkpoint_step_choices_are_checked(workdir, predictor):
                      ("999", r"999 is not among the checkpoints \[2\]"), (1.5, "got 1.5")):
     with pytest.raises(ValueError, match=match):
       inference.load_model(workdir, bad)
+  # The whole train state (what train.init_from warm-starts from): the same model variables.
+  _, _, state, step = state_lib.load_state(workdir, "2")
+  assert step == 2
+  for a, b in zip(jax.tree.leaves(state[0]), jax.tree.leaves(predictor.variables), strict=True):
+    np.testing.assert_array_equal(a, b)
 
 
 def test_evaluate_cli_rejects_bad_data_overrides_before_loading(workdir):

@@ -92,13 +92,7 @@ def load_state(path, step=None):
   `inference.load_model`."""
   from panojax import checkpoint
 
-  workdir = checkpoint.find_workdir(path)
-  config = checkpoint.load_config(workdir)
-  ck = checkpoint.Checkpoints(workdir / "checkpoints", save_every=1)
-  try:
-    step = ck.choose(step)
+  with checkpoint.open_run(path, step) as (config, ck, step):
     graphdef, _ = create_state(config)
     state, _ = ck.restore(step, abstract_state(config))
-  finally:
-    ck.close()
   return config, graphdef, state, int(step)
