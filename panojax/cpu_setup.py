@@ -28,7 +28,7 @@ import os
 import sys
 
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
-_TESTED = ((0, 10), (0, 11))     # jaxlib [0.10, 0.11): an unknown flag aborts XLA
+_TESTED = ((0, 10), (0, 13))     # jaxlib [0.10, 0.13): an unknown flag aborts XLA
 _ACCELERATOR_PLUGINS = ("jax-cuda12-plugin", "jax-cuda13-plugin", "jax-rocm7-plugin",
                         "jax-rocm6-plugin", "libtpu")
 

@@ -40,7 +40,10 @@ def render_view(image: ArrayLike, depth: ArrayLike, translation: ArrayLike, *,
   valid = depth > 0
   points = geometry.erp_rays(h, w) * jnp.where(valid, depth, 1.0)[..., None]
   rows, cols, radius = geometry.points_to_pixel(points - translation, h, w)
-
+  # One value of each coordinate for both its floor and its fraction: XLA may otherwise
+  # recompute `rows` in two fusions whose rounding differs (jaxlib 0.11+ at O0 did), and at a
+  # pixel centre floor and fraction then disagree by a whole pixel.
+  rows, cols = jax.lax.optimization_barrier((rows, cols))
   r0 = jnp.floor(rows)
   c0 = jnp.floor(cols)
   fr, fc = rows - r0, cols - c0

@@ -75,10 +75,27 @@ def test_set_xla_flags_respects_the_user_and_untested_jaxlibs(monkeypatch):
   env = {"XLA_FLAGS": "--xla_cpu_experimental_ynn_fusion_type=eltwise"}
   assert not cpu_setup.set_xla_flags(env)                  # the user's choice stands
   assert env["XLA_FLAGS"] == "--xla_cpu_experimental_ynn_fusion_type=eltwise"
-  for version in ((0, 9), (0, 11), None):                  # an unknown flag would abort XLA
+  for version in ((0, 9), (0, 13), None):                  # an unknown flag would abort XLA
     monkeypatch.setattr(cpu_setup, "_jaxlib_version", lambda v=version: v)
     env = {}
     assert not cpu_setup.set_xla_flags(env) and "XLA_FLAGS" not in env
+
+
+def test_the_installed_jaxlib_runs_a_convolution_with_the_flag():
+  """The flag set_xla_flags adds for this jaxlib is one XLA knows (an unknown one aborts)."""
+  env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "PANOJAX_CPU_SETUP")}
+  env["JAX_PLATFORMS"] = "cpu"
+  probe = """
+from panojax import cpu_setup
+added = cpu_setup.set_xla_flags()
+import jax, jax.numpy as jnp
+y = jax.lax.conv_general_dilated(jnp.ones((1, 8, 8, 4)), jnp.ones((3, 3, 4, 2)), (1, 1), "VALID",
+                                 dimension_numbers=("NHWC", "HWIO", "NHWC"))
+print(added, float(y.sum()))
+"""
+  out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True,
+                       check=True, timeout=300)
+  assert out.stdout.split() == ["True", str(36.0 * 36 * 2)]
 
 
 def test_apply_does_nothing_when_switched_off_or_off_cpu(monkeypatch):
