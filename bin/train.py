@@ -11,9 +11,13 @@ A run resumes from the latest checkpoint in its workdir, with the settings given
 of steps, learning rates, evaluation; it lists what changed). A different model, or
 --resume=false over existing checkpoints, is refused before anything is written: use a new
 --workdir.
+
+SIGTERM (SLURM preemption, scancel) or Ctrl-C saves a checkpoint after the step in flight and
+exits with status 75 (EX_TEMPFAIL); the same command resumes. 0: done; 1: an error (named).
 """
 
 import argparse
+import os
 import pathlib
 import sys
 
@@ -45,6 +49,9 @@ def parse_args(argv=None):
   p.add_argument("--resume", type=_bool, default=None,
                  help="resume from the workdir's latest checkpoint (default: yes when there is "
                  "one; false refuses a workdir that has one)")
+  p.add_argument("--no-progress", action="store_true",
+                 help="plain log lines every train.log_every steps instead of a progress bar "
+                 "(for batch-job logs)")
   args, rest = p.parse_known_args(argv)
   try:
     config = configs.load(args.config)
@@ -64,15 +71,23 @@ def main():
   from absl import logging
 
   from panojax import checkpoint, parallel, training
-  from panojax.data import readers
+  from panojax.data import pipeline, readers
+  from panojax.training import preemption
 
   logging.set_verbosity(logging.WARNING)   # orbax logs every save step at INFO
 
   parallel.maybe_initialize_distributed()
   workdir = args.workdir or str(_ROOT / "runs" / pathlib.Path(args.config.split(":")[0]).stem)
   try:
-    result = training.train(config, workdir, resume=args.resume)
-  except (checkpoint.CheckpointError, training.NonFiniteLossError, readers.DataError) as e:
+    result = training.train(config, workdir, resume=args.resume,
+                            progress=not args.no_progress)
+  except preemption.Preempted as e:
+    print(f"train.py: {e}", file=sys.stderr, flush=True)
+    if e.step is None:        # the save outlived train.save_on_signal_timeout: do not wait
+      os._exit(preemption.EXIT_PREEMPTED)
+    return preemption.EXIT_PREEMPTED
+  except (checkpoint.CheckpointError, training.NonFiniteLossError, readers.DataError,
+          pipeline.DataWorkerError) as e:
     print(f"train.py: error: {e}", file=sys.stderr)     # the message says what is left on disk
     return 1
   if jax.process_index() == 0:      # process 0 writes the run's files

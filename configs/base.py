@@ -52,6 +52,9 @@ def base_config():
   c.train.keep_latest = 2
   c.train.keep_best = 3
   c.train.on_nonfinite = "stop"      # stop | skip
+  # Seconds a SIGTERM/SIGINT's checkpoint save may take before the run exits without it (the
+  # previous checkpoint then stands); None waits for it.
+  c.train.save_on_signal_timeout = None
   c.train.init_from = ""             # a workdir: start from its latest checkpoint's matching
                                      # arrays (e.g. a coarse-only run's CoordNet); not on resume
 

@@ -139,14 +139,16 @@ def open_run(path, step=None):
 
 
 def saved_steps(directory):
-  """The sorted steps of the checkpoints in `directory` ([] if it does not exist)."""
-  if not pathlib.Path(directory).is_dir():
+  """The sorted steps of the complete checkpoints in `directory` ([] if it does not exist).
+
+  Read from the folder names (orbax renames a save's temporary folder to its step when it is
+  complete), not through an orbax manager: opening one runs a collective, and the processes
+  of a multi-process run, racing process 0's creation of the folder, would not all open one.
+  """
+  directory = pathlib.Path(directory)
+  if not directory.is_dir():
     return []
-  ck = Checkpoints(directory, save_every=1)
-  try:
-    return sorted(ck.steps())
-  finally:
-    ck.close()
+  return sorted(int(p.name) for p in directory.iterdir() if p.name.isdigit() and p.is_dir())
 
 
 class Checkpoints:

@@ -1,3 +1,7 @@
+import os
+import signal
+import time
+
 import numpy as np
 import pytest
 
@@ -154,3 +158,34 @@ def test_eval_dataset_takes_the_first_max_images_in_order(source):
       pipeline.eval_dataset(source, batch_size=4, max_images=bad)
   with pytest.raises(ValueError, match="batch_size"):
     pipeline.eval_dataset(source, batch_size=0)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="finds the workers in /proc")
+def test_a_killed_worker_is_a_clear_error_not_a_hang(source):
+  it = pipeline.to_iterator(pipeline.train_dataset(source, batch_size=2, seed=0), num_workers=2)
+  next(it)
+  workers = [pid for pid in map(int, filter(str.isdigit, os.listdir("/proc")))
+             if _parent(pid) == os.getpid() and b"spawn_main" in _cmdline(pid)]
+  assert len(workers) == 2
+  os.kill(workers[0], signal.SIGKILL)
+  t0 = time.monotonic()
+  with pytest.raises(pipeline.DataWorkerError, match=r"a data worker process died: .*exit code -9"):
+    for _ in range(200):
+      next(it)
+  assert time.monotonic() - t0 < 60
+
+
+def _cmdline(pid):
+  try:
+    with open(f"/proc/{pid}/cmdline", "rb") as f:
+      return f.read()
+  except OSError:
+    return b""
+
+
+def _parent(pid):
+  try:
+    with open(f"/proc/{pid}/stat") as f:
+      return int(f.read().rsplit(")", 1)[1].split()[1])
+  except (OSError, ValueError, IndexError):
+    return None

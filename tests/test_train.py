@@ -431,3 +431,14 @@ def test_rematerialised_blocks_give_the_same_step():
   assert ma["grad_norm"] == pytest.approx(mb["grad_norm"], rel=1e-5)
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):   # BatchNorm stats too
     np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+
+
+def test_without_progress_the_run_prints_plain_log_and_evaluation_lines(tmp_path, capsys):
+  training.train(tiny(4), tmp_path / "run", progress=False)
+  out = capsys.readouterr().out.splitlines()
+  assert [line.split(":")[0] for line in out if line.startswith("step ")] == ["step 2/4",
+                                                                              "step 4/4"]
+  evals = [line for line in out if line.startswith("eval step ")]
+  assert [line.split(" (")[0] for line in evals] == ["eval step 3", "eval step 4"]
+  assert "(4 images): Abs Rel " in evals[0] and "median protocol" in evals[0]
+  assert "; coarse Abs Rel " in evals[0] and "\r" not in "".join(out)

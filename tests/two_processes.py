@@ -7,9 +7,9 @@ import subprocess
 import sys
 
 
-def run(script, *args, timeout):
+def run(script, *args, timeout, returncode=0):
   """Runs `python script PROCESS_ID PORT *args` as processes 0 and 1 of one cluster; returns
-  the JSON object each printed on its last line (fails the test on a non-zero exit)."""
+  the JSON object each printed on its last line (fails the test on another exit status)."""
   with socket.socket() as s:
     s.bind(("localhost", 0))
     port = str(s.getsockname()[1])
@@ -22,7 +22,7 @@ def run(script, *args, timeout):
     for p in procs:
       p.kill()
   for p, (_, err) in zip(procs, outs, strict=True):
-    assert p.returncode == 0, err[-3000:]
+    assert p.returncode == returncode, err[-3000:]
   return [json.loads(out.strip().splitlines()[-1]) for out, _ in outs]
 
 

@@ -17,6 +17,7 @@ unchanged by either).
 """
 
 import dataclasses
+import signal
 
 import grain
 import numpy as np
@@ -122,6 +123,45 @@ def eval_dataset(source, *, batch_size, max_images=None, shard_index=0, shard_co
   return ds.batch(batch_size, drop_remainder=False)
 
 
+def _ignore_stop_signals(*_):
+  """A worker leaves SIGTERM and SIGINT (sent to the whole process group by Ctrl-C and
+  scancel) to the main process, which stops the run cleanly (`training.preemption`)."""
+  signal.signal(signal.SIGINT, signal.SIG_IGN)
+  signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+class DataWorkerError(RuntimeError):
+  """A data worker process died (killed, or out of memory); the run cannot go on."""
+
+
+class _Iterator:
+  """grain's iterator, with a dead worker process reported as a DataWorkerError."""
+
+  def __init__(self, it, num_workers):
+    self._it, self._num_workers = it, num_workers
+
+  def __iter__(self):
+    return self
+
+  def __next__(self):
+    try:
+      return next(self._it)
+    except RuntimeError as e:
+      if "terminated unexpectedly" not in str(e):
+        raise
+      raise DataWorkerError(
+          f"a data worker process died: {str(e).split('. ')[0]} (-9: killed, often by the "
+          f"out-of-memory killer). The run stops; the last checkpoint stands and a rerun "
+          f"resumes from it. Fewer workers (data.num_workers, now {self._num_workers}) or a "
+          "smaller batch need less memory") from None
+
+  def get_state(self):
+    return self._it.get_state()
+
+  def set_state(self, state):
+    self._it.set_state(state)
+
+
 def to_iterator(ds, *, num_workers=0, prefetch=2):
   """An iterator with get_state()/set_state(); worker processes when num_workers > 0.
 
@@ -132,5 +172,6 @@ def to_iterator(ds, *, num_workers=0, prefetch=2):
     raise ValueError(f"prefetch: need >= 1, got {prefetch}")
   it = ds.to_iter_dataset(grain.ReadOptions(num_threads=prefetch, prefetch_buffer_size=prefetch))
   if num_workers > 0:
-    it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
-  return iter(it)
+    it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers),
+                        worker_init_fn=_ignore_stop_signals)
+  return _Iterator(iter(it), num_workers)

@@ -64,6 +64,17 @@ def evaluate(eval_step, variables, source_ds, mesh, batch_size, *, max_batches=N
   return acc.result(), first
 
 
+def summary_line(res):
+  """One line of an evaluation's results (`evaluate`'s dict with "step"): both protocols."""
+  v = lambda k: res.get(k, float("nan"))
+  line = (f"eval step {res['step']} ({res.get('num_images', 0)} images): Abs Rel "
+          f"{v('metric/abs_rel'):.4f} (median protocol {v('median/abs_rel'):.4f}), RMSE "
+          f"{v('metric/rmse'):.4f}, δ<1.25 {v('metric/delta1'):.4f}")
+  if "coarse/metric/abs_rel" in res:
+    line += f"; coarse Abs Rel {res['coarse/metric/abs_rel']:.4f}"
+  return line
+
+
 def constant_prediction(train_source, num=64):
   """The constant-depth baseline: the mean valid GT depth of the first `num` train images."""
   vals = [train_source[i]["depth"] for i in range(min(num, len(train_source)))]

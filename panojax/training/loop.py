@@ -6,6 +6,9 @@ if `config.train.on_nonfinite == "skip"`. With several processes
 (`parallel.maybe_initialize_distributed`), each host reads its own shard of the training data,
 every host evaluates the whole validation split, and process 0 writes the run's files.
 
+SIGTERM or SIGINT stops the run after the step in flight with a checkpoint of that exact state
+(`training.preemption`): `train` then raises `Preempted`, a KeyboardInterrupt.
+
 Between logs, evaluations and checkpoint saves the loop reads nothing back from the device:
 steps are dispatched asynchronously, so the next batch is read, augmented and transferred
 while a step runs; the steps' metrics are read at the next of those points.
@@ -23,7 +26,7 @@ from flax import nnx
 
 from panojax import checkpoint, io, parallel, viz
 from panojax.data import pipeline, sources
-from panojax.training import evaluation
+from panojax.training import evaluation, preemption
 from panojax.training import state as state_lib
 from panojax.training import step as step_lib
 from panojax.training import workdir as wd
@@ -74,13 +77,21 @@ def _initial_state(config, ckpt, it, resume):
   return graphdef, state, 0
 
 
-def train(config, workdir, *, resume=None, max_steps=None, progress=True) -> RunResult:
+def train(config, workdir, *, resume=None, max_steps=None, progress=True,
+          callback=None) -> RunResult:
   """Trains `config` in `workdir` (created); resumes from its latest checkpoint by default.
 
   resume: None resumes where there are checkpoints; False refuses a workdir that has some (a
   fresh run would mix with them); True resumes if there are any. A resumed run may change any
   setting but config.model (see `workdir.resume_changes`). Writes the files `training.workdir`
-  lists; returns a `RunResult`.
+  lists; returns a `RunResult`. Each evaluation prints one summary line; without `progress`
+  (a tqdm bar) each log step prints a plain line. `callback(event, step)`, if given, is
+  called with "step" after each step is dispatched, "eval" as an evaluation starts and "save"
+  after a checkpoint save is started (it may still be writing).
+
+  On SIGTERM or SIGINT (in the main thread) the run saves the state after the step in flight,
+  waits for the save (at most `train.save_on_signal_timeout` seconds, if set) and raises
+  `preemption.Preempted`; running `train` again resumes from that step.
   """
   wd.check_config(config)           # nothing is written before the config and data are checked
   tc = config.train
@@ -105,7 +116,15 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True) -> Run
   history, skipped, last_eval = [], 0, {}
   log = wd.open_log(workdir / "metrics.jsonl", start) if proc == 0 else open(os.devnull, "w")
 
+  def say(line):
+    (bar.write if bar is not None else print)(line)
+
+  def notify(event, step):
+    if callback is not None:
+      callback(event, step)
+
   def run_eval(step):
+    notify("eval", step)
     ds = pipeline.eval_dataset(val_src, batch_size=config.eval.batch_size)
     t0 = time.perf_counter()
     res, first = evaluation.evaluate(eval_step, state[0], ds, mesh, config.eval.batch_size,
@@ -113,6 +132,8 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True) -> Run
     res = {"kind": "eval", "step": step, "seconds": time.perf_counter() - t0, **res}
     log.write(json.dumps(wd.jsonable(res)) + "\n")
     log.flush()
+    if proc == 0:
+      say(evaluation.summary_line(res))
     if first is not None and proc == 0:
       out, inp = first
       io.write_image(workdir / "samples" / f"step_{step:07d}.png",
@@ -145,42 +166,67 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True) -> Run
               "skip such steps instead.")
     return host[-1] if host else None
 
+  stop = preemption.StopSignals()
+  abandoned = False      # a save on a signal that outlived save_on_signal_timeout
+
+  def stop_after(done, saved):
+    """Saves the state after step `done` (unless this step saved it), waits, raises."""
+    nonlocal abandoned
+    flush(done)          # a non-finite step still stops the run as a non-finite step
+    stop.stopping = True
+    if not saved:
+      ckpt.save(done, state, it.get_state(), force=True)    # no metrics: never a "best"
+      notify("save", done)
+    finished = preemption.wait_with_timeout(ckpt.wait, tc.get("save_on_signal_timeout"))
+    abandoned = not finished
+    raise preemption.Preempted(stop.signum, done if finished else None, ckpt.directory)
+
   try:
-    for step in range(start, total):
-      batch = evaluation.model_inputs(next(it))
-      state, m = steps[step < coarse_steps](state, parallel.shard_batch(batch, mesh))
-      pending.append(m)
-      done = step + 1
-      log_now = done % tc.log_every == 0 or done == total
-      eval_now = done % config.eval.every == 0 or done == total
-      if not (log_now or eval_now or ckpt.should_save(done, force=done == total)):
+    with stop:
+      for step in range(start, total):
+        batch = evaluation.model_inputs(next(it))
+        state, m = steps[step < coarse_steps](state, parallel.shard_batch(batch, mesh))
+        pending.append(m)
+        done = step + 1
+        notify("step", done)
+        log_now = done % tc.log_every == 0 or done == total
+        eval_now = done % config.eval.every == 0 or done == total
+        saved = False
+        if log_now or eval_now or ckpt.should_save(done, force=done == total):
+          m = flush(done)
+          if log_now:
+            now = time.perf_counter()
+            rate = (done - n_last) / max(now - t_last, 1e-9)
+            t_last, n_last = now, done
+            rec = {"kind": "train", "step": done, "steps_per_s": rate,
+                   "skipped_total": skipped, "stage": "coarse" if step < coarse_steps else "full",
+                   **{k: float(v) for k, v in m.items()}}
+            history.append(rec)
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            if bar is not None:
+              bar.set_postfix(loss=f"{rec['loss']:.4f}", sps=f"{rate:.2f}")
+            elif proc == 0:
+              print(f"step {done}/{total}: loss {rec['loss']:.4f}, {rate:.2f} steps/s",
+                    flush=True)
+          metrics_for_ckpt = None
+          if eval_now:
+            last_eval = run_eval(done)
+            metrics_for_ckpt = {"abs_rel": float(last_eval.get("metric/abs_rel", math.inf))}
+          saved = ckpt.save(done, state, it.get_state(), metrics=metrics_for_ckpt,
+                            force=done == total)
+          if saved:
+            notify("save", done)
         if bar is not None:
           bar.update(1)
-        continue       # nothing read from the device: the next batch loads while this runs
-      m = flush(done)
-      if log_now:
-        now = time.perf_counter()
-        rate = (done - n_last) / max(now - t_last, 1e-9)
-        t_last, n_last = now, done
-        rec = {"kind": "train", "step": done, "steps_per_s": rate, "skipped_total": skipped,
-               "stage": "coarse" if step < coarse_steps else "full",
-               **{k: float(v) for k, v in m.items()}}
-        history.append(rec)
-        log.write(json.dumps(rec) + "\n")
-        log.flush()
-        if bar is not None:
-          bar.set_postfix(loss=f"{rec['loss']:.4f}", sps=f"{rate:.2f}")
-      metrics_for_ckpt = None
-      if eval_now:
-        last_eval = run_eval(done)
-        metrics_for_ckpt = {"abs_rel": float(last_eval.get("metric/abs_rel", math.inf))}
-      ckpt.save(done, state, it.get_state(), metrics=metrics_for_ckpt, force=done == total)
-      if bar is not None:
-        bar.update(1)
+        if done < total and stop.requested(done):
+          stop_after(done, saved)
+        # else nothing was read from the device: the next batch loads while this step runs
   finally:
     if bar is not None:
       bar.close()
-    ckpt.close()
+    if not abandoned:
+      ckpt.close()
     log.close()
   if not last_eval and start >= total:
     last_eval = run_eval(total)

@@ -41,6 +41,10 @@ def check_loop_config(config):
   for name, value, least in fields:
     if isinstance(value, bool) or not isinstance(value, int) or value < least:
       raise ValueError(f"{name}: need an integer >= {least}, got {value!r}")
+  timeout = tc.get("save_on_signal_timeout")
+  if timeout is not None and (isinstance(timeout, bool) or not isinstance(timeout, (int, float))
+                              or not timeout > 0):
+    raise ValueError(f"train.save_on_signal_timeout: need seconds > 0 or None, got {timeout!r}")
   if tc.on_nonfinite not in ("stop", "skip"):
     raise ValueError(f"train.on_nonfinite: expected 'stop' or 'skip', got {tc.on_nonfinite!r}")
   if not 0 <= ev.d_min < ev.d_max:
