@@ -11,6 +11,13 @@ from panojax.models import layers
 RNG = np.random.default_rng(0)
 
 
+@pytest.fixture(autouse=True)
+def _fresh_rng():
+  """Each test draws from a generator of its own: the same numbers whatever ran before it."""
+  global RNG
+  RNG = np.random.default_rng(0)
+
+
 @pytest.mark.parametrize("kernels", ["cpu"])   # each tested against "xla"
 @pytest.mark.parametrize("stride", [1, 2])
 def test_conv3d_fast_forms_equal_xla(stride, kernels):
@@ -226,6 +233,15 @@ def _batch_norm_ref(x, scale, bias, eps, relu):
   return (np.maximum(y, 0) if relu else y), mean, var
 
 
+def _batch_norm_jnp(x, scale, bias, eps, relu):
+  """The same formula in plain jnp (autodiff gives its VJP)."""
+  axes = tuple(range(x.ndim - 1))
+  mean = x.mean(axes)
+  var = ((x - mean) ** 2).mean(axes)
+  y = (x - mean) * jax.lax.rsqrt(var + eps) * scale + bias
+  return (jax.nn.relu(y) if relu else y), mean, var
+
+
 @pytest.mark.parametrize("relu", [False, True])
 # The channel sums of arrays of 2^18 values or more halve their rows (the product of all axes
 # but the last two) while the count is even: 128 rows to one, 3 * 2^13 to 3 then summed.
@@ -240,10 +256,18 @@ def test_fused_batch_norm_matches_numpy_and_its_gradient_checks(shape, relu):
   for a, b in zip(got, _batch_norm_ref(x, scale, bias, 1e-5, relu), strict=True):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
   # All three outputs carry gradient (the module stop-gradients the running statistics, but
-  # the function's VJP is complete), checked along random directions against finite
-  # differences.
+  # the function's VJP is complete): the closed-form VJP equals autodiff of the plain
+  # formula, and (without the ReLU, whose kink finite differences straddle at some of the
+  # 10^5 pixels) agrees with finite differences along random directions.
   f = lambda x, s, b: ops.batch_norm(x, s, b, 1e-5, relu)
-  check_grads(f, (x, scale, bias), order=1, modes=["rev"], atol=2e-2, rtol=2e-2)
+  cot = tuple(jnp.asarray(RNG.normal(size=o.shape), jnp.float32) for o in got)
+  fused = jax.jit(lambda *a: jax.vjp(f, *a)[1](cot))(x, scale, bias)
+  plain = jax.jit(lambda *a: jax.vjp(lambda *b: _batch_norm_jnp(*b, 1e-5, relu), *a)[1](cot))(
+      x, scale, bias)
+  for a, b in zip(fused, plain, strict=True):
+    np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-3 * float(np.abs(b).max()))
+  if not relu:
+    check_grads(f, (x, scale, bias), order=1, modes=["rev"], atol=2e-2, rtol=2e-2)
 
 
 @pytest.mark.parametrize("shape", [(2, 64, 64, 32), (3, 8, 1024, 4, 3)])

@@ -8,6 +8,13 @@ from panojax import losses, metrics
 RNG = np.random.default_rng(0)
 
 
+@pytest.fixture(autouse=True)
+def _fresh_rng():
+  """Each test draws from a generator of its own: the same numbers whatever ran before it."""
+  global RNG
+  RNG = np.random.default_rng(0)
+
+
 def berhu_ref(pred, gt, valid):
   e = np.abs(pred - gt)[valid]
   c = max(0.2 * e.max(), 1e-6)

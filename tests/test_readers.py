@@ -13,6 +13,13 @@ from panojax.data import matterport3d, readers, sources, stanford2d3d, threed60
 RNG = np.random.default_rng(0)
 
 
+@pytest.fixture(autouse=True)
+def _fresh_rng():
+  """Each test draws from a generator of its own: the same numbers whatever ran before it."""
+  global RNG
+  RNG = np.random.default_rng(0)
+
+
 def _rgb(h, w):
   return np.round(RNG.uniform(size=(h, w, 3)) * 255) / 255
 

@@ -13,8 +13,15 @@ from tests import reference as ref
 from tests.conftest import depth_edges
 
 H, W, C = 16, 32, 4
+SOURCE = np.random.default_rng(0).uniform(size=(H, W, C)).astype(np.float32)
 RNG = np.random.default_rng(0)
-SOURCE = RNG.uniform(size=(H, W, C)).astype(np.float32)
+
+
+@pytest.fixture(autouse=True)
+def _fresh_rng():
+  """Each test draws from a generator of its own: the same numbers whatever ran before it."""
+  global RNG
+  RNG = np.random.default_rng(0)
 
 
 @functools.partial(jax.jit, static_argnames=("mode",))

@@ -9,6 +9,13 @@ from panojax import ops
 from panojax.ops import winograd
 
 RNG = np.random.default_rng(0)
+
+
+@pytest.fixture(autouse=True)
+def _fresh_rng():
+  """Each test draws from a generator of its own: the same numbers whatever ran before it."""
+  global RNG
+  RNG = np.random.default_rng(0)
 DN = ("NHWC", "HWIO", "NHWC")
 
 
