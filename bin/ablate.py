@@ -1,17 +1,14 @@
 #!/usr/bin/env python
-"""Runs an ablation table of experiments/ablations.py: trains its unfinished rows, evaluates each on
-the held-out synthetic test split (both protocols), then refreshes REPORT.md.
+"""Runs ablation tables of experiments/ablations.py over their seeds, resumably, keeping each
+row/seed's result in --results (committed: docs/ablations/results), then rebuilds REPORT.md.
 
-  python bin/ablate.py --suite swl --workdir runs/ablations
-  python bin/ablate.py --suite all --workdir runs/ablations     # every table, in order
+  python bin/ablate.py --suite swl                     # a whole table, every seed
+  python bin/ablate.py --suite all --max-runs 10       # a piece of the work: 10 row/seeds
   python bin/ablate.py --list
 
-Resumable: a finished row (rows/NAME/row.json) is not re-run, a partly trained row resumes
-from its checkpoint, and rows shared between tables are trained once; `--skip a,b` leaves rows
-out. Time here (2 cores), in the order of `all`, each row counted in the first suite that
-trains it: stages 18.9 min (4 rows), swl 13.0, cascade 17.7, directions 17.9, sampling 10.5,
-warp 0 (its rows are shared): 78 min in all. A one-level stereo row takes 3-4 min, a
-two-level one 4-6.5, a whole-pipeline row 6.5-8.
+A row/seed with a result file is not run again, a partly trained one resumes from its
+checkpoint in --workdir, and rows shared between tables are trained once; `--skip a,b` leaves
+rows out. Each suite's time is in the report.
 """
 
 import argparse
@@ -32,7 +29,10 @@ def main():
   p = argparse.ArgumentParser(description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--suite", action="append", choices=[*ablations.SUITES, "all"])
-  p.add_argument("--workdir", default="runs/ablations")
+  p.add_argument("--workdir", default="runs/ablations", help="the rows' training runs")
+  p.add_argument("--results", default="docs/ablations/results",
+                 help="one JSON file per row and seed (what the report is built from)")
+  p.add_argument("--max-runs", type=int, default=None, help="stop after this many row/seeds")
   p.add_argument("--list", action="store_true", help="print the suites and their rows")
   p.add_argument("--no-progress", action="store_true")
   p.add_argument("--skip", default="", help="comma-separated rows to leave out this time "
@@ -52,13 +52,20 @@ def main():
     p.error(f"--skip: unknown rows {sorted(skip - set(ablations.ROWS))}; rows: "
             + ", ".join(ablations.ROWS))
   names = list(ablations.SUITES) if "all" in args.suite else args.suite
-  descriptions = {k: v[0] for k, v in ablations.ROWS.items()}
+  left = args.max_runs
   for name in names:
     t0 = time.perf_counter()
-    runner.run_suite(name, ablations.SUITES[name], ablations.row_config, args.workdir,
-                       progress=not args.no_progress, skip=skip)
-    print(f"[{name}] finished in {(time.perf_counter() - t0) / 60:.1f} min")
-  path = runner.write_report(args.workdir, ablations.SUITES, descriptions)
+    left_before = left
+    n = runner.run_suite(name, ablations.SUITES[name], ablations.row_config, args.workdir,
+                         args.results, skip=skip, max_runs=left,
+                         progress=not args.no_progress)
+    left = None if left is None else left - n
+    print(f"[{name}] {n} row/seeds run in {(time.perf_counter() - t0) / 60:.1f} min")
+    if left_before is not None and left <= 0:
+      break
+  from experiments import report
+  path = report.write_report(args.results, ablations.SUITES, ablations.ROWS,
+                             out=pathlib.Path(args.results).parent)
   print(f"wrote {path}")
   return 0
 

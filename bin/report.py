@@ -1,10 +1,9 @@
 #!/usr/bin/env python
-"""Writes REPORT.md for an ablation workdir (bin/ablate.py): one table per suite in the
-paper's columns, the paper's numbers beside them, training-curve PNGs and, per suite, whether
-the paper's ordering held here.
+"""Rebuilds docs/ablations/REPORT.md and its figures from the committed results, without
+training: the same REPORT.md for the same results (figures need the `report` extra).
 
-  python bin/report.py runs/ablations                       # -> runs/ablations/REPORT.md
-  python bin/report.py runs/ablations --out docs/ablations  # the committed report
+  python bin/report.py                                   # docs/ablations/results -> REPORT.md
+  python bin/report.py --results runs/mine/results --out runs/mine
 """
 
 import argparse
@@ -17,19 +16,18 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 def main():
   p = argparse.ArgumentParser(description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("workdir")
-  p.add_argument("--out", default=None, help="folder for REPORT.md and plots (default: workdir)")
-  p.add_argument("--command", default=None, help="the command line to quote in the report")
+  p.add_argument("--results", default="docs/ablations/results",
+                 help="the folder of per-row, per-seed result files (bin/ablate.py --results)")
+  p.add_argument("--out", default=None, help="folder for REPORT.md and figures (default: the "
+                 "results folder's parent)")
   args = p.parse_args()
-  from experiments import ablations, runner
+  from experiments import ablations, report
 
-  if not (pathlib.Path(args.workdir) / "rows").is_dir():
-    print(f"{args.workdir}: no rows/ folder; run bin/ablate.py --workdir {args.workdir} first",
+  if not pathlib.Path(args.results).is_dir():
+    print(f"{args.results}: no results folder; run bin/ablate.py --results {args.results}",
           file=sys.stderr)
     return 1
-  descriptions = {k: v[0] for k, v in ablations.ROWS.items()}
-  path = runner.write_report(args.workdir, ablations.SUITES, descriptions, out=args.out,
-                               command=args.command)
+  path = report.write_report(args.results, ablations.SUITES, ablations.ROWS, out=args.out)
   print(f"wrote {path}")
   return 0
 

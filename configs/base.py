@@ -20,6 +20,7 @@ def base_config():
   c.data.num_test = 64
   c.data.views = c.model.get_ref("views")
   c.data.with_views = False          # extra GT views in each example (stereo-only mode)
+  c.data.views_from = "render"       # synthetic views: exact renders, or "dibr" of the GT depth
   c.data.train_list = ""
   c.data.val_list = ""
   c.data.test_list = ""

@@ -1,5 +1,6 @@
-"""The ablation suite: every row's config builds and trains a step, the runner skips finished
-rows and runs the others for real, and the report has the tables and verdicts."""
+"""The ablation suite: every row's config builds and trains a step, the runner resumes over
+rows and seeds, the intervals match independent references, and the report is rebuilt from
+the results alone, byte for byte."""
 
 import json
 import subprocess
@@ -11,8 +12,7 @@ import pytest
 from flax import nnx
 
 from configs import models
-from experiments import ablations, runner
-from panojax import io
+from experiments import ablations, runner, stats
 from panojax.data import sources
 from panojax.models import panodepth
 from panojax.training import state as state_lib
@@ -56,7 +56,9 @@ def test_rows_of_a_table_share_budget_data_and_seed():
       vals = {eval(f"c.{key}", {"c": c}) for c in cs}   # noqa: S307 - fixed field names
       assert len(vals) == 1, (name, key, vals)
     for better, worse in suite["claims"]:
-      assert better in suite["rows"] and worse in suite["rows"], (name, better, worse)
+      for side in (better, worse):
+        row, _, head = side.partition("@")
+        assert row in suite["rows"] and head in ("", "coarse"), (name, side)
 
 
 def test_unknown_row_is_refused():
@@ -83,93 +85,123 @@ def test_every_row_trains_one_step(row):
   one_step(row)
 
 
-def fake_record(row, abs_rel):
-  test = {f"{p}/{k}": abs_rel * (1 + i / 10) for p in ("metric", "median")
-          for i, k in enumerate(runner.COLUMNS)}
-  return {"row": row, "steps": 10, "params": 12345, "train_seconds": 60.0,
-          "eval_seconds": 5.0, "test": {**test, "num_images": 64}}
+def fake_result(row, seed, abs_rel, n=8, noise=0.0, coarse=None):
+  rng = np.random.default_rng([seed, len(row)])
+  base = abs_rel + noise * rng.standard_normal() + 0.01 * np.linspace(-1, 1, n)
+  names = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
+  per_image = {f"{p}/{k}": list(base * (1 + i / 10)) for p in ("metric", "median")
+               for i, k in enumerate(names)}
+  if coarse is not None:
+    per_image |= {f"coarse/{p}/{k}": list((base - abs_rel + coarse) * (1 + i / 10))
+                  for p in ("metric", "median") for i, k in enumerate(names)}
+  return {"row": row, "seed": seed, "steps": 10, "params": 12345, "train_seconds": 60.0,
+          "eval_seconds": 5.0, "per_image": per_image,
+          "pair_median": {"abs_rel": list(base[::2] * 1.1)},
+          "machine": {"cpu": "test CPU", "cores": 2, "python": "3.12", "jax": "0.0",
+                      "jaxlib": "0.0", "flax": "0.0"},
+          "curve": {"train": [[s, 1.0 / s, s * 0.5] for s in (1, 5, 10)], "val": []}}
 
 
-def write_fake(workdir, row, abs_rel, with_curve=True):
-  d = runner.row_dir(workdir, row)
-  d.mkdir(parents=True)
-  (d / "row.json").write_text(json.dumps(fake_record(row, abs_rel)))
-  if with_curve:
-    lines = [json.dumps({"kind": "train", "step": s, "loss": 1.0 / s}) for s in (1, 5, 10)]
-    (d / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+def write_fake(results, row, seed, abs_rel, **kw):
+  path = runner.result_path(results, row, seed)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  path.write_text(json.dumps(fake_result(row, seed, abs_rel, **kw)))
 
 
-def test_runner_skips_finished_rows_and_runs_the_rest(tmp_path, monkeypatch):
+def test_paired_t_matches_scipy_and_holm_matches_the_definition():
+  from scipy import stats as scipy_stats
+
+  d = np.array([-0.012, -0.004, -0.009, 0.001, -0.007])
+  mean, low, high, p = stats.paired_t(d)
+  ref = scipy_stats.ttest_1samp(d, 0.0)
+  ci = ref.confidence_interval(0.95)
+  np.testing.assert_allclose([mean, low, high, p], [d.mean(), ci.low, ci.high, ref.pvalue],
+                             rtol=1e-10)
+  np.testing.assert_allclose(stats.holm([0.01, 0.04, 0.03, np.nan, 0.2]),
+                             [0.04, 0.09, 0.09, np.nan, 0.2])      # 4 tests: 4p, 3p, 2p, p
+  np.testing.assert_allclose(stats.holm([0.01, 0.04], num_tests=3), [0.03, 0.08])   # 1 to come
+  assert stats.verdict(-0.01, 0.01) == "holds" and stats.verdict(0.01, 0.01) == "fails"
+  assert stats.verdict(-0.01, 0.2) == "inconclusive"
+
+
+def test_two_level_bootstrap_matches_a_numpy_reference():
+  rng = np.random.default_rng(3)
+  diff = rng.normal(-0.01, 0.02, (4, 6))
+  low, high = stats.two_level_bootstrap(diff, num=500, seed=11)
+  draw = np.random.default_rng(11)
+  seeds, images = draw.integers(0, 4, (500, 4)), draw.integers(0, 6, (500, 6))
+  means = [np.mean([diff[s, i] for s in seeds[b] for i in images[b]]) for b in range(500)]
+  np.testing.assert_allclose([low, high], np.quantile(means, [0.025, 0.975]), rtol=1e-12)
+  assert low < diff.mean() < high
+
+
+def test_runner_resumes_seed_major_and_never_reruns(tmp_path):
   suite = ablations.SUITES["swl"]
-  write_fake(tmp_path, "disparity_1level", 0.2)
-  write_fake(tmp_path, "stereo_base", 0.1)
-  trained = []
+  write_fake(tmp_path, "stereo_base", 0, 0.1)            # a result left by an earlier piece
+  ran = []
 
-  def fake_run_row(row, config, workdir, **kw):      # the training itself: the slow test below
-    trained.append(row)
-    write_fake(workdir, row, 0.15)
-    return runner.row_result(workdir, row)
+  def fake_run(row, seed):                               # the training: the slow test below
+    ran.append((row, seed))
+    write_fake(tmp_path, row, seed, 0.2)
+    return json.loads(runner.result_path(tmp_path, row, seed).read_text())
 
-  monkeypatch.setattr(runner, "run_row", fake_run_row)
-  out = runner.run_suite("swl", suite, tiny_row, tmp_path, progress=False, log=lambda s: None)
-  assert trained == ["swl_1level"]
-  assert out["stereo_base"]["test"]["metric/abs_rel"] == pytest.approx(0.1)
-  assert out["swl_1level"]["test"]["metric/abs_rel"] == pytest.approx(0.15)
-  # A second invocation trains nothing.
-  trained.clear()
-  runner.run_suite("swl", suite, tiny_row, tmp_path, progress=False, log=lambda s: None)
-  assert trained == []
-  assert json.loads((tmp_path / "suites" / "swl.json").read_text())["rows"] == list(suite["rows"])
+  kw = dict(run=fake_run, log=lambda s: None)
+  assert runner.run_suite("swl", suite, None, tmp_path / "wd", tmp_path, max_runs=3, **kw) == 3
+  assert ran == [("disparity_1level", 0), ("swl_1level", 0), ("disparity_1level", 1)]
+  n = runner.run_suite("swl", suite, None, tmp_path / "wd", tmp_path, **kw)
+  assert n == 3 * len(suite["seeds"]) - 4 and len(set(ran)) == len(ran)
+  ran.clear()
+  assert runner.run_suite("swl", suite, None, tmp_path / "wd", tmp_path, **kw) == 0
+  assert ran == []
+
+
+def report(tmp_path):
+  subprocess.run([sys.executable, "bin/report.py", "--results", str(tmp_path / "results"),
+                  "--out", str(tmp_path / "docs")], capture_output=True, text=True, check=True)
+  return (tmp_path / "docs" / "REPORT.md").read_text()
+
+
+def test_report_judges_by_interval_and_is_rebuilt_byte_for_byte(tmp_path):
+  res = tmp_path / "results"
+  for seed in ablations.STEREO_SEEDS:
+    write_fake(res, "stereo_base", seed, 0.10, noise=0.002)
+    write_fake(res, "swl_1level", seed, 0.15, noise=0.002)       # clearly worse: holds
+    write_fake(res, "disparity_1level", seed, 0.13, noise=0.002)  # better than swl: fails
+  for seed in ablations.STAGES_SEEDS:
+    write_fake(res, "panodepth", seed, 0.180, noise=0.03, coarse=0.17)
+    write_fake(res, "coarse_only", seed, 0.181, noise=0.03)      # within the noise
+  first = report(tmp_path)
+  assert report(tmp_path) == first                               # the same bytes again
+  claims = {line.split("|")[2].strip(): line for line in first.splitlines()
+            if line.startswith("| [")}
+  assert "**holds**" in claims["`stereo_base` < `swl_1level`"]
+  assert "**fails**" in claims["`swl_1level` < `disparity_1level`"]
+  assert "**inconclusive**" in claims["`panodepth` < `coarse_only`"]
+  assert "| 5 |" in claims["`stereo_base` < `swl_1level`"]
+  assert "| 3 | -0.05" in claims["`panodepth@coarse` < `coarse_only`"]   # the coarse head
+  assert "The same rows' coarse depth, metric protocol" in first
+  assert "`panodepth` < `coarse_refine` (stages)" in first       # one row missing: not judged
+  assert "| `stereo_base` | two-level SWL (linear), D1=24, D2=12, inverse depth, V ±0.24 m | 12k | 5 | 0.10" in first
+  assert "0.1264" in first and "CoordNet with Refinement" in first   # the paper's numbers
+  assert "## directions\n\n**Claim 4" in first and "Not run yet." in first
+  assert "- 21 row/seeds: test CPU, 2 cores" in first
 
 
 @pytest.mark.slow
 def test_run_row_trains_evaluates_and_records_a_row(tmp_path):
-  rec = runner.run_row("swl_1level", tiny_row("swl_1level"), tmp_path, progress=False)
-  saved = json.loads((runner.row_dir(tmp_path, "swl_1level") / "row.json").read_text())
-  assert saved == rec
-  assert rec["steps"] == 2 and rec["test"]["num_images"] == 2 and rec["params"] > 0
-  assert np.isfinite(rec["test"]["metric/abs_rel"]) and np.isfinite(rec["test"]["median/rmse"])
+  rec = runner.run_row("swl_1level", 7, tiny_row("swl_1level"), tmp_path / "wd",
+                       tmp_path / "results", progress=False)
+  saved = json.loads(runner.result_path(tmp_path / "results", "swl_1level", 7).read_text())
+  assert saved == json.loads(json.dumps(rec))
+  assert rec["seed"] == 7 and rec["steps"] == 2 and rec["params"] > 0
+  assert len(rec["per_image"]["metric/abs_rel"]) == 2 == 2 * len(rec["pair_median"]["abs_rel"])
+  assert np.isfinite(rec["per_image"]["median/rmse"]).all()
+  assert [p[0] for p in rec["curve"]["train"]] == [1, 2]
+  assert json.loads((tmp_path / "wd" / "rows" / "swl_1level" / "seed7" / "config.json")
+                    .read_text())["seed"] == 7
 
 
-def test_report_tables_and_verdicts(tmp_path):
-  write_fake(tmp_path, "coarse_only", 0.20)
-  write_fake(tmp_path, "coarse_refine", 0.15)
-  write_fake(tmp_path, "panodepth", 0.18)          # beats coarse_only, not coarse_refine
-  write_fake(tmp_path, "disparity_1level", 0.3, with_curve=False)
-  write_fake(tmp_path, "swl_1level", 0.2)
-  write_fake(tmp_path, "stereo_base", 0.1)
-  r = subprocess.run([sys.executable, "bin/report.py", str(tmp_path), "--out",
-                      str(tmp_path / "docs")], capture_output=True, text=True, check=True)
-  assert "REPORT.md" in r.stdout
-  text = (tmp_path / "docs" / "REPORT.md").read_text()
-  assert "| [stages](#stages) |" in text and "partly (1/2)" in text
-  assert "| [swl](#swl) |" in text and "| yes |" in text
-  cascade = next(line for line in text.splitlines() if line.startswith("| [cascade]"))
-  assert cascade.endswith("| yes, 1 of 7 comparisons run |")   # 2 of its 6 rows exist
-  assert "Rows not run, so their comparisons are not judged: `planes_1x16`" in text
-  assert "directions" not in text                      # no rows at all: no section
-  assert "0.1264" in text and "CoordNet with Refinement" in text    # the paper's numbers
-  assert "`panodepth` < `coarse_only` (0.1800 vs 0.2000)" in text
-  assert "`panodepth` ≥ `coarse_refine`" in text
-  assert "| `coarse_refine` |" in text and "0.1500" in text and "12k" in text
-  assert "median protocol" in text
-  assert (tmp_path / "docs" / "stages_loss.png").is_file()
-  img = io.read_image(tmp_path / "docs" / "swl_loss.png")
-  assert img.ndim == 3 and img.std() > 0
-
-
-def test_report_refuses_a_folder_without_rows(tmp_path):
-  r = subprocess.run([sys.executable, "bin/report.py", str(tmp_path)], capture_output=True,
-                     text=True)
-  assert r.returncode == 1 and "no rows/ folder" in r.stderr
-
-
-def test_runner_leaves_out_skipped_rows(tmp_path, monkeypatch):
-  write_fake(tmp_path, "disparity_1level", 0.2)
-  write_fake(tmp_path, "stereo_base", 0.1)
-  monkeypatch.setattr(runner, "run_row", lambda *a, **k: pytest.fail("nothing to train"))
-  out = runner.run_suite("swl", ablations.SUITES["swl"], tiny_row, tmp_path, progress=False,
-                           log=lambda s: None, skip={"swl_1level"})
-  assert set(out) == {"disparity_1level", "stereo_base"}
-  checks = runner.check_claims(ablations.SUITES["swl"], out)
-  assert checks == []          # both claims involve the skipped row
+def test_report_refuses_a_missing_results_folder(tmp_path):
+  r = subprocess.run([sys.executable, "bin/report.py", "--results", str(tmp_path / "none")],
+                     capture_output=True, text=True)
+  assert r.returncode == 1 and "no results folder" in r.stderr

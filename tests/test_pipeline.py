@@ -189,3 +189,23 @@ def _parent(pid):
       return int(f.read().rsplit(")", 1)[1].split()[1])
   except (OSError, ValueError, IndexError):
     return None
+
+
+def test_views_from_dibr_are_dibr_renders_of_the_ground_truth_depth():
+  from configs.base import base_config
+  from panojax import dibr
+  from panojax.data import sources
+
+  c = base_config().data
+  c.height, c.num_train, c.with_views = 16, 2, True
+  c.views = ((0.0, 0.24, 0.0),)
+  exact = sources.make_source(c, "train")[1]
+  c.views_from = "dibr"
+  ex = sources.make_source(c, "train")[1]
+  want, _ = dibr.render_views(exact["rgb"], exact["depth"], np.float32([[0.0, 0.24, 0.0]]))
+  np.testing.assert_allclose(ex["views"], want, atol=1e-4)     # jitted there, eager here
+  np.testing.assert_array_equal(ex["rgb"], exact["rgb"])
+  assert not np.allclose(ex["views"], exact["views"])       # holes and splats, not a render
+  c.views_from = "exact"
+  with pytest.raises(ValueError, match="data.views_from"):
+    sources.make_source(c, "train")

@@ -12,15 +12,45 @@ def check_split(split):
     raise ValueError(f"split: expected train, val or test, got {split!r}")
 
 
+VIEWS_FROM = ("render", "dibr")
+
+
+class DibrViews:
+  """A source whose extra views are DIBR renders of its reference image from its ground-truth
+  depth (`dibr.render_views`, holes black) instead of exact renders: the paper's setting for
+  its view ablations, and an upper bound for views synthesised from a predicted depth."""
+
+  def __init__(self, source):
+    import jax
+
+    from panojax import dibr
+
+    self.source = source
+    self._render = jax.jit(dibr.render_views)
+
+  def __len__(self):
+    return len(self.source)
+
+  def __getitem__(self, index):
+    ex = dict(self.source[index])
+    views, _ = self._render(ex["rgb"], ex["depth"], ex["translations"])
+    ex["views"] = np.asarray(views)
+    return ex
+
+
 def synthetic_split(cfg, split):
   """Train / val / test index ranges that never overlap: [0, n_train), then val, then test."""
   check_split(split)
   n = {"train": cfg.num_train, "val": cfg.num_val, "test": cfg.num_test}
   start = {"train": 0, "val": cfg.num_train, "test": cfg.num_train + cfg.num_val}[split]
   views = np.asarray(cfg.views, np.float32).reshape(-1, 3)
-  return synthetic.SyntheticScenes(seed=cfg.seed, height=cfg.height, width=2 * cfg.height,
-                                   start=start, length=n[split],
-                                   translations=views if cfg.with_views else ())
+  source = synthetic.SyntheticScenes(seed=cfg.seed, height=cfg.height, width=2 * cfg.height,
+                                     start=start, length=n[split],
+                                     translations=views if cfg.with_views else ())
+  views_from = cfg.get("views_from", "render")
+  if views_from not in VIEWS_FROM:
+    raise ValueError(f"data.views_from: expected one of {VIEWS_FROM}, got {views_from!r}")
+  return DibrViews(source) if cfg.with_views and views_from == "dibr" else source
 
 
 # The field each real dataset cannot do without: the split lists may hold absolute paths (then

@@ -1,0 +1,264 @@
+"""REPORT.md of the ablations, built from the committed per-row, per-seed results alone.
+
+`write_report(results, suites, rows)` reads `results/ROW/seedS.json` (experiments/runner.py)
+and writes REPORT.md beside the results folder, the same bytes for the same results, and one
+figure per suite (matplotlib, the `report` extra; without it the figures are left as they are).
+"""
+
+import json
+import pathlib
+
+import numpy as np
+
+from experiments import stats
+from panojax.metrics import HEADERS, NAMES
+
+PROTOCOLS = (("metric", "metric protocol: depth as predicted"),
+             ("median", "median protocol per image: each prediction scaled by "
+                        "median(gt) / median(pred)"))
+
+
+def load_results(results):
+  """{row: {seed: result}} of every result file under `results`."""
+  out = {}
+  for path in sorted(pathlib.Path(results).glob("*/seed*.json")):
+    rec = json.loads(path.read_text())
+    out.setdefault(rec["row"], {})[int(rec["seed"])] = rec
+  return out
+
+
+def seed_means(records, key, *, pairs=False):
+  """{seed: mean over test images of `key`} (pairs: of the pair-median values)."""
+  field = "pair_median" if pairs else "per_image"
+  return {s: float(np.mean(r[field][key])) for s, r in records.items() if key in r[field]}
+
+
+def _pm(values, spec=".4f"):
+  v = np.asarray(values, np.float64)
+  if v.size == 0:
+    return "–"
+  if v.size == 1:
+    return format(v[0], spec)
+  return f"{format(v.mean(), spec)} ± {format(v.std(ddof=1), spec)}"
+
+
+def _params(n):
+  return f"{n / 1e6:.2f}M" if n >= 1e5 else f"{n / 1e3:.0f}k"
+
+
+def row_table(suite, results, rows, prefix, protocol):
+  lines = ["| row | what | #params | seeds | " + " | ".join(HEADERS) + " |",
+           "|---|---|---:|---:|" + "---:|" * len(HEADERS)]
+  for row in suite["rows"]:
+    recs = results.get(row, {})
+    recs = {s: r for s, r in recs.items() if s in suite["seeds"]}
+    if not recs:
+      lines.append(f"| `{row}` | {rows[row][0]} | – | 0 |" + " – |" * len(HEADERS))
+      continue
+    cells = [_pm(list(seed_means(recs, f"{prefix}{protocol}/{k}").values())) for k in NAMES]
+    params = _params(next(iter(recs.values()))["params"])
+    lines.append(f"| `{row}` | {rows[row][0]} | {params} | {len(recs)} | "
+                 + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+def pair_table(suite, results):
+  """Abs Rel under the paper's evaluation (median over pairs, pixel-weighted)."""
+  lines = ["| row | seeds | Abs Rel, median per image | Abs Rel, median per pair (paper's code) |",
+           "|---|---:|---:|---:|"]
+  for row in suite["rows"]:
+    recs = {s: r for s, r in results.get(row, {}).items() if s in suite["seeds"]}
+    per_image = list(seed_means(recs, "median/abs_rel").values())
+    pair = list(seed_means(recs, "abs_rel", pairs=True).values())
+    lines.append(f"| `{row}` | {len(recs)} | {_pm(per_image)} | {_pm(pair)} |")
+  return "\n".join(lines)
+
+
+def paper_table(suite):
+  rows = [(r, p) for r, p in suite["rows"].items() if p]
+  if not rows:
+    return None
+  lines = ["| our row | paper row | #params | " + " | ".join(HEADERS) + " |",
+           "|---|---|---:|" + "---:|" * len(HEADERS)]
+  for row, p in rows:
+    lines.append(f"| `{row}` | {p['label']} | {p.get('params') or '–'} | "
+                 + " | ".join(format(p[k], ".4f") for k in NAMES) + " |")
+  return "\n".join(lines)
+
+
+def _side(results, name, key):
+  """(the row's results, the per-image key) of a claim's side: `row`, or `row@coarse` for the
+  row's coarse depth."""
+  row, _, head = name.partition("@")
+  return results.get(row, {}), (f"{head}/{key}" if head else key)
+
+
+def judge_claims(suites, results, *, key="metric/abs_rel"):
+  """[claim dict] for every distinct claim (a pair in several suites is one test) whose two
+  rows share at least 2 seeds, with the t-interval, the two-level bootstrap, the
+  Holm-adjusted p (over all of them) and the verdict."""
+  claims = {}
+  for name, suite in suites.items():
+    for better, worse in suite["claims"]:
+      if (better, worse) in claims:
+        claims[better, worse]["suites"].append(name)
+        continue
+      (a, ka), (b, kb) = (_side(results, better, key), _side(results, worse, key))
+      seeds = sorted(s for s in suite["seeds"] if s in a and s in b
+                     and ka in a[s]["per_image"] and kb in b[s]["per_image"])
+      if len(seeds) < 2:
+        continue
+      diff = np.array([np.subtract(a[s]["per_image"][ka], b[s]["per_image"][kb])
+                       for s in seeds])
+      mean, low, high, p = stats.paired_t(diff.mean(axis=1))
+      boot = stats.two_level_bootstrap(diff, seed=len(claims))
+      pa = seed_means({s: a[s] for s in seeds}, ka.replace("metric/", ""), pairs=True)
+      pb = seed_means({s: b[s] for s in seeds}, kb.replace("metric/", ""), pairs=True)
+      pair = stats.paired_t([pa[s] - pb[s] for s in seeds if s in pa and s in pb])
+      claims[better, worse] = dict(suites=[name], better=better, worse=worse, seeds=seeds,
+                                   mean=mean, low=low, high=high, p=p, boot=boot, pair=pair)
+  claims = list(claims.values())
+  planned = {pair for suite in suites.values() for pair in suite["claims"]}
+  adjusted = stats.holm([c["p"] for c in claims], num_tests=len(planned))
+  for c, pa in zip(claims, adjusted, strict=True):
+    c["p_holm"] = float(pa)
+    c["verdict"] = stats.verdict(c["mean"], c["p_holm"])
+  return claims
+
+
+def claims_table(claims):
+  lines = ["| suite | claim: A beats B | seeds | Δ = A − B | 95% t-interval | "
+           "95% bootstrap | Holm p | verdict | Δ, paper's protocol (95% t) |",
+           "|---|---|---:|---:|---|---|---:|---|---|"]
+  for c in claims:
+    pm, plo, phi, _ = c["pair"]
+    paper_way = "–" if np.isnan(plo) else f"{pm:+.4f} [{plo:+.4f}, {phi:+.4f}]"
+    lines.append(
+        f"| {', '.join(f'[{s}](#{s})' for s in c['suites'])} | "
+        f"`{c['better']}` < `{c['worse']}` | "
+        f"{len(c['seeds'])} | {c['mean']:+.4f} | [{c['low']:+.4f}, {c['high']:+.4f}] | "
+        f"[{c['boot'][0]:+.4f}, {c['boot'][1]:+.4f}] | {c['p_holm']:.3f} | "
+        f"**{c['verdict']}** | {paper_way} |")
+  return "\n".join(lines)
+
+
+def suite_cost(suite, results):
+  recs = [r for row in suite["rows"] for s, r in results.get(row, {}).items()
+          if s in suite["seeds"]]
+  return len(recs), sum(r["train_seconds"] + r["eval_seconds"] for r in recs), \
+      sorted({r["steps"] for r in recs})
+
+
+def machines(results):
+  seen = {}
+  for recs in results.values():
+    for r in recs.values():
+      m = r["machine"]
+      key = (m["cpu"], m["cores"], m["python"], m["jax"], m["jaxlib"], m["flax"])
+      seen[key] = seen.get(key, 0) + 1
+  return [f"- {n} row/seeds: {cpu}, {cores} cores, Python {py}, jax {jax} / jaxlib {jl}, "
+          f"flax {fl}" for (cpu, cores, py, jax, jl, fl), n in sorted(seen.items())]
+
+
+def draw_curves(path, name, suite, results):
+  """The training loss of each row against steps: the mean over seeds and its range."""
+  try:
+    import matplotlib
+  except ImportError:
+    return False
+  matplotlib.use("Agg")
+  from matplotlib import pyplot as plt
+
+  fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+  for row in suite["rows"]:
+    recs = [r for s, r in sorted(results.get(row, {}).items()) if s in suite["seeds"]]
+    if not recs:
+      continue
+    n = min(len(r["curve"]["train"]) for r in recs)
+    steps = np.array([p[0] for p in recs[0]["curve"]["train"][:n]])
+    loss = np.array([[p[1] for p in r["curve"]["train"][:n]] for r in recs])
+    (line,) = ax.plot(steps, loss.mean(0), label=f"{row} ({len(recs)} seeds)")
+    ax.fill_between(steps, loss.min(0), loss.max(0), color=line.get_color(), alpha=0.15)
+  ax.set(title=f"{name}: training loss (mean over seeds, band: min to max)", xlabel="step",
+         ylabel="loss", yscale="log")
+  ax.grid(True, which="both", alpha=0.3)
+  ax.legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path)
+  plt.close(fig)
+  return True
+
+
+INTRO = """# panojax ablations: the paper's claims at CPU scale
+
+Every row is trained on the embedded synthetic scenes at 64x128 (`experiments/ablations.py`)
+and evaluated on the same 64 held-out test scenes, once per seed; a seed sets the
+initialisation and the data order. Tables give the mean ± the standard deviation over seeds.
+A claim "A beats B" is judged on the paired per-seed difference Δ of test Abs Rel (metric
+protocol): its 95% t-interval over seeds (the verdict's basis; `experiments/stats.py` says why),
+a two-level bootstrap over seeds and test images as a check, and the p-value Holm-adjusted over
+every distinct claim the suites make (run or not, so that a verdict stands as results arrive).
+**holds**: adjusted p < 0.05 in the paper's direction; **fails**: the other way;
+**inconclusive**: neither (an unadjusted interval may then exclude 0). The paper's numbers
+stand beside ours for orientation only: they come from other data (3D60, Stanford2D3D) at
+256x512, with full-width networks and far longer training, so only orderings compare.
+
+Protocols: *metric* compares depth as predicted; *median per image* scales each prediction by
+median(gt) / median(pred) over its valid pixels; *median per pair* is the paper's code's
+evaluation (`evaluate_fullpipeline.py`: batches of 2 scaled jointly, errors averaged over the
+pair's valid pixels), here over our depth range. RMSElog is the RMSE of natural logarithms.
+All protocols use valid ground truth in 0.1–10 m.
+
+Deviations from the paper: learning rates 1e-3 for both networks (paper 2e-4 CoordNet, 5e-4
+stereo), halved every half run (paper: a fixed epoch schedule); 160 stereo and 240 pipeline
+steps at batch 4 (paper: hundreds of epochs); networks narrowed for 2 CPU cores (widths 8,
+D1=24, D2=12 planes against 48/24); 64x128 synthetic scenes, not 256x512 real ones;
+augmentation: roll and flip for vertical rigs only (a roll would rotate a horizontal baseline
+that the model holds fixed), so rigs with other baselines train without it.
+"""
+
+
+def write_report(results, suites, rows, *, out=None, command="python bin/report.py"):
+  """Writes out/REPORT.md (out: the folder holding `results`) and the suites' figures."""
+  results_dir = pathlib.Path(results)
+  out = pathlib.Path(out) if out else results_dir.parent
+  out.mkdir(parents=True, exist_ok=True)
+  results = load_results(results_dir)
+  claims = judge_claims(suites, results)
+  body = [INTRO, f"Rebuilt from `{results_dir.name}/` by `{command}`; the rows are run by "
+          "`python bin/ablate.py --suite NAME` (resumable).", "", "## The claims", ""]
+  body += [claims_table(claims) if claims else "No claim has two seeds of both rows yet.", ""]
+  not_run = [f"`{b}` < `{w}` ({n})" for n, s in suites.items() for b, w in s["claims"]
+             if not any(n in c["suites"] and (c["better"], c["worse"]) == (b, w)
+                        for c in claims)]
+  if not_run:
+    body += ["Not judged yet (fewer than 2 seeds of both rows): " + "; ".join(not_run) + ".",
+             ""]
+  for name, suite in suites.items():
+    n, seconds, steps = suite_cost(suite, results)
+    body += [f"## {name}", "", f"**{suite['title']}**", ""]
+    if not n:
+      body += ["Not run yet.", ""]
+      continue
+    body += [f"{n} row/seeds, {', '.join(map(str, steps))} steps each, "
+             f"{seconds / 60:.1f} min of training and evaluation (rows shared with other "
+             "suites counted in each).", ""]
+    for protocol, text in PROTOCOLS:
+      body += [f"Test split, {text}:", "", row_table(suite, results, rows, "", protocol), ""]
+      if any("coarse/metric/abs_rel" in r["per_image"] for row in suite["rows"]
+             for r in results.get(row, {}).values()):
+        body += [f"The same rows' coarse depth, {protocol} protocol:", "",
+                 row_table(suite, results, rows, "coarse/", protocol), ""]
+    body += ["Abs Rel under the two median protocols:", "", pair_table(suite, results), ""]
+    paper = paper_table(suite)
+    if paper:
+      body += [f"The paper's {suite['paper_table']} (other data, for orientation):", "",
+               paper, ""]
+    figure = f"{name}_loss.png"
+    draw_curves(out / figure, name, suite, results)
+    if (out / figure).is_file():
+      body += [f"![{name}: training loss]({figure})", ""]
+  body += ["## Machines", "", *machines(results), ""]
+  path = out / "REPORT.md"
+  path.write_text("\n".join(body))
+  return path
