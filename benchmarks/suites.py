@@ -21,13 +21,13 @@ import numpy as np
 @dataclasses.dataclass
 class Result:
   name: str
-  ms: float                       # median wall time of one call after warm-up
+  ms: float  # median wall time of one call after warm-up
   compile_s: float | None = None
-  gflop: float | None = None      # XLA cost analysis
-  peak_mb: float | None = None    # XLA memory analysis: arguments + outputs + temporaries
+  gflop: float | None = None  # XLA cost analysis
+  peak_mb: float | None = None  # XLA memory analysis: arguments + outputs + temporaries
   extra: dict = dataclasses.field(default_factory=dict)
-  matmul_gflops: float | None = None   # the practical peak, timed with this row's calls
-  min_ms: float | None = None     # the fastest of the timed calls
+  matmul_gflops: float | None = None  # the practical peak, timed with this row's calls
+  min_ms: float | None = None  # the fastest of the timed calls
   # The process's minor page faults and user + system CPU seconds per timed call: many faults
   # point at the allocator, more CPU for the same work at the machine.
   faults_per_call: float | None = None
@@ -90,9 +90,18 @@ def time_jitted(name, fn, *args, repeat=5, warmup=1, min_time=0.5, vs_matmul=Tru
   if matmul is not None and not matmul.times:
     for _ in range(5):
       matmul.call()
-  return Result(name, 1e3 * float(np.median(times)), compile_s, gflop, peak, extra,
-                matmul.rate() if matmul is not None else None, min_ms=1e3 * min(times),
-                faults_per_call=faults / len(times), cpu_s_per_call=cpu_s / len(times))
+  return Result(
+    name,
+    1e3 * float(np.median(times)),
+    compile_s,
+    gflop,
+    peak,
+    extra,
+    matmul.rate() if matmul is not None else None,
+    min_ms=1e3 * min(times),
+    faults_per_call=faults / len(times),
+    cpu_s_per_call=cpu_s / len(times),
+  )
 
 
 class _Matmul:
@@ -123,8 +132,7 @@ def compiled_peak_mb(compiled):
   """XLA's memory estimate of a compiled function (arguments + outputs + temporaries), MiB."""
   try:
     mem = compiled.memory_analysis()
-    return (mem.argument_size_in_bytes + mem.output_size_in_bytes
-            + mem.temp_size_in_bytes) / 2**20
+    return (mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes) / 2**20
   except Exception:  # noqa: BLE001 - memory analysis is best effort on some backends
     return None
 
@@ -132,7 +140,7 @@ def compiled_peak_mb(compiled):
 def process_peak_rss_mb():
   """The peak resident memory of this process so far (MiB)."""
   kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-  return kb / 2**20 if sys.platform == "darwin" else kb / 2**10   # bytes on macOS
+  return kb / 2**20 if sys.platform == "darwin" else kb / 2**10  # bytes on macOS
 
 
 def matmul_peak(n=2048):
@@ -156,8 +164,11 @@ def foundation_suite():
     fwd = lambda im, d: dibr.render_views(im, d, ts)
     out.append(time_jitted(f"render_views 3 views {h}x{2 * h} fwd", fwd, image, depth))
     loss = lambda im, d: jnp.sum(dibr.render_views(im, d, ts)[0] ** 2)
-    out.append(time_jitted(f"render_views 3 views {h}x{2 * h} fwd+bwd",
-                           jax.grad(loss, argnums=(0, 1)), image, depth))
+    out.append(
+      time_jitted(
+        f"render_views 3 views {h}x{2 * h} fwd+bwd", jax.grad(loss, argnums=(0, 1)), image, depth
+      )
+    )
   h, w, d, c = 64, 128, 48, 32
   ref = jnp.asarray(rng.normal(size=(h, w, c)), jnp.float32)
   src = jnp.asarray(rng.normal(size=(3, h, w, c)), jnp.float32)
@@ -166,10 +177,17 @@ def foundation_suite():
   for mode in ("linear", "exact"):
     vol = lambda r, s, m=mode: swl.variance_cost_volume(r, s, baselines, planes, mode=m)
     out.append(time_jitted(f"variance_cost_volume {h}x{w}x{d}x{c} M=3 {mode} fwd", vol, ref, src))
-    vloss = lambda r, s, m=mode: jnp.sum(swl.variance_cost_volume(r, s, baselines, planes,
-                                                                   mode=m) ** 2)
-    out.append(time_jitted(f"variance_cost_volume {h}x{w}x{d}x{c} M=3 {mode} fwd+bwd",
-                           jax.grad(vloss, argnums=(0, 1)), ref, src))
+    vloss = lambda r, s, m=mode: jnp.sum(
+      swl.variance_cost_volume(r, s, baselines, planes, mode=m) ** 2
+    )
+    out.append(
+      time_jitted(
+        f"variance_cost_volume {h}x{w}x{d}x{c} M=3 {mode} fwd+bwd",
+        jax.grad(vloss, argnums=(0, 1)),
+        ref,
+        src,
+      )
+    )
   return out
 
 
@@ -213,6 +231,7 @@ def _model_functions(name):
   def grad_step(state, x, y):
     def loss(st):
       return losses.total_loss(nnx.merge(graphdef, st)(x), y, y > 0)[0]
+
     return jax.grad(loss)(state)
 
   fns = {"forward": forward, "inference": inference, "step": grad_step}
@@ -235,23 +254,62 @@ def models_suite(configs=("reference-equivalent", "paper")):
     # forward and 3 step calls (about 2-3 s and 8-14 s each) for the reference-equivalent
     # config, whose rows carry the speed targets, 3 and 2 for the paper's.
     fwd_calls, step_calls = (5, 3) if name == "reference-equivalent" else (3, 2)
-    out.append(time_jitted(f"PanoDepth {name} fwd 256x512 b1", fns["forward"], state, images,
-                           repeat=fwd_calls, warmup=1, min_time=0, params=params))
+    out.append(
+      time_jitted(
+        f"PanoDepth {name} fwd 256x512 b1",
+        fns["forward"],
+        state,
+        images,
+        repeat=fwd_calls,
+        warmup=1,
+        min_time=0,
+        params=params,
+      )
+    )
     if name == "reference-equivalent":
-      out.append(time_jitted(f"PanoDepth {name} inference 256x512 b1", fns["inference"], state,
-                             images, repeat=fwd_calls, warmup=1, min_time=0))
-    out.append(time_jitted(f"PanoDepth {name} fwd+bwd 256x512 b1", fns["step"], state, images,
-                           gt, repeat=step_calls, warmup=1, min_time=0))
+      out.append(
+        time_jitted(
+          f"PanoDepth {name} inference 256x512 b1",
+          fns["inference"],
+          state,
+          images,
+          repeat=fwd_calls,
+          warmup=1,
+          min_time=0,
+        )
+      )
+    out.append(
+      time_jitted(
+        f"PanoDepth {name} fwd+bwd 256x512 b1",
+        fns["step"],
+        state,
+        images,
+        gt,
+        repeat=step_calls,
+        warmup=1,
+        min_time=0,
+      )
+    )
   # The 3D aggregation of level 1 (paper: D = 48 at 64x128, 32 channels, 3 hourglasses).
   agg = stereo.Aggregation(32, 32, 3, rngs=nnx.Rngs(0))
   gd, st = nnx.split(agg)
   vol = jnp.asarray(rng.normal(size=(1, 48, 64, 128, 32)), jnp.float32)
   fwd = lambda st, v: nnx.merge(gd, st)(v)[-1]
   # 5 forward calls (about 2 s each) and 3 of the backward (6-8 s): they carry two targets.
-  out.append(time_jitted("3D aggregation L1 (48x64x128x32, 3 HG) fwd", fwd, st, vol, repeat=5,
-                         min_time=0, kernels=ops.resolve()))
-  bwd = lambda st, v: jax.grad(lambda s, vv: jnp.sum(nnx.merge(gd, s)(vv)[-1]),
-                               argnums=(0, 1))(st, v)
+  out.append(
+    time_jitted(
+      "3D aggregation L1 (48x64x128x32, 3 HG) fwd",
+      fwd,
+      st,
+      vol,
+      repeat=5,
+      min_time=0,
+      kernels=ops.resolve(),
+    )
+  )
+  bwd = lambda st, v: jax.grad(lambda s, vv: jnp.sum(nnx.merge(gd, s)(vv)[-1]), argnums=(0, 1))(
+    st, v
+  )
   out.append(time_jitted("3D aggregation L1 fwd+bwd", bwd, st, vol, repeat=3, min_time=0))
   return out
 
@@ -267,8 +325,12 @@ def check_torch_python(python):
   import subprocess
 
   try:
-    proc = subprocess.run([python, "-c", "import torch; print(torch.__version__)"],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+      [python, "-c", "import torch; print(torch.__version__)"],
+      capture_output=True,
+      text=True,
+      timeout=300,
+    )
   except OSError as e:
     raise ValueError(f"--torch {python}: cannot run it ({e})") from None
   if proc.returncode:
@@ -286,8 +348,9 @@ class TorchWorker:
     import subprocess
 
     script = script or str(pathlib.Path(__file__).with_name("torch_reference.py"))
-    self.proc = subprocess.Popen([python, script, "--serve"], stdin=subprocess.PIPE,
-                                 stdout=subprocess.PIPE, text=True)
+    self.proc = subprocess.Popen(
+      [python, script, "--serve"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
     self.info = self._read()
 
   def _read(self):
@@ -315,7 +378,7 @@ def paired_rounds(ours, worker, rounds):
   for kind, n in rounds.items():
     pairs = {"ours": [], "torch": []}
     for i in range(n):
-      for who in (("ours", "torch") if i % 2 == 0 else ("torch", "ours")):
+      for who in ("ours", "torch") if i % 2 == 0 else ("torch", "ours"):
         if who == "ours":
           c0, t0 = time.process_time(), time.perf_counter()
           ours[kind]()
@@ -330,8 +393,13 @@ def paired_rounds(ours, worker, rounds):
 
 def _paired_result(name, calls, **extra):
   walls = [1e3 * t for t, _ in calls]
-  return Result(name, float(np.median(walls)), min_ms=min(walls),
-                cpu_s_per_call=float(np.mean([c for _, c in calls])), extra=extra)
+  return Result(
+    name,
+    float(np.median(walls)),
+    min_ms=min(walls),
+    cpu_s_per_call=float(np.mean([c for _, c in calls])),
+    extra=extra,
+  )
 
 
 def torch_suite(python, rounds=None):
@@ -346,28 +414,41 @@ def torch_suite(python, rounds=None):
   compiled = {k: jax.jit(fns[k]).lower(*args[k]).compile() for k in rounds}
   ours = {k: (lambda k=k: _block(compiled[k](*args[k]))) for k in rounds}
   for fn in ours.values():
-    fn()                                                   # warm-up
+    fn()  # warm-up
   worker = TorchWorker(python)
   try:
     got = sum(worker.info["params"].values())
     if got != params:
-      raise ValueError(f"benchmarks/torch_reference.py: {got} parameters "
-                       f"({worker.info['params']}), but panojax's reference-equivalent model "
-                       f"has {params}: not the same network")
+      raise ValueError(
+        f"benchmarks/torch_reference.py: {got} parameters "
+        f"({worker.info['params']}), but panojax's reference-equivalent model "
+        f"has {params}: not the same network"
+      )
     res = paired_rounds(ours, worker, rounds)
   finally:
     worker.close()
   out = []
   for kind, r in res.items():
     label = {"forward": "fwd", "inference": "inference", "step": "fwd+bwd"}[kind]
-    out.append(_paired_result(f"panojax reference-equivalent {label}, paired with PyTorch",
-                              r["ours"], params=params))
-    out.append(_paired_result(f"PyTorch {worker.info['torch']} eager, same model {label}",
-                              r["torch"], threads=worker.info["threads"],
-                              **{"panojax/torch": round(r["ratio"], 3),
-                                 "target": f"<= {TORCH_TARGET_RATIOS[kind]:.3f}",
-                                 "pairs_s": [[round(a[0], 2), round(b[0], 2)] for a, b in
-                                             zip(r["ours"], r["torch"], strict=True)]}))
+    out.append(
+      _paired_result(
+        f"panojax reference-equivalent {label}, paired with PyTorch", r["ours"], params=params
+      )
+    )
+    out.append(
+      _paired_result(
+        f"PyTorch {worker.info['torch']} eager, same model {label}",
+        r["torch"],
+        threads=worker.info["threads"],
+        **{
+          "panojax/torch": round(r["ratio"], 3),
+          "target": f"<= {TORCH_TARGET_RATIOS[kind]:.3f}",
+          "pairs_s": [
+            [round(a[0], 2), round(b[0], 2)] for a, b in zip(r["ours"], r["torch"], strict=True)
+          ],
+        },
+      )
+    )
   return out
 
 
@@ -382,11 +463,14 @@ def _module_timings(label, module, *inputs):
     return out[-1] if isinstance(out, (list, tuple)) else out
 
   def bwd(st, *x):
-    return jax.grad(lambda s: sum(jnp.sum(o.astype(jnp.float32))
-                                  for o in jax.tree.leaves(fwd(s, *x))))(st)
+    return jax.grad(
+      lambda s: sum(jnp.sum(o.astype(jnp.float32)) for o in jax.tree.leaves(fwd(s, *x)))
+    )(st)
 
-  return [time_jitted(f"{label} fwd", fwd, st, *inputs, repeat=3, min_time=0),
-          time_jitted(f"{label} fwd+bwd", bwd, st, *inputs, repeat=3, min_time=0)]
+  return [
+    time_jitted(f"{label} fwd", fwd, st, *inputs, repeat=3, min_time=0),
+    time_jitted(f"{label} fwd+bwd", bwd, st, *inputs, repeat=3, min_time=0),
+  ]
 
 
 def components_suite():
@@ -400,13 +484,19 @@ def components_suite():
   c = models.panodepth()
   rng = np.random.default_rng(0)
   images = jnp.asarray(rng.uniform(size=(1, 256, 512, 3)), jnp.float32)
-  out = _module_timings("CoordNet paper 256x512 b1", coordnet.CoordNet(**c.coarse,
-                                                                      rngs=nnx.Rngs(0)), images)
+  out = _module_timings(
+    "CoordNet paper 256x512 b1", coordnet.CoordNet(**c.coarse, rngs=nnx.Rngs(0)), images
+  )
   views = jnp.asarray(rng.uniform(size=(4, 256, 512, 3)), jnp.float32)
   s = c.stereo
-  extractor = stereo.FeatureExtractor(width=s.width, blocks=s.blocks, spp_scales=s.spp_scales,
-                                      feature_channels=s.feature_channels,
-                                      num_levels=len(s.planes), rngs=nnx.Rngs(0))
+  extractor = stereo.FeatureExtractor(
+    width=s.width,
+    blocks=s.blocks,
+    spp_scales=s.spp_scales,
+    feature_channels=s.feature_channels,
+    num_levels=len(s.planes),
+    rngs=nnx.Rngs(0),
+  )
   out += _module_timings("feature extractor paper, 4 views 256x512", extractor, views)
   return out
 
@@ -436,26 +526,39 @@ def training_suite():
   out = []
   src = sources.make_source(qs.data, "train")
   for workers in (0, 2):
-    it = pipeline.to_iterator(pipeline.train_dataset(src, batch_size=qs.train.batch_size,
-                                                     seed=0, augment=pipeline.Augment()),
-                              num_workers=workers)
+    it = pipeline.to_iterator(
+      pipeline.train_dataset(
+        src, batch_size=qs.train.batch_size, seed=0, augment=pipeline.Augment()
+      ),
+      num_workers=workers,
+    )
     next(it)
     t0 = time.perf_counter()
     n = 10
     for _ in range(n):
       next(it)
     dt = time.perf_counter() - t0
-    out.append(Result(f"input pipeline quickstart ({workers} workers)",
-                      1e3 * dt / n, extra={"examples_per_s": round(n * qs.train.batch_size / dt,
-                                                                   1)}))
+    out.append(
+      Result(
+        f"input pipeline quickstart ({workers} workers)",
+        1e3 * dt / n,
+        extra={"examples_per_s": round(n * qs.train.batch_size / dt, 1)},
+      )
+    )
   graphdef, state = state_lib.create_state(qs)
   step = step_lib.make_train_step(graphdef, qs)
-  batch = next(pipeline.to_iterator(pipeline.train_dataset(src, batch_size=qs.train.batch_size,
-                                                           seed=0)))
+  batch = next(
+    pipeline.to_iterator(pipeline.train_dataset(src, batch_size=qs.train.batch_size, seed=0))
+  )
   batch = {k: jnp.asarray(v) for k, v in batch.items() if k in ("rgb", "depth", "mask")}
   ms = time_train_step(step, state, batch, repeat=5)
-  out.append(Result("train step quickstart (two-stage, 64x128, batch 4)", ms,
-                    extra={"examples_per_s": round(qs.train.batch_size / (ms / 1e3), 2)}))
+  out.append(
+    Result(
+      "train step quickstart (two-stage, 64x128, batch 4)",
+      ms,
+      extra={"examples_per_s": round(qs.train.batch_size / (ms / 1e3), 2)},
+    )
+  )
   out += data_parallel_speedup()
   paper = panodepth_3d60.get_config()
   out += checkpoint_rows({"quickstart": qs, "paper": paper})
@@ -468,8 +571,11 @@ def checkpoint_rows(configs, repeat=3):
   per leaf (orbax's StandardCheckpointHandler) for comparison."""
   from panojax.training import state as state_lib
 
-  return [r for name, config in configs.items()
-          for r in _checkpoint_rows(name, state_lib.create_state(config)[1], repeat)]
+  return [
+    r
+    for name, config in configs.items()
+    for r in _checkpoint_rows(name, state_lib.create_state(config)[1], repeat)
+  ]
 
 
 def _checkpoint_rows(name, state, repeat):
@@ -480,7 +586,7 @@ def _checkpoint_rows(name, state, repeat):
 
   from panojax import checkpoint
 
-  def timed(save):          # seconds of each of the repeat + 1 calls save(i)
+  def timed(save):  # seconds of each of the repeat + 1 calls save(i)
     times = []
     for i in range(repeat + 1):
       t = time.perf_counter()
@@ -491,9 +597,13 @@ def _checkpoint_rows(name, state, repeat):
   leaves = jax.tree.leaves(state)
   size = {"arrays": len(leaves), "MB": round(sum(np.asarray(x).nbytes for x in leaves) / 1e6, 1)}
 
-  def row(label, times, **extra):   # the median and fastest after the first call
-    return Result(label, 1e3 * float(np.median(times[1:])), min_ms=1e3 * min(times[1:]),
-                  extra={**size, "first_save_s": round(times[0], 2), **extra})
+  def row(label, times, **extra):  # the median and fastest after the first call
+    return Result(
+      label,
+      1e3 * float(np.median(times[1:])),
+      min_ms=1e3 * min(times[1:]),
+      extra={**size, "first_save_s": round(times[0], 2), **extra},
+    )
 
   with tempfile.TemporaryDirectory() as d:
     d = pathlib.Path(d)
@@ -504,11 +614,14 @@ def _checkpoint_rows(name, state, repeat):
     restore_s = time.perf_counter() - t
     ck.close()
     per_leaf = ocp.Checkpointer(ocp.StandardCheckpointHandler())
-    orbax_times = timed(lambda i: per_leaf.save(d / f"per_leaf_{i}",
-                                                args=ocp.args.StandardSave(state)))
+    orbax_times = timed(
+      lambda i: per_leaf.save(d / f"per_leaf_{i}", args=ocp.args.StandardSave(state))
+    )
     per_leaf.close()
-  return [row(f"checkpoint save {name} state, packed", packed, restore_s=round(restore_s, 2)),
-          row(f"checkpoint save {name} state, one orbax array per leaf", orbax_times)]
+  return [
+    row(f"checkpoint save {name} state, packed", packed, restore_s=round(restore_s, 2)),
+    row(f"checkpoint save {name} state, one orbax array per leaf", orbax_times),
+  ]
 
 
 def data_parallel_speedup(devices=2):
@@ -517,18 +630,27 @@ def data_parallel_speedup(devices=2):
   import os
   import subprocess
 
-  env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
-             + f" --xla_force_host_platform_device_count={devices}")
+  env = dict(
+    os.environ,
+    XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+    + f" --xla_force_host_platform_device_count={devices}",
+  )
   code = "from benchmarks import suites; suites._data_parallel_child()"
-  r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                     cwd=str(_repo_root()))
+  r = subprocess.run(
+    [sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=str(_repo_root())
+  )
   if r.returncode:
     raise RuntimeError(f"data-parallel benchmark failed:\n{r.stderr[-2000:]}")
   res = json.loads(r.stdout.strip().splitlines()[-1])
   one, many = res["1"], res[str(devices)]
-  return [Result("train step quickstart, 1 host device", one),
-          Result(f"train step quickstart, {devices} host devices (data parallel)", many,
-                 extra={"speedup": round(one / many, 2)})]
+  return [
+    Result("train step quickstart, 1 host device", one),
+    Result(
+      f"train step quickstart, {devices} host devices (data parallel)",
+      many,
+      extra={"speedup": round(one / many, 2)},
+    ),
+  ]
 
 
 def _repo_root():
@@ -546,13 +668,15 @@ def _data_parallel_child():
   from panojax.training import step as step_lib
 
   qs = quickstart.get_config()
-  ds = synthetic.SyntheticScenes(seed=5, height=qs.data.height, width=2 * qs.data.height,
-                                 length=qs.train.batch_size)
+  ds = synthetic.SyntheticScenes(
+    seed=5, height=qs.data.height, width=2 * qs.data.height, length=qs.train.batch_size
+  )
   batch = {k: np.stack([ds[i][k] for i in range(len(ds))]) for k in ("rgb", "depth", "mask")}
   res = {}
   for n in (1, jax.device_count()):
-    mesh = jax.make_mesh((n,), ("data",), devices=jax.devices()[:n],
-                         axis_types=(jax.sharding.AxisType.Auto,))
+    mesh = jax.make_mesh(
+      (n,), ("data",), devices=jax.devices()[:n], axis_types=(jax.sharding.AxisType.Auto,)
+    )
     graphdef, state = state_lib.create_state(qs)
     state = parallel.replicate(state, mesh)
     step = step_lib.make_train_step(graphdef, qs)
@@ -590,10 +714,20 @@ def inference_suite():
     rate = 16 / (time.perf_counter() - t)
     model_in = jnp.asarray(image[None])
     peak = compiled_peak_mb(pred.fn.lower(pred.variables, model_in).compile())
-    out.append(Result(f"predictor quickstart model {h}x{2 * h}", 1e3 * float(np.median(times)),
-                      compile_s=first, peak_mb=peak, min_ms=1e3 * min(times),
-                      extra={"first_call_s": round(first, 2), "images_per_s_16": round(rate, 2),
-                             "process_peak_rss_mb": round(process_peak_rss_mb())}))
+    out.append(
+      Result(
+        f"predictor quickstart model {h}x{2 * h}",
+        1e3 * float(np.median(times)),
+        compile_s=first,
+        peak_mb=peak,
+        min_ms=1e3 * min(times),
+        extra={
+          "first_call_s": round(first, 2),
+          "images_per_s_16": round(rate, 2),
+          "process_peak_rss_mb": round(process_peak_rss_mb()),
+        },
+      )
+    )
   return out
 
 
@@ -612,10 +746,12 @@ def _fake_tree(root, n, rng):
   for i in range(n):
     prefix = root / "3d60" / "Matterport3D" / f"s{i}"
     prefix.parent.mkdir(parents=True, exist_ok=True)
-    io.write_image(f"{prefix}_color_0_Left_Down_0.0.png",
-                   rng.integers(0, 255, (256, 512, 3), dtype=np.uint8))
-    io.write_exr_depth(f"{prefix}_depth_0_Left_Down_0.0.exr",
-                       rng.uniform(0.5, 8, (256, 512)).astype(np.float32))
+    io.write_image(
+      f"{prefix}_color_0_Left_Down_0.0.png", rng.integers(0, 255, (256, 512, 3), dtype=np.uint8)
+    )
+    io.write_exr_depth(
+      f"{prefix}_depth_0_Left_Down_0.0.exr", rng.uniform(0.5, 8, (256, 512)).astype(np.float32)
+    )
     lines.append(f"Matterport3D/s{i}_color_0_Left_Down_0.0.png")
     s2 = root / "s2d3d" / "area_1" / "pano"
     (s2 / "rgb").mkdir(parents=True, exist_ok=True)
@@ -624,9 +760,11 @@ def _fake_tree(root, n, rng):
     # Smooth images, as photographs are: PNG's compression (and its decode) depends on it.
     small = rng.integers(0, 255, (64, 128, 3), dtype=np.uint8)
     io.write_image(s2 / "rgb" / f"{name}_rgb.png", io.resize(small, 2048, 4096))
-    io.write_depth_png(s2 / "depth" / f"{name}_depth.png",
-                       io.resize(rng.integers(500, 4000, (64, 128)).astype(np.float32), 2048,
-                                 4096), scale=1.0)
+    io.write_depth_png(
+      s2 / "depth" / f"{name}_depth.png",
+      io.resize(rng.integers(500, 4000, (64, 128)).astype(np.float32), 2048, 4096),
+      scale=1.0,
+    )
   (root / "3d60" / "train.txt").write_text("\n".join(lines) + "\n")
   return root / "3d60" / "train.txt", root / "s2d3d"
 
@@ -644,36 +782,44 @@ def input_suite(n=12, batch_size=8):
   with tempfile.TemporaryDirectory() as tmp:
     split, s2d3d = _fake_tree(pathlib.Path(tmp), n, np.random.default_rng(0))
     cache = pathlib.Path(tmp) / "cache"
-    readers = {"3D60 (512x256 PNG + EXR)": lambda: threed60.ThreeD60(split.parent, split),
-               "Stanford2D3D (4096x2048 PNGs)": lambda: stanford2d3d.Stanford2D3D(
-                   s2d3d, "all", areas=("area_1",)),
-               "Stanford2D3D, data.cache_dir warm": lambda: stanford2d3d.Stanford2D3D(
-                   s2d3d, "all", areas=("area_1",), cache_dir=cache)}
+    readers = {
+      "3D60 (512x256 PNG + EXR)": lambda: threed60.ThreeD60(split.parent, split),
+      "Stanford2D3D (4096x2048 PNGs)": lambda: stanford2d3d.Stanford2D3D(
+        s2d3d, "all", areas=("area_1",)
+      ),
+      "Stanford2D3D, data.cache_dir warm": lambda: stanford2d3d.Stanford2D3D(
+        s2d3d, "all", areas=("area_1",), cache_dir=cache
+      ),
+    }
     for name, make in readers.items():
       src = make()
       if src.cache_dir is not None:
-        for i in range(len(src)):                  # the first epoch, which fills the cache
+        for i in range(len(src)):  # the first epoch, which fills the cache
           src[i]
       for workers in (0, 2):
-        ds = pipeline.train_dataset(src, batch_size=batch_size, seed=0,
-                                    augment=pipeline.Augment())
+        ds = pipeline.train_dataset(src, batch_size=batch_size, seed=0, augment=pipeline.Augment())
         it = pipeline.to_iterator(ds, num_workers=workers)
-        next(it)                                   # workers started, first batch decoded
+        next(it)  # workers started, first batch decoded
         t0 = time.perf_counter()
-        batches = 6           # beyond the batches decoded ahead (`to_iterator`'s prefetch)
+        batches = 6  # beyond the batches decoded ahead (`to_iterator`'s prefetch)
         for _ in range(batches):
           next(it)
         dt = time.perf_counter() - t0
         rate = batches * batch_size / dt
-        out.append(Result(f"input {name}, {workers} workers", 1e3 * dt / batches,
-                          extra={"examples_per_s": round(rate, 1),
-                                 "gpu_step_needs": GPU_STEP_EXAMPLES_PER_S}))
+        out.append(
+          Result(
+            f"input {name}, {workers} workers",
+            1e3 * dt / batches,
+            extra={"examples_per_s": round(rate, 1), "gpu_step_needs": GPU_STEP_EXAMPLES_PER_S},
+          )
+        )
         print(f"  {out[-1].name}: {rate:.1f} examples/s", flush=True)
   return out
 
 
-def memory_suite(batches=(1, 8), variants=(("float32", "none"), ("bfloat16", "none"),
-                                           ("bfloat16", "blocks"))):
+def memory_suite(
+  batches=(1, 8), variants=(("float32", "none"), ("bfloat16", "none"), ("bfloat16", "blocks"))
+):
   """XLA's memory estimate of the paper model's training step (256x512, the real
   `train_step`: model, loss, gradients, Adam) per batch size, compute dtype and
   rematerialisation: compiled, not run. The estimate is the backend's (on a CPU, XLA:CPU's
@@ -692,22 +838,38 @@ def memory_suite(batches=(1, 8), variants=(("float32", "none"), ("bfloat16", "no
       t0 = time.perf_counter()
       # LLVM's optimisation level changes the code, not XLA's buffer assignment (the same
       # estimate), and compiles the paper step several times faster.
-      compiled = step_lib.make_train_step(graphdef, c).lower(
-          state_lib.abstract_state(c), state_lib.abstract_batch(c)).compile(
-              compiler_options={"xla_backend_optimization_level": 0})
+      compiled = (
+        step_lib.make_train_step(graphdef, c)
+        .lower(state_lib.abstract_state(c), state_lib.abstract_batch(c))
+        .compile(compiler_options={"xla_backend_optimization_level": 0})
+      )
       seconds = time.perf_counter() - t0
       mem = compiled.memory_analysis()
-      out.append(Result(f"paper train step {h}x{2 * h} b{b} {dtype} remat={remat}",
-                        1e3 * seconds, compile_s=seconds, peak_mb=compiled_peak_mb(compiled),
-                        extra={"temp_MB": round(mem.temp_size_in_bytes / 2**20),
-                               "backend": jax.default_backend()}))
+      out.append(
+        Result(
+          f"paper train step {h}x{2 * h} b{b} {dtype} remat={remat}",
+          1e3 * seconds,
+          compile_s=seconds,
+          peak_mb=compiled_peak_mb(compiled),
+          extra={
+            "temp_MB": round(mem.temp_size_in_bytes / 2**20),
+            "backend": jax.default_backend(),
+          },
+        )
+      )
       print(f"  {out[-1].name}: temp {out[-1].extra['temp_MB']} MB", flush=True)
   return out
 
 
-SUITES = {"foundation": foundation_suite, "components": components_suite,
-          "models": models_suite, "training": training_suite, "inference": inference_suite,
-          "memory": memory_suite, "input": input_suite}
+SUITES = {
+  "foundation": foundation_suite,
+  "components": components_suite,
+  "models": models_suite,
+  "training": training_suite,
+  "inference": inference_suite,
+  "memory": memory_suite,
+  "input": input_suite,
+}
 
 
 def cpu_model():
@@ -717,8 +879,9 @@ def cpu_model():
     info = pathlib.Path("/proc/cpuinfo").read_text().splitlines()
   except OSError:
     return platform.processor() or platform.machine()
-  name = next((ln.split(":", 1)[1].strip() for ln in info if ln.startswith("model name")),
-              platform.machine())
+  name = next(
+    (ln.split(":", 1)[1].strip() for ln in info if ln.startswith("model name")), platform.machine()
+  )
   flags = next((ln.split(":", 1)[1].split() for ln in info if ln.startswith("flags")), [])
   simd = next((f for f in ("amx_tile", "avx512f", "avx2", "avx") if f in flags), None)
   return f"{name} ({simd})" if simd else name
@@ -726,10 +889,16 @@ def cpu_model():
 
 def environment():
   dev = jax.devices()[0]
-  return {"jax": jax.__version__, "backend": jax.default_backend(),
-          "device": getattr(dev, "device_kind", str(dev)), "devices": jax.device_count(),
-          "machine": platform.machine(), "cpu": cpu_model(), "cpus": os.cpu_count(),
-          "python": platform.python_version()}
+  return {
+    "jax": jax.__version__,
+    "backend": jax.default_backend(),
+    "device": getattr(dev, "device_kind", str(dev)),
+    "devices": jax.device_count(),
+    "machine": platform.machine(),
+    "cpu": cpu_model(),
+    "cpus": os.cpu_count(),
+    "python": platform.python_version(),
+  }
 
 
 def _fmt(x, spec):
@@ -737,10 +906,12 @@ def _fmt(x, spec):
 
 
 def to_markdown(results, env):
-  lines = [f"Environment: {json.dumps(env)}", "",
-           "| benchmark | ms | fastest ms | compile s | GFLOP | GFLOP/s | % of matmul | peak MB "
-           "| notes |",
-           "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+  lines = [
+    f"Environment: {json.dumps(env)}",
+    "",
+    "| benchmark | ms | fastest ms | compile s | GFLOP | GFLOP/s | % of matmul | peak MB | notes |",
+    "|---|---:|---:|---:|---:|---:|---:|---:|---|",
+  ]
   for r in results:
     notes = [f"{k}={v}" for k, v in r.extra.items()]
     if r.faults_per_call is not None:
@@ -748,14 +919,17 @@ def to_markdown(results, env):
     if r.cpu_s_per_call is not None:
       notes.append(f"CPU s/call={r.cpu_s_per_call:.2f}")
     notes = ", ".join(notes)
-    lines.append(f"| {r.name} | {r.ms:.1f} | {_fmt(r.min_ms, '.1f')} "
-                 f"| {_fmt(r.compile_s, '.2f')} | {_fmt(r.gflop, '.2f')} "
-                 f"| {_fmt(r.gflops, '.1f')} | {_fmt(r.pct_of_matmul, '.0f')} "
-                 f"| {_fmt(r.peak_mb, '.0f')} | {notes} |")
+    lines.append(
+      f"| {r.name} | {r.ms:.1f} | {_fmt(r.min_ms, '.1f')} "
+      f"| {_fmt(r.compile_s, '.2f')} | {_fmt(r.gflop, '.2f')} "
+      f"| {_fmt(r.gflops, '.1f')} | {_fmt(r.pct_of_matmul, '.0f')} "
+      f"| {_fmt(r.peak_mb, '.0f')} | {notes} |"
+    )
   return "\n".join(lines) + "\n"
 
 
 def to_json(results, env):
-  rows = [{**dataclasses.asdict(r), "gflops": r.gflops, "pct_of_matmul": r.pct_of_matmul}
-          for r in results]
+  rows = [
+    {**dataclasses.asdict(r), "gflops": r.gflops, "pct_of_matmul": r.pct_of_matmul} for r in results
+  ]
   return json.dumps({"environment": env, "results": rows}, indent=2)

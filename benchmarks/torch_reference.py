@@ -54,8 +54,8 @@ def convbn3d(cin, cout, stride=1, relu=True):
 
 def add_coords(x):
   b, _, h, w = x.shape
-  lat = (0.5 - (torch.arange(h, dtype=x.dtype) + 0.5) / h) * 2        # lat / (pi / 2)
-  lon = ((torch.arange(w, dtype=x.dtype) + 0.5) / w - 0.5) * 2        # lon / pi
+  lat = (0.5 - (torch.arange(h, dtype=x.dtype) + 0.5) / h) * 2  # lat / (pi / 2)
+  lon = ((torch.arange(w, dtype=x.dtype) + 0.5) / w - 0.5) * 2  # lon / pi
   grid = torch.stack(torch.broadcast_tensors(lat[:, None], lon[None, :]))
   return torch.cat([x, grid.expand(b, 2, h, w)], 1)
 
@@ -72,8 +72,10 @@ class Pair(nn.Module):
 class ASPP(nn.Module):
   def __init__(self, cin, width, cout, dilations=(6, 12, 18)):
     super().__init__()
-    self.branches = nn.ModuleList([convbn(cin, width, 1, relu=False)] + [
-        convbn(cin, width, 3, dilation=d, relu=False) for d in dilations])
+    self.branches = nn.ModuleList(
+      [convbn(cin, width, 1, relu=False)]
+      + [convbn(cin, width, 3, dilation=d, relu=False) for d in dilations]
+    )
     self.pool = nn.Conv2d(cin, width, 1, bias=False)
     self.pool_bn = nn.BatchNorm2d(width)
     self.fuse = convbn(width * (len(dilations) + 2), cout, 1, relu=False)
@@ -82,8 +84,9 @@ class ASPP(nn.Module):
     feats = [b(x) for b in self.branches]
     # BatchNorm of one value per channel (batch 1), by hand: nn.BatchNorm2d refuses it.
     p = self.pool(x.mean((2, 3), keepdim=True))
-    p = (p - p.mean((0, 2, 3), keepdim=True)) * self.pool_bn.weight[:, None, None] \
-        + self.pool_bn.bias[:, None, None]
+    p = (p - p.mean((0, 2, 3), keepdim=True)) * self.pool_bn.weight[
+      :, None, None
+    ] + self.pool_bn.bias[:, None, None]
     feats.append(p.expand_as(feats[0]))
     return self.fuse(torch.cat(feats, 1))
 
@@ -120,21 +123,24 @@ class BasicBlock(nn.Module):
     super().__init__()
     self.a = convbn(cin, cout, 3, stride, dilation)
     self.b = convbn(cout, cout, 3, 1, dilation, relu=False)
-    self.proj = (convbn(cin, cout, 1, stride, relu=False)
-                 if stride != 1 or cin != cout else None)
+    self.proj = convbn(cin, cout, 1, stride, relu=False) if stride != 1 or cin != cout else None
 
   def forward(self, x):
     return self.b(self.a(x)) + (x if self.proj is None else self.proj(x))
 
 
 def stage(cin, cout, n, stride=1, dilation=1):
-  return nn.Sequential(*[BasicBlock(cin if i == 0 else cout, cout, stride if i == 0 else 1,
-                                    dilation) for i in range(n)])
+  return nn.Sequential(
+    *[
+      BasicBlock(cin if i == 0 else cout, cout, stride if i == 0 else 1, dilation) for i in range(n)
+    ]
+  )
 
 
 class FeatureExtractor(nn.Module):
-  def __init__(self, w=32, blocks=(3, 16, 3, 3), feature_channels=(32, 16),
-               spp_scales=(64, 32, 16, 8)):
+  def __init__(
+    self, w=32, blocks=(3, 16, 3, 3), feature_channels=(32, 16), spp_scales=(64, 32, 16, 8)
+  ):
     super().__init__()
     self.first = nn.Sequential(convbn(3, w, 3, 2), convbn(w, w, 3), convbn(w, w, 3))
     self.layer1 = stage(w, w, blocks[0])
@@ -154,9 +160,12 @@ class FeatureExtractor(nn.Module):
     raw = self.layer2(y)
     y = self.layer4(self.layer3(raw))
     h, w = y.shape[2:]
-    pools = [F.interpolate(conv(F.avg_pool2d(y, (min(s, h), min(s, w)))), (h, w),
-                           mode="bilinear", align_corners=False)
-             for s, conv in zip(self.spp_scales, self.spp, strict=True)]
+    pools = [
+      F.interpolate(
+        conv(F.avg_pool2d(y, (min(s, h), min(s, w)))), (h, w), mode="bilinear", align_corners=False
+      )
+      for s, conv in zip(self.spp_scales, self.spp, strict=True)
+    ]
     f1 = self.out1(self.last(torch.cat([raw, y, *pools], 1)))
     up = F.interpolate(f1, half.shape[2:], mode="bilinear", align_corners=False)
     return f1, self.out2(up + self.lateral2(half))
@@ -169,10 +178,12 @@ class Hourglass(nn.Module):
     self.conv2 = convbn3d(2 * c, 2 * c, relu=False)
     self.conv3 = convbn3d(2 * c, 2 * c, 2)
     self.conv4 = convbn3d(2 * c, 2 * c)
-    self.conv5 = nn.Sequential(nn.ConvTranspose3d(2 * c, 2 * c, 3, 2, 1, 1, bias=False),
-                               nn.BatchNorm3d(2 * c))
-    self.conv6 = nn.Sequential(nn.ConvTranspose3d(2 * c, c, 3, 2, 1, 1, bias=False),
-                               nn.BatchNorm3d(c))
+    self.conv5 = nn.Sequential(
+      nn.ConvTranspose3d(2 * c, 2 * c, 3, 2, 1, 1, bias=False), nn.BatchNorm3d(2 * c)
+    )
+    self.conv6 = nn.Sequential(
+      nn.ConvTranspose3d(2 * c, c, 3, 2, 1, 1, bias=False), nn.BatchNorm3d(c)
+    )
 
   def forward(self, x, presqu=None, postsqu=None):
     out = self.conv2(self.conv1(x))
@@ -188,10 +199,11 @@ class Aggregation(nn.Module):
     self.dres0 = nn.Sequential(convbn3d(cin, c), convbn3d(c, c))
     self.dres1 = nn.Sequential(convbn3d(c, c), convbn3d(c, c, relu=False))
     self.hourglasses = nn.ModuleList([Hourglass(c) for _ in range(n)])
-    self.heads = nn.ModuleList([nn.Sequential(convbn3d(c, c), nn.Conv3d(c, 1, 3, 1, 1, bias=True))
-                                for _ in range(n)])
+    self.heads = nn.ModuleList(
+      [nn.Sequential(convbn3d(c, c), nn.Conv3d(c, 1, 3, 1, 1, bias=True)) for _ in range(n)]
+    )
 
-  def forward(self, volume):                     # [B, C, D, H, W] -> list of [B, D, H, W]
+  def forward(self, volume):  # [B, C, D, H, W] -> list of [B, D, H, W]
     cost0 = self.dres0(volume)
     cost0 = self.dres1(cost0) + cost0
     logits, out, pre, post, total = [], cost0, None, None, None
@@ -222,8 +234,13 @@ def warp_vertical(source, planes, baseline):
   src_rows = rows + torch.cos(lat) * baseline / planes * h / math.pi
   cols = torch.arange(w, dtype=torch.float32).expand(b, d, h, w)
   grid = torch.stack([(cols + 0.5) / w * 2 - 1, (src_rows + 0.5) / h * 2 - 1], -1)
-  out = F.grid_sample(source, grid.reshape(b, d * h, w, 2), mode="bilinear",
-                      padding_mode="border", align_corners=False)
+  out = F.grid_sample(
+    source,
+    grid.reshape(b, d * h, w, 2),
+    mode="bilinear",
+    padding_mode="border",
+    align_corners=False,
+  )
   return out.reshape(b, c, d, h, w)
 
 
@@ -263,8 +280,9 @@ class Stereo(nn.Module):
     super().__init__()
     self.planes = planes
     self.features = FeatureExtractor(feature_channels=feature_channels)
-    self.aggregations = nn.ModuleList([Aggregation(feature_channels[l], volume_channels[l])
-                                       for l in range(2)])
+    self.aggregations = nn.ModuleList(
+      [Aggregation(feature_channels[l], volume_channels[l]) for l in range(2)]
+    )
 
   def forward(self, image, source, baseline):
     b, _, h, w = image.shape
@@ -288,8 +306,9 @@ class Stereo(nn.Module):
 def erp_rays(h, w):
   lat = lat_of_rows(h)[:, None].expand(h, w)
   lon = (((torch.arange(w, dtype=torch.float32) + 0.5) / w) * 2 - 1)[None].expand(h, w) * math.pi
-  return torch.stack([torch.cos(lat) * torch.sin(lon), torch.sin(lat),
-                      torch.cos(lat) * torch.cos(lon)], -1)
+  return torch.stack(
+    [torch.cos(lat) * torch.sin(lon), torch.sin(lat), torch.cos(lat) * torch.cos(lon)], -1
+  )
 
 
 def render_view(image, depth, t, tau=0.1, min_weight=0.25):
@@ -312,7 +331,8 @@ def render_view(image, depth, t, tau=0.1, min_weight=0.25):
   tw = tw.reshape(-1)
   tr_r = r.expand(4, h, w).reshape(-1)
   nearest = torch.full((h * w,), float("inf")).scatter_reduce(
-      0, target, torch.where(tw > 0, tr_r, torch.full_like(tr_r, float("inf"))), "amin")
+    0, target, torch.where(tw > 0, tr_r, torch.full_like(tr_r, float("inf"))), "amin"
+  )
   nearest = torch.where(torch.isfinite(nearest), nearest, torch.zeros_like(nearest)).detach()
   zw = tw * torch.exp(-(tr_r - nearest[target]) / tau)
   colours = image.reshape(c, 1, h * w).expand(c, 4, h * w).reshape(c, -1)
@@ -348,28 +368,34 @@ def total_loss(out, gt):
   coarse, levels = out
   valid = gt > 0
   loss = berhu(coarse, gt, valid)
-  for level in levels:           # panojax.losses.total_loss's default weights
+  for level in levels:  # panojax.losses.total_loss's default weights
     for mu, depth in zip((0.5, 0.7, 1.0), level, strict=True):
       loss = loss + 0.02 * mu * berhu(depth, gt, valid)
   return loss
 
 
 def main():
-  ap = argparse.ArgumentParser(description=__doc__,
-                               formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   ap.add_argument("--threads", type=int, default=2)
   ap.add_argument("--fwd-calls", type=int, default=5)
   ap.add_argument("--step-calls", type=int, default=3)
-  ap.add_argument("--serve", action="store_true",
-                  help="after the warm-up, print one JSON line, then run one call per line "
-                       "read ('forward', 'inference' or 'step') and print its times as a JSON "
-                       "line")
+  ap.add_argument(
+    "--serve",
+    action="store_true",
+    help="after the warm-up, print one JSON line, then run one call per line "
+    "read ('forward', 'inference' or 'step') and print its times as a JSON "
+    "line",
+  )
   args = ap.parse_args()
   torch.set_num_threads(args.threads)
   torch.manual_seed(0)
   model = PanoDepth().train()
-  params = {"coarse": sum(p.numel() for p in model.coarse.parameters()),
-            "stereo": sum(p.numel() for p in model.stereo.parameters())}
+  params = {
+    "coarse": sum(p.numel() for p in model.coarse.parameters()),
+    "stereo": sum(p.numel() for p in model.stereo.parameters()),
+  }
   image = torch.rand(1, 3, 256, 512)
   gt = torch.rand(1, 256, 512) * 7.5 + 0.5
 
@@ -397,7 +423,7 @@ def main():
     return {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
 
   for fn in calls.values():
-    fn()                                              # warm-up
+    fn()  # warm-up
   info = {"torch": torch.__version__, "threads": torch.get_num_threads(), "params": params}
   if args.serve:
     print(json.dumps(info), flush=True)
@@ -405,8 +431,11 @@ def main():
       print(json.dumps(timed(line.strip())), flush=True)
     return
   print(json.dumps(info))
-  for name, n in (("forward", args.fwd_calls), ("inference", args.fwd_calls),
-                  ("step", args.step_calls)):
+  for name, n in (
+    ("forward", args.fwd_calls),
+    ("inference", args.fwd_calls),
+    ("step", args.step_calls),
+  ):
     walls = sorted(timed(name)["wall_s"] for _ in range(n))
     print(f"{name}: median {walls[len(walls) // 2]:.3f} s, fastest {walls[0]:.3f} s")
 

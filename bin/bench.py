@@ -18,19 +18,25 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from panojax import cpu_setup  # noqa: E402
 
-cpu_setup.apply()    # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
+cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
 
 from benchmarks import suites as benchmark  # noqa: E402
 
 
 def main():
-  parser = argparse.ArgumentParser(description=__doc__,
-                                   formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--suite", action="append", choices=sorted(benchmark.SUITES) + ["torch"],
-                      help="suite to run (default: all)")
+  parser = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
+  parser.add_argument(
+    "--suite",
+    action="append",
+    choices=sorted(benchmark.SUITES) + ["torch"],
+    help="suite to run (default: all)",
+  )
   parser.add_argument("--out", default=".", help="folder for bench.json and bench.md")
-  parser.add_argument("--torch", metavar="PYTHON",
-                      help="the interpreter (with torch installed) for --suite torch")
+  parser.add_argument(
+    "--torch", metavar="PYTHON", help="the interpreter (with torch installed) for --suite torch"
+  )
   args = parser.parse_args()
   suites = args.suite or list(benchmark.SUITES)
   if ("torch" in suites) != bool(args.torch):
@@ -46,12 +52,11 @@ def main():
   results = [benchmark.matmul_peak()]
   for name in suites:
     print(f"running suite {name} ...", flush=True)
-    results += (benchmark.torch_suite(args.torch) if name == "torch"
-                else benchmark.SUITES[name]())
+    results += benchmark.torch_suite(args.torch) if name == "torch" else benchmark.SUITES[name]()
     # Written after every suite, so a long run that is stopped keeps what it measured.
     (out / "bench.json").write_text(benchmark.to_json(results, env))
     (out / "bench.md").write_text(benchmark.to_markdown(results, env))
-  results.append(benchmark.matmul_peak())   # again at the end: the machine's load drifts
+  results.append(benchmark.matmul_peak())  # again at the end: the machine's load drifts
   (out / "bench.json").write_text(benchmark.to_json(results, env))
   table = benchmark.to_markdown(results, env)
   (out / "bench.md").write_text(table)

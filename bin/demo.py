@@ -14,12 +14,13 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from panojax import cpu_setup  # noqa: E402
 
-cpu_setup.apply()    # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
+cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
 
 
 def main():
-  parser = argparse.ArgumentParser(description=__doc__,
-                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   parser.add_argument("--out", default="demo.png")
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--index", type=int, default=0)
@@ -36,17 +37,24 @@ def main():
 
   baselines = (-0.24, 0.24, 0.4)
   ts = np.asarray(dibr.vertical_translations(baselines))
-  ds = synthetic.SyntheticScenes(seed=args.seed, height=args.height, width=2 * args.height,
-                                 start=args.index, length=1, translations=ts)
+  ds = synthetic.SyntheticScenes(
+    seed=args.seed,
+    height=args.height,
+    width=2 * args.height,
+    start=args.index,
+    length=1,
+    translations=ts,
+  )
   ex = ds[0]
   views, masks = dibr.render_views(ex["rgb"], ex["depth"], ts)
   tiles = [("input", ex["rgb"]), ("depth (GT)", viz.colorize_depth(ex["depth"]))]
-  for b, v, m, gt in zip(baselines, np.asarray(views), np.asarray(masks), ex["views"],
-                         strict=True):
+  for b, v, m, gt in zip(baselines, np.asarray(views), np.asarray(masks), ex["views"], strict=True):
     err = np.abs(v - gt).mean(-1)
     tiles += [(f"DIBR b={b:+.2f} m", v), (f"rendered b={b:+.2f} m", gt)]
-    print(f"baseline {b:+.2f} m: holes {100 * (1 - m.mean()):.1f}%, "
-          f"mean |DIBR - render| on valid pixels {err[m > 0].mean():.4f}")
+    print(
+      f"baseline {b:+.2f} m: holes {100 * (1 - m.mean()):.1f}%, "
+      f"mean |DIBR - render| on valid pixels {err[m > 0].mean():.4f}"
+    )
   io.write_image(args.out, viz.panel(tiles, columns=2))
   print(f"wrote {args.out}")
 

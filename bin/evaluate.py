@@ -20,7 +20,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from panojax import cpu_setup  # noqa: E402
 
-cpu_setup.apply()    # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
+cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
 
 
 def json_object(text):
@@ -35,36 +35,57 @@ def json_object(text):
 
 
 def main():
-  p = argparse.ArgumentParser(description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   p.add_argument("workdir")
   p.add_argument("--split", default="val", choices=["train", "val", "test"])
   p.add_argument("--step", default=None, help="latest (default), best, or a step number")
-  p.add_argument("--data", type=json_object, default=None,
-                 help="JSON overrides of config.data (another dataset)")
+  p.add_argument(
+    "--data", type=json_object, default=None, help="JSON overrides of config.data (another dataset)"
+  )
   p.add_argument("--batch-size", type=int, default=None)
   p.add_argument("--max-images", type=int, default=None)
   p.add_argument("--save-predictions", action="store_true")
-  p.add_argument("--lat-weighted", action="store_true",
-                 help="also the metrics with pixels weighted by cos(latitude)")
-  p.add_argument("--baseline", choices=["constant"], default=None,
-                 help="also evaluate a constant predictor (mean GT depth of 64 train images)")
+  p.add_argument(
+    "--lat-weighted",
+    action="store_true",
+    help="also the metrics with pixels weighted by cos(latitude)",
+  )
+  p.add_argument(
+    "--baseline",
+    choices=["constant"],
+    default=None,
+    help="also evaluate a constant predictor (mean GT depth of 64 train images)",
+  )
   p.add_argument("--out", default=None)
-  p.add_argument("--overwrite", action="store_true",
-                 help="replace an earlier evaluation's eval_SPLIT.json and predictions/")
+  p.add_argument(
+    "--overwrite",
+    action="store_true",
+    help="replace an earlier evaluation's eval_SPLIT.json and predictions/",
+  )
   args = p.parse_args()
 
   from absl import logging
+
   logging.set_verbosity(logging.WARNING)
   from panojax.training import evaluation
 
   try:
     result = evaluation.evaluate_workdir(
-        args.workdir, split=args.split, step=args.step, data_overrides=args.data,
-        batch_size=args.batch_size, max_images=args.max_images,
-        save_predictions=args.save_predictions, lat_weighted=args.lat_weighted,
-        baseline=args.baseline, out=args.out, overwrite=args.overwrite)
-  except (OSError, ValueError) as e:        # a missing run or step, existing outputs, bad data
+      args.workdir,
+      split=args.split,
+      step=args.step,
+      data_overrides=args.data,
+      batch_size=args.batch_size,
+      max_images=args.max_images,
+      save_predictions=args.save_predictions,
+      lat_weighted=args.lat_weighted,
+      baseline=args.baseline,
+      out=args.out,
+      overwrite=args.overwrite,
+    )
+  except (OSError, ValueError) as e:  # a missing run or step, existing outputs, bad data
     print(f"bin/evaluate.py: {e}", file=sys.stderr)
     return 1
   print(result["table"])

@@ -23,12 +23,13 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from panojax import cpu_setup  # noqa: E402
 
-cpu_setup.apply()    # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
+cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
 
 
 def main():
-  p = argparse.ArgumentParser(description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   p.add_argument("inputs", nargs="+")
   p.add_argument("--checkpoint", required=True, help="a bin/train.py workdir")
   p.add_argument("--out", required=True)
@@ -43,22 +44,29 @@ def main():
   args = p.parse_args()
 
   from absl import logging
+
   logging.set_verbosity(logging.WARNING)
   from panojax import inference, predict
 
-  try:      # checked before the checkpoint is loaded
-    opts = predict.Options(formats=tuple(args.formats), overwrite=args.overwrite,
-                           allow_resize=args.allow_resize, ply_stride=args.ply_stride,
-                           ply_max_depth=args.ply_max_depth)
+  try:  # checked before the checkpoint is loaded
+    opts = predict.Options(
+      formats=tuple(args.formats),
+      overwrite=args.overwrite,
+      allow_resize=args.allow_resize,
+      ply_stride=args.ply_stride,
+      ply_max_depth=args.ply_max_depth,
+    )
   except ValueError as e:
     p.error(str(e))
   predictor = inference.load_predictor(args.checkpoint, step=args.step, resolution=args.resolution)
-  report = predict.predict_files(predictor, args.inputs, args.out, opts,
-                                 progress=not args.no_progress)
+  report = predict.predict_files(
+    predictor, args.inputs, args.out, opts, progress=not args.no_progress
+  )
   print(f"written {len(report['written'])} files to {args.out}")
   if report["skipped_existing"]:
-    print(f"kept existing outputs of {len(report['skipped_existing'])} images (--overwrite to "
-          "replace)")
+    print(
+      f"kept existing outputs of {len(report['skipped_existing'])} images (--overwrite to replace)"
+    )
   for path, reason in report["failed"]:
     print(f"FAILED {path}: {reason}", file=sys.stderr)
   print(f"{len(report['failed'])} failed")

@@ -17,12 +17,13 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from panojax import cpu_setup  # noqa: E402
 
-cpu_setup.apply()    # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
+cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
 
 
 def main():
-  p = argparse.ArgumentParser(description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   p.add_argument("image")
   p.add_argument("--depth", help="depth file (metres)")
   p.add_argument("--checkpoint", help="predict depth with this workdir instead")
@@ -45,14 +46,16 @@ def main():
   image = io.read_image(args.image)
   if args.depth:
     depth = io.read_depth(args.depth)
-    validate.check_erp_shape(*depth.shape, f"depth file {args.depth}")   # resized below
+    validate.check_erp_shape(*depth.shape, f"depth file {args.depth}")  # resized below
   else:
     from panojax import inference
+
     depth = inference.load_predictor(args.checkpoint)(image)
   if depth.shape != image.shape[:2]:
     depth = io.resize(depth, *image.shape[:2], nearest=True)
-  view, mask = dibr.render_view(image, depth, np.asarray(args.translation, np.float32),
-                                tau=args.tau)
+  view, mask = dibr.render_view(
+    image, depth, np.asarray(args.translation, np.float32), tau=args.tau
+  )
   io.write_image(args.out, np.asarray(view))
   if args.mask:
     io.write_image(args.mask, np.repeat(np.asarray(mask)[..., None], 3, -1))

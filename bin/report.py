@@ -14,18 +14,27 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 
 def main():
-  p = argparse.ArgumentParser(description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--results", default="docs/ablations/results",
-                 help="the folder of per-row, per-seed result files (bin/ablate.py --results)")
-  p.add_argument("--out", default=None, help="folder for REPORT.md and figures (default: the "
-                 "results folder's parent)")
+  p = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
+  p.add_argument(
+    "--results",
+    default="docs/ablations/results",
+    help="the folder of per-row, per-seed result files (bin/ablate.py --results)",
+  )
+  p.add_argument(
+    "--out",
+    default=None,
+    help="folder for REPORT.md and figures (default: the results folder's parent)",
+  )
   args = p.parse_args()
   from experiments import ablations, report
 
   if not pathlib.Path(args.results).is_dir():
-    print(f"{args.results}: no results folder; run bin/ablate.py --results {args.results}",
-          file=sys.stderr)
+    print(
+      f"{args.results}: no results folder; run bin/ablate.py --results {args.results}",
+      file=sys.stderr,
+    )
     return 1
   path = report.write_report(args.results, ablations.SUITES, ablations.ROWS, out=args.out)
   print(f"wrote {path}")

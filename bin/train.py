@@ -26,7 +26,7 @@ sys.path.insert(0, str(_ROOT))
 
 from panojax import cpu_setup  # noqa: E402
 
-cpu_setup.apply()    # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
+cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
 
 import configs  # noqa: E402
 
@@ -41,17 +41,28 @@ def _bool(text):
 
 def parse_args(argv=None):
   """(args, config): the flags, and the config file with its --config.FIELD=VALUE overrides."""
-  p = argparse.ArgumentParser(description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--config", default=str(_ROOT / "configs" / "quickstart.py"),
-                 help="experiment config file[:variant]")
+  p = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
+  p.add_argument(
+    "--config",
+    default=str(_ROOT / "configs" / "quickstart.py"),
+    help="experiment config file[:variant]",
+  )
   p.add_argument("--workdir", default=None, help="output folder (default: runs/<config name>)")
-  p.add_argument("--resume", type=_bool, default=None,
-                 help="resume from the workdir's latest checkpoint (default: yes when there is "
-                 "one; false refuses a workdir that has one)")
-  p.add_argument("--no-progress", action="store_true",
-                 help="plain log lines every train.log_every steps instead of a progress bar "
-                 "(for batch-job logs)")
+  p.add_argument(
+    "--resume",
+    type=_bool,
+    default=None,
+    help="resume from the workdir's latest checkpoint (default: yes when there is "
+    "one; false refuses a workdir that has one)",
+  )
+  p.add_argument(
+    "--no-progress",
+    action="store_true",
+    help="plain log lines every train.log_every steps instead of a progress bar "
+    "(for batch-job logs)",
+  )
   args, rest = p.parse_known_args(argv)
   try:
     config = configs.load(args.config)
@@ -59,7 +70,7 @@ def parse_args(argv=None):
       name, eq, value = item.partition("=")
       if not (name.startswith("--config.") and eq):
         p.error(f"unrecognized argument {item!r} (fields are set as --config.FIELD=VALUE)")
-      configs.override(config, name[len("--config."):], value)
+      configs.override(config, name[len("--config.") :], value)
   except (FileNotFoundError, ValueError, TypeError) as e:
     p.error(str(e))
   return args, config
@@ -74,23 +85,26 @@ def main():
   from panojax.data import pipeline, readers
   from panojax.training import preemption
 
-  logging.set_verbosity(logging.WARNING)   # orbax logs every save step at INFO
+  logging.set_verbosity(logging.WARNING)  # orbax logs every save step at INFO
 
   parallel.maybe_initialize_distributed()
   workdir = args.workdir or str(_ROOT / "runs" / pathlib.Path(args.config.split(":")[0]).stem)
   try:
-    result = training.train(config, workdir, resume=args.resume,
-                            progress=not args.no_progress)
+    result = training.train(config, workdir, resume=args.resume, progress=not args.no_progress)
   except preemption.Preempted as e:
     print(f"train.py: {e}", file=sys.stderr, flush=True)
-    if e.step is None:        # the save outlived train.save_on_signal_timeout: do not wait
+    if e.step is None:  # the save outlived train.save_on_signal_timeout: do not wait
       os._exit(preemption.EXIT_PREEMPTED)
     return preemption.EXIT_PREEMPTED
-  except (checkpoint.CheckpointError, training.NonFiniteLossError, readers.DataError,
-          pipeline.DataWorkerError) as e:
-    print(f"train.py: error: {e}", file=sys.stderr)     # the message says what is left on disk
+  except (
+    checkpoint.CheckpointError,
+    training.NonFiniteLossError,
+    readers.DataError,
+    pipeline.DataWorkerError,
+  ) as e:
+    print(f"train.py: error: {e}", file=sys.stderr)  # the message says what is left on disk
     return 1
-  if jax.process_index() == 0:      # process 0 writes the run's files
+  if jax.process_index() == 0:  # process 0 writes the run's files
     print((pathlib.Path(workdir) / "summary.md").read_text())
     print(f"workdir: {workdir}")
   return 0 if result.final_eval else 1

@@ -36,17 +36,19 @@ def _parse(text, old, name):
     try:
       return kind(text)
     except ValueError:
-      raise ValueError(f"--config.{name}: expected {'an integer' if kind is int else 'a number'}"
-                       f", got {text!r}") from None
+      raise ValueError(
+        f"--config.{name}: expected {'an integer' if kind is int else 'a number'}, got {text!r}"
+      ) from None
   if isinstance(old, str):
     return text
-  try:                                  # tuples, lists, None: a Python literal
+  try:  # tuples, lists, None: a Python literal
     value = ast.literal_eval(text)
   except (ValueError, SyntaxError):
     if old is None:
       return text
-    raise ValueError(f"--config.{name}: expected a Python literal like {old!r}, got "
-                     f"{text!r}") from None
+    raise ValueError(
+      f"--config.{name}: expected a Python literal like {old!r}, got {text!r}"
+    ) from None
   return tuple(value) if isinstance(old, tuple) and isinstance(value, list) else value
 
 

@@ -24,12 +24,12 @@ def coordnet(width="paper"):
   the table's channels, ASPP 384 wide) or as the table prints it ("table", 1.68M)."""
   _check(width)
   c = ml_collections.ConfigDict()
-  c.width = 32 if width == "paper" else 16      # first stage; the later stages 2x and 4x
-  c.pairs = (1, 3, 13)            # residual pairs at full, 1/2 and 1/4 resolution
+  c.width = 32 if width == "paper" else 16  # first stage; the later stages 2x and 4x
+  c.pairs = (1, 3, 13)  # residual pairs at full, 1/2 and 1/4 resolution
   c.aspp_width = 384 if width == "paper" else 256
   c.aspp_dilations = (6, 12, 18)
-  c.init_depth = 2.5              # metres, the untrained net's depth
-  c.coords = True                 # False drops the coordinate channels (yaw-equivariant net)
+  c.init_depth = 2.5  # metres, the untrained net's depth
+  c.coords = True  # False drops the coordinate channels (yaw-equivariant net)
   return c
 
 
@@ -39,37 +39,37 @@ def stereo(width="paper"):
   "table" (5.67M)."""
   _check(width)
   c = ml_collections.ConfigDict()
-  c.width = 32                    # PSMNet's firstconv width; layers use 1x, 2x, 4x
-  c.blocks = (3, 16, 3, 3)        # BasicBlocks in layer1..layer4
+  c.width = 32  # PSMNet's firstconv width; layers use 1x, 2x, 4x
+  c.blocks = (3, 16, 3, 3)  # BasicBlocks in layer1..layer4
   c.feature_channels = (32, 16, 8)  # cost-volume features at levels 1, 2, 3
   c.spp_scales = (64, 32, 16, 8)
   # The 3D aggregation's width per level.
   c.volume_channels = (56, 28, 14) if width == "paper" else (32, 16, 8)
-  c.hourglasses = (3, 3, 3)       # stacked hourglasses per level (PSMNet: 3)
-  c.planes = (48, 24)             # D_l; len = number of levels (1 to 3)
+  c.hourglasses = (3, 3, 3)  # stacked hourglasses per level (PSMNet: 3)
+  c.planes = (48, 24)  # D_l; len = number of levels (1 to 3)
   c.interval_ratio = (0.5, 0.25)  # level l > 1 interval / level-1 spacing (inverse depth)
-  c.plane_mode = "inverse"        # inverse | uniform | random (level 1)
-  c.plane_seed = 0                # for plane_mode = random
-  c.level1 = "sweep"              # sweep (paper) | prior (planes around the coarse depth)
-  c.prior_interval_ratio = 0.25   # level1 = prior: its interval / the sweep's spacing
-  c.warp = "linear"               # linear (paper) | exact | disparity
+  c.plane_mode = "inverse"  # inverse | uniform | random (level 1)
+  c.plane_seed = 0  # for plane_mode = random
+  c.level1 = "sweep"  # sweep (paper) | prior (planes around the coarse depth)
+  c.prior_interval_ratio = 0.25  # level1 = prior: its interval / the sweep's spacing
+  c.warp = "linear"  # linear (paper) | exact | disparity
   return c
 
 
 def panodepth(width="paper"):
   """The paper's two-stage model (16.47M parameters; "table": 7.35M)."""
   c = ml_collections.ConfigDict()
-  c.mode = "two_stage"            # two_stage | coarse | refine | stereo
+  c.mode = "two_stage"  # two_stage | coarse | refine | stereo
   c.coarse = coordnet(width)
   c.stereo = stereo(width)
-  c.views = ((0.0, -0.24, 0.0), (0.0, 0.24, 0.0), (0.0, 0.4, 0.0))   # metres
-  c.tau = 0.1                     # DIBR soft z-buffer temperature, metres
-  c.min_splat_weight = 0.25       # DIBR: less splat weight than this is a hole
+  c.views = ((0.0, -0.24, 0.0), (0.0, 0.24, 0.0), (0.0, 0.4, 0.0))  # metres
+  c.tau = 0.1  # DIBR soft z-buffer temperature, metres
+  c.min_splat_weight = 0.25  # DIBR: less splat weight than this is a hole
   c.d_min = 0.2
   c.d_max = 8.0
-  c.kernels = "auto"              # auto | xla | cpu (panojax.ops.policy)
-  c.dtype = "float32"             # float32 | bfloat16: the networks' compute dtype
-  c.remat = "none"                # none | blocks: recompute blocks' activations for the gradient
+  c.kernels = "auto"  # auto | xla | cpu (panojax.ops.policy)
+  c.dtype = "float32"  # float32 | bfloat16: the networks' compute dtype
+  c.remat = "none"  # none | blocks: recompute blocks' activations for the gradient
   return c
 
 
@@ -78,7 +78,15 @@ def tiny(mode="two_stage"):
   c = panodepth()
   c.mode = mode
   c.coarse.update(dict(width=4, pairs=(1, 1, 1), aspp_width=8, aspp_dilations=(2, 4, 6)))
-  c.stereo.update(dict(width=4, blocks=(1, 1, 1, 1), feature_channels=(8, 4, 4),
-                       spp_scales=(8, 4), volume_channels=(4, 4, 4), hourglasses=(1, 1, 1),
-                       planes=(16, 8)))
+  c.stereo.update(
+    dict(
+      width=4,
+      blocks=(1, 1, 1, 1),
+      feature_channels=(8, 4, 4),
+      spp_scales=(8, 4),
+      volume_channels=(4, 4, 4),
+      hourglasses=(1, 1, 1),
+      planes=(16, 8),
+    )
+  )
   return c

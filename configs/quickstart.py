@@ -32,7 +32,7 @@ def get_config(arg=None):
   s.volume_channels = (8, 8, 4)
   s.hourglasses = (1, 1, 1)
   s.planes = (24, 12)
-  s.level1 = "prior"           # level 1 searches around the coarse depth (see below)
+  s.level1 = "prior"  # level 1 searches around the coarse depth (see below)
   s.prior_interval_ratio = 0.1
   c.data.height = 64
   c.data.num_train = 4000
@@ -48,16 +48,15 @@ def get_config(arg=None):
   c.train.checkpoint_every = 270
   c.eval.every = 540
   c.eval.batch_size = 8
-  if arg == "sweep":                   # the paper's level 1: planes over [d_min, d_max]
+  if arg == "sweep":  # the paper's level 1: planes over [d_min, d_max]
     s.level1 = "sweep"
   elif arg == "coarse_only":
     m.mode = "coarse"
     c.train.coarse_only_steps = 0
-    c.train.num_steps = 4000          # about the wall time of the two-stage run (README)
-    c.optim.decay_every = 2000        # the same schedule shape over the run
+    c.train.num_steps = 4000  # about the wall time of the two-stage run (README)
+    c.optim.decay_every = 2000  # the same schedule shape over the run
     c.train.checkpoint_every = 1000
     c.eval.every = 2000
   elif arg not in (None, ""):
-    raise ValueError(f"configs/quickstart.py: unknown variant {arg!r} (none, sweep or "
-                     "coarse_only)")
+    raise ValueError(f"configs/quickstart.py: unknown variant {arg!r} (none, sweep or coarse_only)")
   return c

@@ -1,6 +1,6 @@
 """A tiny, seconds-per-step configuration for tests and smoke runs (64x128, ~10k params).
 
-  python bin/train.py --config configs/tiny.py --workdir /tmp/tiny
+python bin/train.py --config configs/tiny.py --workdir /tmp/tiny
 """
 
 from configs import models

@@ -25,6 +25,7 @@ from panojax import training  # noqa: E402
 
 if not (workdir / "checkpoints").exists():
   from configs.tiny import get_config
+
   training.train(get_config(), workdir, progress=False)
 
 # %% Load the predictor and predict one synthetic panorama.
@@ -32,8 +33,9 @@ from panojax import dibr, geometry, inference  # noqa: E402
 from panojax.data import synthetic  # noqa: E402
 
 predictor = inference.load_predictor(workdir)
-example = synthetic.SyntheticScenes(seed=123, height=predictor.height,
-                                    width=2 * predictor.height, length=1)[0]
+example = synthetic.SyntheticScenes(
+  seed=123, height=predictor.height, width=2 * predictor.height, length=1
+)[0]
 out = predictor(example["rgb"], outputs=("depth", "coarse"))
 depth = out["depth"]
 err = np.abs(depth - example["depth"])[example["mask"]] / example["depth"][example["mask"]]

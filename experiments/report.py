@@ -13,9 +13,10 @@ import numpy as np
 from experiments import stats
 from panojax.metrics import HEADERS, NAMES
 
-PROTOCOLS = (("metric", "metric protocol: depth as predicted"),
-             ("median", "median protocol per image: each prediction scaled by "
-                        "median(gt) / median(pred)"))
+PROTOCOLS = (
+  ("metric", "metric protocol: depth as predicted"),
+  ("median", "median protocol per image: each prediction scaled by median(gt) / median(pred)"),
+)
 
 
 def load_results(results):
@@ -47,8 +48,10 @@ def _params(n):
 
 
 def row_table(suite, results, rows, prefix, protocol):
-  lines = ["| row | what | #params | seeds | " + " | ".join(HEADERS) + " |",
-           "|---|---|---:|---:|" + "---:|" * len(HEADERS)]
+  lines = [
+    "| row | what | #params | seeds | " + " | ".join(HEADERS) + " |",
+    "|---|---|---:|---:|" + "---:|" * len(HEADERS),
+  ]
   for row in suite["rows"]:
     recs = results.get(row, {})
     recs = {s: r for s, r in recs.items() if s in suite["seeds"]}
@@ -57,15 +60,18 @@ def row_table(suite, results, rows, prefix, protocol):
       continue
     cells = [_pm(list(seed_means(recs, f"{prefix}{protocol}/{k}").values())) for k in NAMES]
     params = _params(next(iter(recs.values()))["params"])
-    lines.append(f"| `{row}` | {rows[row][0]} | {params} | {len(recs)} | "
-                 + " | ".join(cells) + " |")
+    lines.append(
+      f"| `{row}` | {rows[row][0]} | {params} | {len(recs)} | " + " | ".join(cells) + " |"
+    )
   return "\n".join(lines)
 
 
 def pair_table(suite, results):
   """Abs Rel under the paper's evaluation (median over pairs, pixel-weighted)."""
-  lines = ["| row | seeds | Abs Rel, median per image | Abs Rel, median per pair (paper's code) |",
-           "|---|---:|---:|---:|"]
+  lines = [
+    "| row | seeds | Abs Rel, median per image | Abs Rel, median per pair (paper's code) |",
+    "|---|---:|---:|---:|",
+  ]
   for row in suite["rows"]:
     recs = {s: r for s, r in results.get(row, {}).items() if s in suite["seeds"]}
     per_image = list(seed_means(recs, "median/abs_rel").values())
@@ -78,11 +84,16 @@ def paper_table(suite):
   rows = [(r, p) for r, p in suite["rows"].items() if p]
   if not rows:
     return None
-  lines = ["| our row | paper row | #params | " + " | ".join(HEADERS) + " |",
-           "|---|---|---:|" + "---:|" * len(HEADERS)]
+  lines = [
+    "| our row | paper row | #params | " + " | ".join(HEADERS) + " |",
+    "|---|---|---:|" + "---:|" * len(HEADERS),
+  ]
   for row, p in rows:
-    lines.append(f"| `{row}` | {p['label']} | {p.get('params') or '–'} | "
-                 + " | ".join(format(p[k], ".4f") for k in NAMES) + " |")
+    lines.append(
+      f"| `{row}` | {p['label']} | {p.get('params') or '–'} | "
+      + " | ".join(format(p[k], ".4f") for k in NAMES)
+      + " |"
+    )
   return "\n".join(lines)
 
 
@@ -104,19 +115,31 @@ def judge_claims(suites, results, *, key="metric/abs_rel"):
         claims[better, worse]["suites"].append(name)
         continue
       (a, ka), (b, kb) = (_side(results, better, key), _side(results, worse, key))
-      seeds = sorted(s for s in suite["seeds"] if s in a and s in b
-                     and ka in a[s]["per_image"] and kb in b[s]["per_image"])
+      seeds = sorted(
+        s
+        for s in suite["seeds"]
+        if s in a and s in b and ka in a[s]["per_image"] and kb in b[s]["per_image"]
+      )
       if len(seeds) < 2:
         continue
-      diff = np.array([np.subtract(a[s]["per_image"][ka], b[s]["per_image"][kb])
-                       for s in seeds])
+      diff = np.array([np.subtract(a[s]["per_image"][ka], b[s]["per_image"][kb]) for s in seeds])
       mean, low, high, p = stats.paired_t(diff.mean(axis=1))
       boot = stats.two_level_bootstrap(diff, seed=len(claims))
       pa = seed_means({s: a[s] for s in seeds}, ka.replace("metric/", ""), pairs=True)
       pb = seed_means({s: b[s] for s in seeds}, kb.replace("metric/", ""), pairs=True)
       pair = stats.paired_t([pa[s] - pb[s] for s in seeds if s in pa and s in pb])
-      claims[better, worse] = dict(suites=[name], better=better, worse=worse, seeds=seeds,
-                                   mean=mean, low=low, high=high, p=p, boot=boot, pair=pair)
+      claims[better, worse] = dict(
+        suites=[name],
+        better=better,
+        worse=worse,
+        seeds=seeds,
+        mean=mean,
+        low=low,
+        high=high,
+        p=p,
+        boot=boot,
+        pair=pair,
+      )
   claims = list(claims.values())
   planned = {pair for suite in suites.values() for pair in suite["claims"]}
   adjusted = stats.holm([c["p"] for c in claims], num_tests=len(planned))
@@ -127,26 +150,33 @@ def judge_claims(suites, results, *, key="metric/abs_rel"):
 
 
 def claims_table(claims):
-  lines = ["| suite | claim: A beats B | seeds | Δ = A − B | 95% t-interval | "
-           "95% bootstrap | Holm p | verdict | Δ, paper's protocol (95% t) |",
-           "|---|---|---:|---:|---|---|---:|---|---|"]
+  lines = [
+    "| suite | claim: A beats B | seeds | Δ = A − B | 95% t-interval | "
+    "95% bootstrap | Holm p | verdict | Δ, paper's protocol (95% t) |",
+    "|---|---|---:|---:|---|---|---:|---|---|",
+  ]
   for c in claims:
     pm, plo, phi, _ = c["pair"]
     paper_way = "–" if np.isnan(plo) else f"{pm:+.4f} [{plo:+.4f}, {phi:+.4f}]"
     lines.append(
-        f"| {', '.join(f'[{s}](#{s})' for s in c['suites'])} | "
-        f"`{c['better']}` < `{c['worse']}` | "
-        f"{len(c['seeds'])} | {c['mean']:+.4f} | [{c['low']:+.4f}, {c['high']:+.4f}] | "
-        f"[{c['boot'][0]:+.4f}, {c['boot'][1]:+.4f}] | {c['p_holm']:.3f} | "
-        f"**{c['verdict']}** | {paper_way} |")
+      f"| {', '.join(f'[{s}](#{s})' for s in c['suites'])} | "
+      f"`{c['better']}` < `{c['worse']}` | "
+      f"{len(c['seeds'])} | {c['mean']:+.4f} | [{c['low']:+.4f}, {c['high']:+.4f}] | "
+      f"[{c['boot'][0]:+.4f}, {c['boot'][1]:+.4f}] | {c['p_holm']:.3f} | "
+      f"**{c['verdict']}** | {paper_way} |"
+    )
   return "\n".join(lines)
 
 
 def suite_cost(suite, results):
-  recs = [r for row in suite["rows"] for s, r in results.get(row, {}).items()
-          if s in suite["seeds"]]
-  return len(recs), sum(r["train_seconds"] + r["eval_seconds"] for r in recs), \
-      sorted({r["steps"] for r in recs})
+  recs = [
+    r for row in suite["rows"] for s, r in results.get(row, {}).items() if s in suite["seeds"]
+  ]
+  return (
+    len(recs),
+    sum(r["train_seconds"] + r["eval_seconds"] for r in recs),
+    sorted({r["steps"] for r in recs}),
+  )
 
 
 def machines(results):
@@ -156,8 +186,10 @@ def machines(results):
       m = r["machine"]
       key = (m["cpu"], m["cores"], m["python"], m["jax"], m["jaxlib"], m["flax"])
       seen[key] = seen.get(key, 0) + 1
-  return [f"- {n} row/seeds: {cpu}, {cores} cores, Python {py}, jax {jax} / jaxlib {jl}, "
-          f"flax {fl}" for (cpu, cores, py, jax, jl, fl), n in sorted(seen.items())]
+  return [
+    f"- {n} row/seeds: {cpu}, {cores} cores, Python {py}, jax {jax} / jaxlib {jl}, flax {fl}"
+    for (cpu, cores, py, jax, jl, fl), n in sorted(seen.items())
+  ]
 
 
 def draw_curves(path, name, suite, results):
@@ -179,8 +211,12 @@ def draw_curves(path, name, suite, results):
     loss = np.array([[p[1] for p in r["curve"]["train"][:n]] for r in recs])
     (line,) = ax.plot(steps, loss.mean(0), label=f"{row} ({len(recs)} seeds)")
     ax.fill_between(steps, loss.min(0), loss.max(0), color=line.get_color(), alpha=0.15)
-  ax.set(title=f"{name}: training loss (mean over seeds, band: min to max)", xlabel="step",
-         ylabel="loss", yscale="log")
+  ax.set(
+    title=f"{name}: training loss (mean over seeds, band: min to max)",
+    xlabel="step",
+    ylabel="loss",
+    yscale="log",
+  )
   ax.grid(True, which="both", alpha=0.3)
   ax.legend(fontsize=8)
   fig.tight_layout()
@@ -225,35 +261,52 @@ def write_report(results, suites, rows, *, out=None, command="python bin/report.
   out.mkdir(parents=True, exist_ok=True)
   results = load_results(results_dir)
   claims = judge_claims(suites, results)
-  body = [INTRO, f"Rebuilt from `{results_dir.name}/` by `{command}`; the rows are run by "
-          "`python bin/ablate.py --suite NAME` (resumable).", "", "## The claims", ""]
+  body = [
+    INTRO,
+    f"Rebuilt from `{results_dir.name}/` by `{command}`; the rows are run by "
+    "`python bin/ablate.py --suite NAME` (resumable).",
+    "",
+    "## The claims",
+    "",
+  ]
   body += [claims_table(claims) if claims else "No claim has two seeds of both rows yet.", ""]
-  not_run = [f"`{b}` < `{w}` ({n})" for n, s in suites.items() for b, w in s["claims"]
-             if not any(n in c["suites"] and (c["better"], c["worse"]) == (b, w)
-                        for c in claims)]
+  not_run = [
+    f"`{b}` < `{w}` ({n})"
+    for n, s in suites.items()
+    for b, w in s["claims"]
+    if not any(n in c["suites"] and (c["better"], c["worse"]) == (b, w) for c in claims)
+  ]
   if not_run:
-    body += ["Not judged yet (fewer than 2 seeds of both rows): " + "; ".join(not_run) + ".",
-             ""]
+    body += ["Not judged yet (fewer than 2 seeds of both rows): " + "; ".join(not_run) + ".", ""]
   for name, suite in suites.items():
     n, seconds, steps = suite_cost(suite, results)
     body += [f"## {name}", "", f"**{suite['title']}**", ""]
     if not n:
       body += ["Not run yet.", ""]
       continue
-    body += [f"{n} row/seeds, {', '.join(map(str, steps))} steps each, "
-             f"{seconds / 60:.1f} min of training and evaluation (rows shared with other "
-             "suites counted in each).", ""]
+    body += [
+      f"{n} row/seeds, {', '.join(map(str, steps))} steps each, "
+      f"{seconds / 60:.1f} min of training and evaluation (rows shared with other "
+      "suites counted in each).",
+      "",
+    ]
     for protocol, text in PROTOCOLS:
       body += [f"Test split, {text}:", "", row_table(suite, results, rows, "", protocol), ""]
-      if any("coarse/metric/abs_rel" in r["per_image"] for row in suite["rows"]
-             for r in results.get(row, {}).values()):
-        body += [f"The same rows' coarse depth, {protocol} protocol:", "",
-                 row_table(suite, results, rows, "coarse/", protocol), ""]
+      if any(
+        "coarse/metric/abs_rel" in r["per_image"]
+        for row in suite["rows"]
+        for r in results.get(row, {}).values()
+      ):
+        body += [
+          f"The same rows' coarse depth, {protocol} protocol:",
+          "",
+          row_table(suite, results, rows, "coarse/", protocol),
+          "",
+        ]
     body += ["Abs Rel under the two median protocols:", "", pair_table(suite, results), ""]
     paper = paper_table(suite)
     if paper:
-      body += [f"The paper's {suite['paper_table']} (other data, for orientation):", "",
-               paper, ""]
+      body += [f"The paper's {suite['paper_table']} (other data, for orientation):", "", paper, ""]
     figure = f"{name}_loss.png"
     draw_curves(out / figure, name, suite, results)
     if (out / figure).is_file():

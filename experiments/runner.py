@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-PAIR = 2      # the paper's evaluation batch: the median scale is shared by 2 images
+PAIR = 2  # the paper's evaluation batch: the median scale is shared by 2 images
 
 
 def result_path(results, row, seed):
@@ -78,18 +78,21 @@ def test_metrics(row_workdir):
     for k, v in values.items():
       per_image.setdefault(k, []).extend(_rounded(v))
     out = outputs()
-    keys = ["depth"] + (["coarse"] if "coarse" in out and "coarse/metric/abs_rel" in values
-                        else [])
+    keys = ["depth"] + (["coarse"] if "coarse" in out and "coarse/metric/abs_rel" in values else [])
     n = len(inputs["rgb"]) // PAIR * PAIR
     for key in keys:
       prefix = "" if key == "depth" else "coarse/"
       for i in range(0, n, PAIR):
-        stack = lambda x, i=i: jnp.concatenate(list(x[i:i + PAIR]), axis=0)
+        stack = lambda x, i=i: jnp.concatenate(list(x[i : i + PAIR]), axis=0)
         mask = inputs.get("mask")
-        m = metrics.image_metrics(stack(out[key]), stack(inputs["depth"]),
-                                  mask=None if mask is None else stack(mask),
-                                  d_min=config.eval.d_min, d_max=config.eval.d_max,
-                                  protocol="median")
+        m = metrics.image_metrics(
+          stack(out[key]),
+          stack(inputs["depth"]),
+          mask=None if mask is None else stack(mask),
+          d_min=config.eval.d_min,
+          d_max=config.eval.d_max,
+          protocol="median",
+        )
         for name, value in m.items():
           pairs.setdefault(f"{prefix}{name}", []).extend(_rounded(value))
   return {"per_image": per_image, "pair_median": pairs}
@@ -108,8 +111,13 @@ def training_curve(row_workdir):
       train.append([rec["step"], float(f"{rec['loss']:.6g}"), round(seconds, 2)])
     elif rec.get("kind") == "eval":
       coarse = rec.get("coarse/metric/abs_rel")
-      val.append([int(rec["step"]), float(f"{rec['metric/abs_rel']:.6g}"),
-                  None if coarse is None else float(f"{coarse:.6g}")])
+      val.append(
+        [
+          int(rec["step"]),
+          float(f"{rec['metric/abs_rel']:.6g}"),
+          None if coarse is None else float(f"{coarse:.6g}"),
+        ]
+      )
   return {"train": train, "val": val}
 
 
@@ -122,31 +130,49 @@ def run_row(row, seed, config, workdir, results, *, progress=True):
   from panojax.models import panodepth
 
   config = config.copy_and_resolve_references()
-  config.seed = seed                     # the initialisation and the data order
+  config.seed = seed  # the initialisation and the data order
   d = pathlib.Path(workdir) / "rows" / row / f"seed{seed}"
   t0 = time.perf_counter()
   training.train(config, d, progress=progress)
   t1 = time.perf_counter()
   test = test_metrics(d)
   t2 = time.perf_counter()
-  model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(config.model,
-                                                                 rngs=nnx.Rngs(0)))
-  result = {"row": row, "seed": seed, "steps": int(config.train.num_steps),
-            "params": panodepth.num_params(model), "train_seconds": round(t1 - t0, 1),
-            "eval_seconds": round(t2 - t1, 1), "machine": machine(),
-            "curve": training_curve(d), **test}
+  model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(config.model, rngs=nnx.Rngs(0)))
+  result = {
+    "row": row,
+    "seed": seed,
+    "steps": int(config.train.num_steps),
+    "params": panodepth.num_params(model),
+    "train_seconds": round(t1 - t0, 1),
+    "eval_seconds": round(t2 - t1, 1),
+    "machine": machine(),
+    "curve": training_curve(d),
+    **test,
+  }
   io.write_json(result_path(results, row, seed), result)
   return result
 
 
-def run_suite(name, suite, row_config, workdir, results, *, run=None, log=print, skip=(),
-              max_runs=None, progress=True):
+def run_suite(
+  name,
+  suite,
+  row_config,
+  workdir,
+  results,
+  *,
+  run=None,
+  log=print,
+  skip=(),
+  max_runs=None,
+  progress=True,
+):
   """Runs every row/seed of `suite` that has no result yet (but the rows in `skip`), in the
   order seed-major (every row at the first seed, then the second, ...), so that a suite cut
   off early has paired seeds; returns the number of row/seeds run. `run(row, seed)` runs
   one (default: `run_row`); `max_runs` stops after that many."""
-  run = run or (lambda row, seed: run_row(row, seed, row_config(row), workdir, results,
-                                         progress=progress))
+  run = run or (
+    lambda row, seed: run_row(row, seed, row_config(row), workdir, results, progress=progress)
+  )
   done = 0
   for seed in suite["seeds"]:
     for row in suite["rows"]:

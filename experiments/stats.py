@@ -64,7 +64,7 @@ def holm(p_values, num_tests=None):
 
 
 def verdict(mean, p_adjusted, *, alpha=0.05):
-  """"holds" / "fails" / "inconclusive" for a claim "A beats B" (A - B < 0 on Abs Rel)."""
+  """ "holds" / "fails" / "inconclusive" for a claim "A beats B" (A - B < 0 on Abs Rel)."""
   if math.isnan(p_adjusted) or p_adjusted >= alpha:
     return "inconclusive"
   return "holds" if mean < 0 else "fails"

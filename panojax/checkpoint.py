@@ -32,9 +32,9 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
-PARTS = ("model", "optimizer")      # the train state's top-level entries 0 and 1, in order
-_TMP_SUFFIX = ".orbax-checkpoint-tmp"    # a save in progress, renamed to its step when complete
-_WRITE_TIMEOUT_S = 1200                  # orbax's own limit on a save (AsyncOptions.timeout_secs)
+PARTS = ("model", "optimizer")  # the train state's top-level entries 0 and 1, in order
+_TMP_SUFFIX = ".orbax-checkpoint-tmp"  # a save in progress, renamed to its step when complete
+_WRITE_TIMEOUT_S = 1200  # orbax's own limit on a save (AsyncOptions.timeout_secs)
 
 
 class CheckpointError(RuntimeError):
@@ -50,13 +50,17 @@ def pack(state):
   for path, leaf in flat:
     dtype = getattr(leaf, "dtype", None)
     if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
-      raise TypeError(f"checkpoint: {jax.tree_util.keystr(path)} is a typed PRNG key array; "
-                      "store its jax.random.key_data instead")
+      raise TypeError(
+        f"checkpoint: {jax.tree_util.keystr(path)} is a typed PRNG key array; "
+        "store its jax.random.key_data instead"
+      )
     if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
       if not leaf.is_fully_replicated:
-        raise ValueError(f"checkpoint: {jax.tree_util.keystr(path)} is sharded across "
-                         "processes; the train state is expected replicated")
-      leaf = leaf.addressable_data(0)      # this process's copy
+        raise ValueError(
+          f"checkpoint: {jax.tree_util.keystr(path)} is sharded across "
+          "processes; the train state is expected replicated"
+        )
+      leaf = leaf.addressable_data(0)  # this process's copy
     local.append(leaf)
   groups, layout = {}, []
   for (path, _), value in zip(flat, jax.device_get(local), strict=True):
@@ -64,7 +68,7 @@ def pack(state):
     groups.setdefault(value.dtype.name, []).append(value.ravel())
     layout.append([jax.tree_util.keystr(path), list(value.shape), value.dtype.name])
   packed = {k: np.concatenate(v) for k, v in groups.items()}
-  return {k: v for k, v in packed.items() if v.size}, layout   # orbax refuses empty arrays
+  return {k: v for k, v in packed.items() if v.size}, layout  # orbax refuses empty arrays
 
 
 def unpack(packed, layout, abstract_state):
@@ -75,8 +79,10 @@ def unpack(packed, layout, abstract_state):
   want = [[jax.tree_util.keystr(p), list(x.shape), np.dtype(x.dtype).name] for p, x in flat]
   for i, (w, have) in enumerate(zip(want, layout, strict=False)):
     if list(have) != w:
-      raise ValueError(f"leaf {i}: the model has {w[0]} {tuple(w[1])} {w[2]}, the checkpoint "
-                       f"{have[0]} {tuple(have[1])} {have[2]}")
+      raise ValueError(
+        f"leaf {i}: the model has {w[0]} {tuple(w[1])} {w[2]}, the checkpoint "
+        f"{have[0]} {tuple(have[1])} {have[2]}"
+      )
   if len(want) != len(layout):
     raise ValueError(f"the model has {len(want)} state arrays, the checkpoint {len(layout)}")
   need = {}
@@ -90,11 +96,13 @@ def unpack(packed, layout, abstract_state):
   for _, shape, dtype in layout:
     start, n = offsets[dtype], math.prod(shape)
     flat_values = packed[dtype] if n else np.zeros((0,), dtype)
-    values.append(flat_values[start: start + n].reshape(shape))
+    values.append(flat_values[start : start + n].reshape(shape))
     offsets[dtype] = start + n
   shardings = [getattr(x, "sharding", None) for _, x in flat]
-  leaves = [jax.device_put(v, s) if s is not None else jnp.asarray(v)
-            for v, s in zip(values, shardings, strict=True)]
+  leaves = [
+    jax.device_put(v, s) if s is not None else jnp.asarray(v)
+    for v, s in zip(values, shardings, strict=True)
+  ]
   return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
@@ -104,8 +112,9 @@ def find_workdir(path) -> pathlib.Path:
   for cand in (path, path.parent):
     if (cand / "config.json").is_file() and (cand / "checkpoints").is_dir():
       return cand
-  raise FileNotFoundError(f"{path}: not a panojax workdir (expected config.json and "
-                          "checkpoints/ from bin/train.py)")
+  raise FileNotFoundError(
+    f"{path}: not a panojax workdir (expected config.json and checkpoints/ from bin/train.py)"
+  )
 
 
 def load_config(workdir) -> ml_collections.ConfigDict:
@@ -156,8 +165,17 @@ class Checkpoints:
   folders of saves that never completed (a killed run's, a full disk's); a reader leaves them,
   as they may belong to a run still writing."""
 
-  def __init__(self, directory, *, save_every, keep_latest=2, keep_best=3, metric="abs_rel",
-               async_save=True, writer=False):
+  def __init__(
+    self,
+    directory,
+    *,
+    save_every,
+    keep_latest=2,
+    keep_best=3,
+    metric="abs_rel",
+    async_save=True,
+    writer=False,
+  ):
     self.directory = pathlib.Path(directory).absolute()
     self.metric = metric
     if writer and jax.process_index() == 0:
@@ -170,15 +188,25 @@ class Checkpoints:
     # BestN would otherwise keep every checkpoint that has no metrics.
     policies = [cm.LatestN(keep_latest)]
     if keep_best:
-      policies.append(cm.BestN(get_metric_fn=lambda m: m[metric], reverse=True, n=keep_best,
-                               keep_checkpoints_without_metrics=False))
+      policies.append(
+        cm.BestN(
+          get_metric_fn=lambda m: m[metric],
+          reverse=True,
+          n=keep_best,
+          keep_checkpoints_without_metrics=False,
+        )
+      )
     options = ocp.CheckpointManagerOptions(
-        save_decision_policy=cm.FixedIntervalPolicy(save_every),
-        preservation_policy=cm.AnyPreservationPolicy(policies),
-        best_fn=lambda m: m[metric], best_mode="min",
-        enable_async_checkpointing=async_save, create=True)
-    self.manager = ocp.CheckpointManager(self.directory, options=options,
-                                         item_names=(*PARTS, "data", "layout"))
+      save_decision_policy=cm.FixedIntervalPolicy(save_every),
+      preservation_policy=cm.AnyPreservationPolicy(policies),
+      best_fn=lambda m: m[metric],
+      best_mode="min",
+      enable_async_checkpointing=async_save,
+      create=True,
+    )
+    self.manager = ocp.CheckpointManager(
+      self.directory, options=options, item_names=(*PARTS, "data", "layout")
+    )
 
   def steps(self):
     return list(self.manager.all_steps())
@@ -215,9 +243,10 @@ class Checkpoints:
       return False
     packed = {name: pack(state[i]) for i, name in enumerate(PARTS)}
     args = ocp.args.Composite(
-        data=ocp.args.JsonSave(data_state),
-        layout=ocp.args.JsonSave({name: layout for name, (_, layout) in packed.items()}),
-        **{name: ocp.args.StandardSave(arrays) for name, (arrays, _) in packed.items()})
+      data=ocp.args.JsonSave(data_state),
+      layout=ocp.args.JsonSave({name: layout for name, (_, layout) in packed.items()}),
+      **{name: ocp.args.StandardSave(arrays) for name, (arrays, _) in packed.items()},
+    )
     with self._saving(step):
       return self.manager.save(step, args=args, metrics=metrics, force=force)
 
@@ -230,25 +259,33 @@ class Checkpoints:
     except Exception as e:  # noqa: BLE001 - a write fails with OSError or tensorstore's errors
       at = f" (at step {step} or an earlier asynchronous save)" if step is not None else ""
       raise CheckpointError(
-          f"saving a checkpoint in {self.directory} failed{at}: {type(e).__name__}: "
-          f"{str(e)[:300]}. The last complete checkpoint is step {self.latest_step()}; a run "
-          "resumed after the cause is fixed (e.g. disk space freed) continues from it.") from e
+        f"saving a checkpoint in {self.directory} failed{at}: {type(e).__name__}: "
+        f"{str(e)[:300]}. The last complete checkpoint is step {self.latest_step()}; a run "
+        "resumed after the cause is fixed (e.g. disk space freed) continues from it."
+      ) from e
 
   def _restore(self, step, parts, abstract):
     self.wait()
     path = self.directory / str(step)
     try:
-      out = self.manager.restore(step, args=ocp.args.Composite(
-          layout=ocp.args.JsonRestore(), data=ocp.args.JsonRestore(),
-          **{name: ocp.args.StandardRestore() for name in parts}))
-      return [unpack(out[name], out["layout"][name], a)
-              for name, a in zip(parts, abstract, strict=True)], out["data"]
+      out = self.manager.restore(
+        step,
+        args=ocp.args.Composite(
+          layout=ocp.args.JsonRestore(),
+          data=ocp.args.JsonRestore(),
+          **{name: ocp.args.StandardRestore() for name in parts},
+        ),
+      )
+      return [
+        unpack(out[name], out["layout"][name], a) for name, a in zip(parts, abstract, strict=True)
+      ], out["data"]
     except Exception as e:  # noqa: BLE001 - orbax raises many types; all mean "unusable"
       others = [s for s in self.steps() if s != step]
       raise CheckpointError(
-          f"checkpoint at step {step} ({path}) cannot be restored: {type(e).__name__}: "
-          f"{str(e)[:300]}. Other checkpoints: {others or 'none'}. Delete the broken "
-          f"folder to resume from an earlier one, or use a new workdir.") from e
+        f"checkpoint at step {step} ({path}) cannot be restored: {type(e).__name__}: "
+        f"{str(e)[:300]}. Other checkpoints: {others or 'none'}. Delete the broken "
+        f"folder to resume from an earlier one, or use a new workdir."
+      ) from e
 
   def restore(self, step, abstract_state):
     """(state, data_state) of `step`, restored onto the structure of the train state
@@ -274,7 +311,6 @@ class Checkpoints:
       self.wait()
     finally:
       self.manager.close()
-      for thread in threading.enumerate():      # orbax's per-save writer threads
-        if (type(thread).__module__.startswith("orbax.") and not thread.daemon
-            and thread.is_alive()):
+      for thread in threading.enumerate():  # orbax's per-save writer threads
+        if type(thread).__module__.startswith("orbax.") and not thread.daemon and thread.is_alive():
           thread.join(timeout=_WRITE_TIMEOUT_S)

@@ -28,13 +28,18 @@ import os
 import sys
 
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
-_TESTED = ((0, 10), (0, 13))     # jaxlib [0.10, 0.13): an unknown flag aborts XLA
-_ACCELERATOR_PLUGINS = ("jax-cuda12-plugin", "jax-cuda13-plugin", "jax-rocm7-plugin",
-                        "jax-rocm6-plugin", "libtpu")
+_TESTED = ((0, 10), (0, 13))  # jaxlib [0.10, 0.13): an unknown flag aborts XLA
+_ACCELERATOR_PLUGINS = (
+  "jax-cuda12-plugin",
+  "jax-cuda13-plugin",
+  "jax-rocm7-plugin",
+  "jax-rocm6-plugin",
+  "libtpu",
+)
 
 # glibc's mallopt parameters (malloc.h).
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -2, -4, -8
-_HEAP_MAX = 64 << 20            # glibc's heap size for non-main arenas on 64-bit (arena.c)
+_HEAP_MAX = 64 << 20  # glibc's heap size for non-main arenas on 64-bit (arena.c)
 
 
 def _jaxlib_version():
@@ -92,12 +97,18 @@ def keep_freed_memory(libc=None, config=None) -> bool:
   libc = libc or _glibc()
   if libc is None:
     return False
-  took = all([libc.mallopt(_M_ARENA_MAX, 2) == 1, libc.mallopt(_M_MMAP_MAX, 0) == 1,
-              libc.mallopt(_M_TRIM_THRESHOLD, -1) == 1,    # -1: never trim (mallopt(3))
-              libc.mallopt(_M_TOP_PAD, _HEAP_MAX) == 1])
+  took = all(
+    [
+      libc.mallopt(_M_ARENA_MAX, 2) == 1,
+      libc.mallopt(_M_MMAP_MAX, 0) == 1,
+      libc.mallopt(_M_TRIM_THRESHOLD, -1) == 1,  # -1: never trim (mallopt(3))
+      libc.mallopt(_M_TOP_PAD, _HEAP_MAX) == 1,
+    ]
+  )
   if took:
     if config is None:
       import jax  # importing jax does not start the backend
+
       config = jax.config
     config.update("jax_cpu_enable_async_dispatch", False)
   return took

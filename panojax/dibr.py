@@ -17,8 +17,14 @@ from jax.typing import ArrayLike
 from panojax import geometry, validate
 
 
-def render_view(image: ArrayLike, depth: ArrayLike, translation: ArrayLike, *,
-                tau: float = 0.1, min_weight: float = 0.25) -> tuple[jax.Array, jax.Array]:
+def render_view(
+  image: ArrayLike,
+  depth: ArrayLike,
+  translation: ArrayLike,
+  *,
+  tau: float = 0.1,
+  min_weight: float = 0.25,
+) -> tuple[jax.Array, jax.Array]:
   """Renders the panorama seen from a camera moved by `translation`.
 
   Args:
@@ -35,7 +41,7 @@ def render_view(image: ArrayLike, depth: ArrayLike, translation: ArrayLike, *,
   validate.check_same_hw(image, depth, "image", "depth")
   validate.check_translation(translation)
   validate.check_positive(tau, "tau")
-  validate.check_positive(min_weight, "min_weight")   # 0 would make every hole a valid pixel
+  validate.check_positive(min_weight, "min_weight")  # 0 would make every hole a valid pixel
   h, w, c = image.shape
   valid = depth > 0
   points = geometry.erp_rays(h, w) * jnp.where(valid, depth, 1.0)[..., None]
@@ -72,8 +78,14 @@ def render_view(image: ArrayLike, depth: ArrayLike, translation: ArrayLike, *,
   return out * mask[..., None], mask
 
 
-def render_views(image: ArrayLike, depth: ArrayLike, translations: ArrayLike, *,
-                 tau: float = 0.1, min_weight: float = 0.25) -> tuple[jax.Array, jax.Array]:
+def render_views(
+  image: ArrayLike,
+  depth: ArrayLike,
+  translations: ArrayLike,
+  *,
+  tau: float = 0.1,
+  min_weight: float = 0.25,
+) -> tuple[jax.Array, jax.Array]:
   """`render_view` for M translations [M, 3] -> (images [M, H, W, C], masks [M, H, W])."""
   translations = jnp.asarray(translations, jnp.float32)
   if translations.ndim != 2 or translations.shape[-1] != 3:

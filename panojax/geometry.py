@@ -18,8 +18,9 @@ from jax.typing import ArrayLike
 from panojax import sampling, validate
 
 
-def pixel_to_angles(i: ArrayLike, j: ArrayLike, height: int,
-                    width: int) -> tuple[jax.Array, jax.Array]:
+def pixel_to_angles(
+  i: ArrayLike, j: ArrayLike, height: int, width: int
+) -> tuple[jax.Array, jax.Array]:
   """Continuous pixel coordinates -> (lat, lon) radians.
 
   Args:
@@ -33,8 +34,9 @@ def pixel_to_angles(i: ArrayLike, j: ArrayLike, height: int,
   return lat, lon
 
 
-def angles_to_pixel(lat: ArrayLike, lon: ArrayLike, height: int,
-                    width: int) -> tuple[jax.Array, jax.Array]:
+def angles_to_pixel(
+  lat: ArrayLike, lon: ArrayLike, height: int, width: int
+) -> tuple[jax.Array, jax.Array]:
   """(lat, lon) radians -> continuous (i, j); the inverse of `pixel_to_angles`.
 
   Columns are not wrapped: lon in [-pi, pi) gives j in [-0.5, W - 0.5).
@@ -59,8 +61,9 @@ def _atan(t):
   x = jnp.where(big, -1.0 / jnp.where(big, a, 1.0), jnp.where(mid, (a - 1.0) / (a + 1.0), a))
   base = jnp.where(big, jnp.pi / 2, jnp.where(mid, jnp.pi / 4, 0.0))
   z = x * x
-  poly = ((((8.05374449538e-2 * z - 1.38776856032e-1) * z + 1.99777106478e-1) * z
-           - 3.33329491539e-1) * z) * x + x
+  poly = (
+    (((8.05374449538e-2 * z - 1.38776856032e-1) * z + 1.99777106478e-1) * z - 3.33329491539e-1) * z
+  ) * x + x
   return jnp.sign(t) * (base + poly)
 
 
@@ -73,9 +76,11 @@ def atan2(y, x):
   if jnp.result_type(y, x) == jnp.float64:
     return jnp.arctan2(y, x)
   base = _atan(y / jnp.where(x == 0, 1.0, x))
-  return jnp.where(x > 0, base,
-                   jnp.where(x < 0, jnp.where(y >= 0, base + jnp.pi, base - jnp.pi),
-                             jnp.sign(y) * (jnp.pi / 2)))
+  return jnp.where(
+    x > 0,
+    base,
+    jnp.where(x < 0, jnp.where(y >= 0, base + jnp.pi, base - jnp.pi), jnp.sign(y) * (jnp.pi / 2)),
+  )
 
 
 def rays_to_angles(xyz: ArrayLike) -> tuple[jax.Array, jax.Array]:
@@ -113,8 +118,7 @@ def depth_to_points(depth: ArrayLike) -> jax.Array:
   return erp_rays(h, w) * depth[..., None]
 
 
-def points_to_pixel(points: ArrayLike, height: int,
-                    width: int) -> tuple[jax.Array, jax.Array]:
+def points_to_pixel(points: ArrayLike, height: int, width: int) -> tuple[jax.Array, jax.Array]:
   """Points [..., 3] -> (i, j, radius), continuous pixel coordinates in an ERP of that size."""
   lat, lon = rays_to_angles(points)
   i, j = angles_to_pixel(lat, lon, height, width)

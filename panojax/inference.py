@@ -24,7 +24,7 @@ from panojax import checkpoint, io, ops
 from panojax.models import panodepth
 
 OUTPUTS = ("depth", "coarse", "levels", "synth", "confidence")
-PLATFORMS = ("cpu", "cuda", "tpu")      # what `Predictor.export` lowers for by default
+PLATFORMS = ("cpu", "cuda", "tpu")  # what `Predictor.export` lowers for by default
 
 
 def _as_float_images(images):
@@ -38,22 +38,24 @@ def _as_float_images(images):
   if a.ndim not in (3, 4) or a.shape[-1] != 3:
     raise ValueError(f"images: expected [H, W, 3] or [B, H, W, 3], got shape {a.shape}")
   if a.shape[-2] != 2 * a.shape[-3]:
-    raise ValueError(f"images: equirectangular input needs W == 2H, got "
-                     f"{a.shape[-3]}x{a.shape[-2]}")
+    raise ValueError(
+      f"images: equirectangular input needs W == 2H, got {a.shape[-3]}x{a.shape[-2]}"
+    )
   if not np.all(np.isfinite(a)):
     raise ValueError("images: contains non-finite values")
   lo, hi = float(a.min()), float(a.max())
-  if lo < -0.05 or hi > 1.05:     # e.g. 0-255 floats, or mean/std-normalised images
-    raise ValueError(f"images: float values in [{lo:.3g}, {hi:.3g}]; the model takes RGB in "
-                     "[0, 1] (pass uint8 / uint16, or divide by 255; tone-map HDR images)")
+  if lo < -0.05 or hi > 1.05:  # e.g. 0-255 floats, or mean/std-normalised images
+    raise ValueError(
+      f"images: float values in [{lo:.3g}, {hi:.3g}]; the model takes RGB in "
+      "[0, 1] (pass uint8 / uint16, or divide by 255; tone-map HDR images)"
+    )
   return a
 
 
 def abstract_model(model_config):
   """(graphdef, abstract variables) of `PanoDepth.from_config(model_config)`, built without
   computing anything."""
-  model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(model_config,
-                                                                 rngs=nnx.Rngs(0)))
+  model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(model_config, rngs=nnx.Rngs(0)))
   return nnx.split(model)
 
 
@@ -84,8 +86,10 @@ class Predictor:
     self.translations = np.asarray(config.model.views, np.float32).reshape(-1, 3)
     self.mode = config.model.mode
     if self.mode == "stereo":
-      raise ValueError("load_predictor: a stereo-only checkpoint needs real extra views; "
-                       "monocular prediction needs a two_stage, coarse or refine model")
+      raise ValueError(
+        "load_predictor: a stereo-only checkpoint needs real extra views; "
+        "monocular prediction needs a two_stage, coarse or refine model"
+      )
     self._fns = {}
     self.fn = jax.jit(self._predict(("depth",)))
 
@@ -119,8 +123,9 @@ class Predictor:
     if single:
       a = a[None]
     h, w = a.shape[1:3]
-    model_in = a if h == self.height else np.stack(
-        [io.resize(x, self.height, 2 * self.height) for x in a])
+    model_in = (
+      a if h == self.height else np.stack([io.resize(x, self.height, 2 * self.height) for x in a])
+    )
     key = outputs
     if key not in self._fns:
       self._fns[key] = self.fn if outputs == ("depth",) else jax.jit(self._predict(outputs))
@@ -170,14 +175,17 @@ def load_exported(path) -> Callable[[jax.Array], jax.Array]:
     raise FileNotFoundError(f"no exported model at {path}")
   try:
     exported = export.deserialize(bytearray(path.read_bytes()))
-  except Exception as e:     # flatbuffers' own errors say nothing about the file
-    raise ValueError(f"{path}: not a model written by Predictor.export (jax.export), or a "
-                     f"damaged one ({type(e).__name__}: {str(e)[:200]})") from e
+  except Exception as e:  # flatbuffers' own errors say nothing about the file
+    raise ValueError(
+      f"{path}: not a model written by Predictor.export (jax.export), or a "
+      f"damaged one ({type(e).__name__}: {str(e)[:200]})"
+    ) from e
   return exported.call
 
 
-def load_predictor(checkpoint_dir, *, step: int | str | None = None,
-                   resolution: int | None = None) -> "Predictor":
+def load_predictor(
+  checkpoint_dir, *, step: int | str | None = None, resolution: int | None = None
+) -> "Predictor":
   """A `Predictor` from a bin/train.py workdir (or its checkpoints/ folder).
 
   step: None (latest), "best" (best validation AbsRel) or a step number.

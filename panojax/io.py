@@ -17,7 +17,7 @@ os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # must precede the first
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-DEPTH_PNG_SCALE = 1000.0   # panojax's own 16-bit depth PNGs store millimetres
+DEPTH_PNG_SCALE = 1000.0  # panojax's own 16-bit depth PNGs store millimetres
 
 
 @contextlib.contextmanager
@@ -165,8 +165,7 @@ def read_depth_png(path, scale=DEPTH_PNG_SCALE, invalid=None):
 def put_text(image_u8, text, origin, scale=0.45, colour=(255, 255, 255), *, outline=True):
   """Draws text on an RGB uint8 image in place (with a dark outline for legibility)."""
   if outline:
-    cv2.putText(image_u8, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3,
-                cv2.LINE_AA)
+    cv2.putText(image_u8, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
   cv2.putText(image_u8, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
 
 
@@ -177,8 +176,12 @@ def draw_polyline(image_u8, xy, colour, thickness=1):
 
 
 def apply_colormap(gray_u8, name):
-  maps = {"turbo": cv2.COLORMAP_TURBO, "inferno": cv2.COLORMAP_INFERNO,
-          "magma": cv2.COLORMAP_MAGMA, "viridis": cv2.COLORMAP_VIRIDIS}
+  maps = {
+    "turbo": cv2.COLORMAP_TURBO,
+    "inferno": cv2.COLORMAP_INFERNO,
+    "magma": cv2.COLORMAP_MAGMA,
+    "viridis": cv2.COLORMAP_VIRIDIS,
+  }
   if name not in maps:
     raise ValueError(f"cmap: expected one of {sorted(maps)}, got {name!r}")
   return cv2.applyColorMap(gray_u8, maps[name])[..., ::-1]
@@ -194,8 +197,14 @@ def write_ply(path, points, colours=None):
     fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
   data = np.empty(n, dtype=fields)
   data["x"], data["y"], data["z"] = points.T
-  header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}",
-            "property float x", "property float y", "property float z"]
+  header = [
+    "ply",
+    "format binary_little_endian 1.0",
+    f"element vertex {n}",
+    "property float x",
+    "property float y",
+    "property float z",
+  ]
   if colours is not None:
     c = np.asarray(colours).reshape(-1, 3)
     if c.dtype != np.uint8:

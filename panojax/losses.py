@@ -21,9 +21,17 @@ def berhu(pred, gt, valid):
   return jnp.sum(per_pixel) / jnp.maximum(jnp.sum(valid), 1.0)
 
 
-def total_loss(outputs, gt, valid, *, coarse_weight=1.0, stereo_weight=0.02,
-               level_weights=(1.0, 1.0, 1.0), intermediate_weights=(0.5, 0.7, 1.0),
-               refine_weight=1.0):
+def total_loss(
+  outputs,
+  gt,
+  valid,
+  *,
+  coarse_weight=1.0,
+  stereo_weight=0.02,
+  level_weights=(1.0, 1.0, 1.0),
+  intermediate_weights=(0.5, 0.7, 1.0),
+  refine_weight=1.0,
+):
   """omega1 L_coarse + omega2 sum_l lambda_l sum_k mu_k L_berHu(level l, hourglass k).
 
   The hourglass weights mu are applied to the last len(mu) intermediate outputs of a level
@@ -38,7 +46,7 @@ def total_loss(outputs, gt, valid, *, coarse_weight=1.0, stereo_weight=0.02,
   if "levels" in outputs:
     stereo = 0.0
     for l, inter in enumerate(outputs["intermediates"]):
-      mus = intermediate_weights[-len(inter):]
+      mus = intermediate_weights[-len(inter) :]
       level = sum(mu * berhu(d, gt, valid) for mu, d in zip(mus, inter, strict=True))
       terms[f"level{l + 1}"] = berhu(inter[-1], gt, valid)
       stereo = stereo + level_weights[l] * level

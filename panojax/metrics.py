@@ -21,8 +21,9 @@ HEADERS = ("Abs Rel", "Sq Rel", "RMSE", "RMSElog", "δ<1.25", "δ<1.25²", "δ<1
 PROTOCOLS = ("metric", "median")
 
 
-def valid_depth(gt: ArrayLike, d_min: float, d_max: float,
-                mask: ArrayLike | None = None) -> jax.Array:
+def valid_depth(
+  gt: ArrayLike, d_min: float, d_max: float, mask: ArrayLike | None = None
+) -> jax.Array:
   """The pixels with ground truth: d_min < gt <= d_max, and the reader's mask if given."""
   valid = (gt > d_min) & (gt <= d_max)
   return valid if mask is None else valid & mask.astype(bool)
@@ -39,8 +40,9 @@ def _finite_or_inf(x):
   return jnp.where(jnp.isfinite(x), x, jnp.inf)
 
 
-def image_metrics(pred, gt, *, d_min=0.1, d_max=10.0, mask=None, protocol="metric",
-                  lat_weighted=False):
+def image_metrics(
+  pred, gt, *, d_min=0.1, d_max=10.0, mask=None, protocol="metric", lat_weighted=False
+):
   """Metrics of one image. pred, gt: [H, W] metres. Returns a dict of scalars."""
   if protocol not in PROTOCOLS:
     raise ValueError(f"protocol: expected one of {PROTOCOLS}, got {protocol!r}")
@@ -59,13 +61,13 @@ def image_metrics(pred, gt, *, d_min=0.1, d_max=10.0, mask=None, protocol="metri
   ratio = jnp.maximum(pred / safe_gt, safe_gt / pred)
   diff = pred - safe_gt
   return {
-      "abs_rel": mean(jnp.abs(diff) / safe_gt),
-      "sq_rel": mean(diff * diff / safe_gt),
-      "rmse": jnp.sqrt(mean(diff * diff)),
-      "rmse_log": jnp.sqrt(mean((jnp.log(pred) - jnp.log(safe_gt)) ** 2)),
-      "delta1": mean((ratio < 1.25).astype(jnp.float32)),
-      "delta2": mean((ratio < 1.25**2).astype(jnp.float32)),
-      "delta3": mean((ratio < 1.25**3).astype(jnp.float32)),
+    "abs_rel": mean(jnp.abs(diff) / safe_gt),
+    "sq_rel": mean(diff * diff / safe_gt),
+    "rmse": jnp.sqrt(mean(diff * diff)),
+    "rmse_log": jnp.sqrt(mean((jnp.log(pred) - jnp.log(safe_gt)) ** 2)),
+    "delta1": mean((ratio < 1.25).astype(jnp.float32)),
+    "delta2": mean((ratio < 1.25**2).astype(jnp.float32)),
+    "delta3": mean((ratio < 1.25**3).astype(jnp.float32)),
   }
 
 
@@ -91,7 +93,7 @@ class Accumulator:
     skipped = 0
     for k, v in self.values.items():
       a = np.asarray(v)
-      empty = np.isnan(a)      # no valid pixels; inf (a non-finite prediction) is kept
+      empty = np.isnan(a)  # no valid pixels; inf (a non-finite prediction) is kept
       skipped = max(skipped, int(empty.sum()))
       out[k] = float(a[~empty].mean()) if (~empty).any() else float("nan")
     out["num_images"] = max((len(v) for v in self.values.values()), default=0)

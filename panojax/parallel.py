@@ -22,8 +22,9 @@ def maybe_initialize_distributed():
   explicit = "JAX_COORDINATOR_ADDRESS" in env and int(env.get("JAX_NUM_PROCESSES", "1")) > 1
   cluster = int(env.get("SLURM_NTASKS", "1")) > 1 or int(env.get("OMPI_COMM_WORLD_SIZE", "1")) > 1
   if explicit:
-    jax.distributed.initialize(env["JAX_COORDINATOR_ADDRESS"], int(env["JAX_NUM_PROCESSES"]),
-                               int(env["JAX_PROCESS_ID"]))
+    jax.distributed.initialize(
+      env["JAX_COORDINATOR_ADDRESS"], int(env["JAX_NUM_PROCESSES"]), int(env["JAX_PROCESS_ID"])
+    )
   elif cluster:
     jax.distributed.initialize()
 
@@ -31,15 +32,15 @@ def maybe_initialize_distributed():
 def make_mesh() -> jax.sharding.Mesh:
   """All devices on one `data` axis; Auto axis type: jit propagates shardings (no explicit
   sharding annotations are needed inside the model)."""
-  return jax.make_mesh((jax.device_count(),), ("data",),
-                       axis_types=(jax.sharding.AxisType.Auto,))
+  return jax.make_mesh((jax.device_count(),), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
 
 
 def shard_batch(batch, mesh):
   """Host-local numpy batch -> global jax arrays sharded over the `data` axis."""
   sharding = jax.NamedSharding(mesh, jax.P("data"))
-  return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)),
-                      batch)
+  return jax.tree.map(
+    lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), batch
+  )
 
 
 def replicate(tree, mesh):
@@ -52,6 +53,6 @@ def process_rows(x):
   if x.is_fully_addressable:
     return np.asarray(x)
   shards = {}
-  for shard in x.addressable_shards:    # replicas of a slice are the same rows: keep one
+  for shard in x.addressable_shards:  # replicas of a slice are the same rows: keep one
     shards.setdefault(shard.index[0].indices(x.shape[0])[:2], shard.data)
   return np.concatenate([np.asarray(shards[k]) for k in sorted(shards)])

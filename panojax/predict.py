@@ -25,9 +25,12 @@ def collect_inputs(inputs, exclude=None):
 
   def wanted(q, top):
     rel = q.relative_to(top).parts
-    return (q.suffix.lower() in IMAGE_SUFFIXES and q.is_file()
-            and not any(part.startswith(".") for part in rel)
-            and not (exclude is not None and q.absolute().is_relative_to(exclude)))
+    return (
+      q.suffix.lower() in IMAGE_SUFFIXES
+      and q.is_file()
+      and not any(part.startswith(".") for part in rel)
+      and not (exclude is not None and q.absolute().is_relative_to(exclude))
+    )
 
   paths, unmatched = [], []
   for item in map(str, inputs):
@@ -61,8 +64,10 @@ def output_stems(paths):
   counts = {}
   for stem in stems.values():
     counts[stem] = counts.get(stem, 0) + 1
-  return {p: (s.with_name(f"{s.name}_{p.suffix.lstrip('.').lower()}") if counts[s] > 1 else s)
-          for p, s in stems.items()}
+  return {
+    p: (s.with_name(f"{s.name}_{p.suffix.lstrip('.').lower()}") if counts[s] > 1 else s)
+    for p, s in stems.items()
+  }
 
 
 def fit_to_erp(image, allow_resize):
@@ -105,9 +110,15 @@ class Options:
 def outputs_for(stem, out_dir, formats):
   """{format: output path} for an input whose outputs' stem is `stem` (a relative path)."""
   stem = pathlib.Path(stem)
-  names = {"npy": "_depth.npy", "png16": "_depth.png", "exr": "_depth.exr",
-           "color": "_depth_color.png", "ply": ".ply", "views": "_view0.png",
-           "panel": "_panel.png"}
+  names = {
+    "npy": "_depth.npy",
+    "png16": "_depth.png",
+    "exr": "_depth.exr",
+    "color": "_depth_color.png",
+    "ply": ".ply",
+    "views": "_view0.png",
+    "panel": "_panel.png",
+  }
   return {f: out_dir / stem.parent / f"{stem.name}{names[f]}" for f in formats}
 
 
@@ -175,6 +186,7 @@ def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
   it = paths
   if progress:
     from tqdm import tqdm
+
     it = tqdm(paths, desc="predict", unit="image")
   for path in it:
     try:
@@ -187,10 +199,11 @@ def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
         continue
       image = fit_to_erp(io.read_image(path), opts.allow_resize)
       result = predictor(image, outputs=outputs)
-      if outputs == ("depth",):     # the predictor gives the depth map itself for depth alone
+      if outputs == ("depth",):  # the predictor gives the depth map itself for depth alone
         result = {"depth": result}
-      written = write_prediction(stems[path], image, result, out_dir,
-                                 dataclasses.replace(opts, formats=todo))
+      written = write_prediction(
+        stems[path], image, result, out_dir, dataclasses.replace(opts, formats=todo)
+      )
       report["written"] += [str(p) for p in written]
     except (OSError, ValueError) as e:
       report["failed"].append((str(path), str(e)))

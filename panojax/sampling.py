@@ -30,8 +30,9 @@ def _row_taps(rows, height, poles):
   return jnp.clip(r0, 0, height - 1), jnp.clip(r1, 0, height - 1), w0, w1
 
 
-def sample_bilinear(image: ArrayLike, rows: ArrayLike, cols: ArrayLike, *,
-                    poles: str = "clamp") -> jax.Array:
+def sample_bilinear(
+  image: ArrayLike, rows: ArrayLike, cols: ArrayLike, *, poles: str = "clamp"
+) -> jax.Array:
   """Samples `image` at continuous (rows, cols).
 
   Args:

@@ -50,8 +50,9 @@ def hypothesis_planes(d_min, d_max, num, mode="inverse", *, key=None, noise=0.25
   return 1.0 / inv
 
 
-def cascade_planes(prev_depth: ArrayLike, num: int, interval: float, d_min: float,
-                   d_max: float) -> jax.Array:
+def cascade_planes(
+  prev_depth: ArrayLike, num: int, interval: float, d_min: float, d_max: float
+) -> jax.Array:
   """Per-pixel planes of a cascade level around the previous level's depth (appendix eq.).
 
   The window is [1/d~ - num * interval / 2, 1/d~ + num * interval / 2] in inverse depth, clipped
@@ -98,8 +99,14 @@ def _vertical_source_rows(depth, baseline, mode, lat, rows, h):
   return rows + scale * baseline * inv * h / jnp.pi
 
 
-def spherical_warp(source: ArrayLike, depth: ArrayLike, baseline: ArrayLike, *,
-                   mode: str = "linear", poles: str = "clamp") -> jax.Array:
+def spherical_warp(
+  source: ArrayLike,
+  depth: ArrayLike,
+  baseline: ArrayLike,
+  *,
+  mode: str = "linear",
+  poles: str = "clamp",
+) -> jax.Array:
   """Resamples a source view (camera at `baseline`) onto the reference pixels.
 
   Args:
@@ -122,8 +129,9 @@ def spherical_warp(source: ArrayLike, depth: ArrayLike, baseline: ArrayLike, *,
   if baseline.ndim == 0:
     h = depth.shape[-2]
     lat = geometry.erp_grid(h, depth.shape[-1])[0]
-    rows = _vertical_source_rows(depth, baseline, mode, lat,
-                                 jnp.arange(h, dtype=jnp.float32)[:, None], h)
+    rows = _vertical_source_rows(
+      depth, baseline, mode, lat, jnp.arange(h, dtype=jnp.float32)[:, None], h
+    )
     return sampling.sample_rows(source, rows, poles=poles)
   if baseline.shape != (3,):
     raise ValueError(f"baseline: expected a scalar or a 3-vector, got shape {baseline.shape}")
@@ -132,15 +140,23 @@ def spherical_warp(source: ArrayLike, depth: ArrayLike, baseline: ArrayLike, *,
   h, w = depth.shape[-2:]
   points = geometry.erp_rays(h, w) * depth[..., None] - baseline
   i, j, _ = geometry.points_to_pixel(points, h, w)
-  grid_i, grid_j = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32),
-                                jnp.arange(w, dtype=jnp.float32), indexing="ij")
+  grid_i, grid_j = jnp.meshgrid(
+    jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij"
+  )
   valid = depth > 0
-  return sampling.sample_bilinear(source, jnp.where(valid, i, grid_i), jnp.where(valid, j, grid_j),
-                                  poles=poles)
+  return sampling.sample_bilinear(
+    source, jnp.where(valid, i, grid_i), jnp.where(valid, j, grid_j), poles=poles
+  )
 
 
-def variance_cost_volume(ref: ArrayLike, sources: ArrayLike, baselines: ArrayLike,
-                         planes: ArrayLike, *, mode: str = "linear") -> jax.Array:
+def variance_cost_volume(
+  ref: ArrayLike,
+  sources: ArrayLike,
+  baselines: ArrayLike,
+  planes: ArrayLike,
+  *,
+  mode: str = "linear",
+) -> jax.Array:
   """MVSNet variance over the reference and M warped source views.
 
   Args:
@@ -155,12 +171,14 @@ def variance_cost_volume(ref: ArrayLike, sources: ArrayLike, baselines: ArrayLik
   validate.check_image(ref, "ref")
   validate.check_rank(sources, "sources", 4)
   if sources.shape[1:] != ref.shape:
-    raise ValueError(f"sources: expected [M, {', '.join(map(str, ref.shape))}], "
-                     f"got {tuple(sources.shape)}")
+    raise ValueError(
+      f"sources: expected [M, {', '.join(map(str, ref.shape))}], got {tuple(sources.shape)}"
+    )
   baselines = jnp.asarray(baselines, jnp.float32)
   if baselines.shape[:1] != sources.shape[:1] or baselines.ndim not in (1, 2):
-    raise ValueError(f"baselines: expected [M] or [M, 3] with M={sources.shape[0]}, "
-                     f"got {tuple(baselines.shape)}")
+    raise ValueError(
+      f"baselines: expected [M] or [M, 3] with M={sources.shape[0]}, got {tuple(baselines.shape)}"
+    )
   h, w = ref.shape[:2]
   planes = jnp.asarray(planes, jnp.float32)
   if planes.ndim not in (1, 3) or (planes.ndim == 3 and planes.shape[1:] != (h, w)):
@@ -172,7 +190,7 @@ def variance_cost_volume(ref: ArrayLike, sources: ArrayLike, baselines: ArrayLik
     planes = jnp.broadcast_to(planes[:, None, None], (planes.shape[0], h, w))
   total = jnp.broadcast_to(ref, (planes.shape[0],) + ref.shape)
   total_sq = total * total
-  lat_rows = geometry.erp_grid(h, w)[0][:, 0][None]                # [1, H]
+  lat_rows = geometry.erp_grid(h, w)[0][:, 0][None]  # [1, H]
   row_index = jnp.arange(h, dtype=jnp.float32)[None]
   for m in range(sources.shape[0]):
     if shared:
@@ -199,7 +217,7 @@ def _reduce_planes(op, a):
   if policy.resolve() == "xla":
     return (jnp.max if op is jnp.maximum else jnp.sum)(a, axis=0)
   while a.shape[0] > 1 and a.shape[0] % 2 == 0:
-    a = op(a[: a.shape[0] // 2], a[a.shape[0] // 2:])
+    a = op(a[: a.shape[0] // 2], a[a.shape[0] // 2 :])
   out = a[0]
   for i in range(1, a.shape[0]):
     out = op(out, a[i])

@@ -52,16 +52,19 @@ def check_depth(depth, name="depth", *, batched=False, allow_stack=False):
   if _is_concrete(depth):
     d = np.asarray(depth)
     if not np.all(np.isfinite(d)):
-      raise ValueError(f"{name}: contains {int(np.sum(~np.isfinite(d)))} non-finite values "
-                       "(readers turn invalid depth into 0 with a mask)")
+      raise ValueError(
+        f"{name}: contains {int(np.sum(~np.isfinite(d)))} non-finite values "
+        "(readers turn invalid depth into 0 with a mask)"
+      )
     if np.any(d < 0):
       raise ValueError(f"{name}: contains negative depth (min {float(d.min()):.4g} m)")
 
 
 def check_same_hw(a, b, name_a, name_b):
   if tuple(np.shape(a))[-3:-1] != tuple(np.shape(b))[-2:]:
-    raise ValueError(f"{name_a} and {name_b}: spatial sizes differ, "
-                     f"{tuple(np.shape(a))} vs {tuple(np.shape(b))}")
+    raise ValueError(
+      f"{name_a} and {name_b}: spatial sizes differ, {tuple(np.shape(a))} vs {tuple(np.shape(b))}"
+    )
 
 
 def check_translation(t, name="translation"):

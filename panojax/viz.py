@@ -11,7 +11,7 @@ def colorize_depth(depth, *, vmin=None, vmax=None, cmap="turbo", mask=None):
   valid = np.isfinite(d) & (d > 0) if mask is None else np.asarray(mask, bool)
   if vmin is None or vmax is None:
     vals = d[valid]
-    lo, hi = (np.percentile(vals, [1, 99]) if vals.size else (0.0, 1.0))
+    lo, hi = np.percentile(vals, [1, 99]) if vals.size else (0.0, 1.0)
     vmin = lo if vmin is None else vmin
     vmax = hi if vmax is None else vmax
   t = np.clip((d - vmin) / max(vmax - vmin, 1e-6), 0, 1)
@@ -26,8 +26,9 @@ def colorize_error(error, *, vmax=None, mask=None):
   valid = np.isfinite(e) if mask is None else np.asarray(mask, bool)
   if vmax is None:
     vmax = float(np.percentile(e[valid], 99)) if valid.any() else 1.0
-  rgb = io.apply_colormap(np.round(np.clip(e / max(vmax, 1e-6), 0, 1) * 255).astype(np.uint8),
-                          "inferno")
+  rgb = io.apply_colormap(
+    np.round(np.clip(e / max(vmax, 1e-6), 0, 1) * 255).astype(np.uint8), "inferno"
+  )
   rgb[~valid] = 0
   return rgb
 
@@ -67,7 +68,7 @@ def panel(tiles, *, columns=None, label=True):
   columns = columns or len(cells)
   while len(cells) % columns:
     cells.append(np.zeros_like(cells[0]))
-  rows = [np.concatenate(cells[i:i + columns], axis=1) for i in range(0, len(cells), columns)]
+  rows = [np.concatenate(cells[i : i + columns], axis=1) for i in range(0, len(cells), columns)]
   return np.concatenate(rows, axis=0)
 
 
@@ -76,21 +77,32 @@ def training_panel(inputs, outputs, *, d_max=8.0, index=0):
   gt = np.asarray(inputs["depth"][index])
   mask = gt > 0
   vmax = float(np.percentile(gt[mask], 99)) if mask.any() else d_max
-  tiles = [("input", inputs["rgb"][index]),
-           ("GT depth", colorize_depth(gt, vmin=0.0, vmax=vmax, mask=mask))]
+  tiles = [
+    ("input", inputs["rgb"][index]),
+    ("GT depth", colorize_depth(gt, vmin=0.0, vmax=vmax, mask=mask)),
+  ]
   if "coarse" in outputs:
     tiles.append(("coarse", colorize_depth(outputs["coarse"][index], vmin=0.0, vmax=vmax)))
   final = np.asarray(outputs["depth"][index])
   tiles.append(("final", colorize_depth(final, vmin=0.0, vmax=vmax)))
   tiles.append(("|error| final", colorize_error(final - gt, mask=mask)))
-  for m, view in enumerate(np.asarray(outputs.get("synth", np.zeros((1, 0)))[index])
-                           if "synth" in outputs else []):
+  for m, view in enumerate(
+    np.asarray(outputs.get("synth", np.zeros((1, 0)))[index]) if "synth" in outputs else []
+  ):
     tiles.append((f"synth view {m}", view))
   return panel(tiles, columns=2)
 
 
-_PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-            (140, 86, 75), (227, 119, 194), (127, 127, 127))
+_PALETTE = (
+  (31, 119, 180),
+  (255, 127, 14),
+  (44, 160, 44),
+  (214, 39, 40),
+  (148, 103, 189),
+  (140, 86, 75),
+  (227, 119, 194),
+  (127, 127, 127),
+)
 
 
 def line_plot(series, *, title="", xlabel="", ylabel="", log_y=False, size=(360, 560)):
@@ -107,27 +119,37 @@ def line_plot(series, *, title="", xlabel="", ylabel="", log_y=False, size=(360,
   y_lo, y_hi = (tf(ys)[finite].min(), tf(ys)[finite].max()) if finite.any() else (0.0, 1.0)
   x_lo, x_hi = xs.min(), xs.max()
   y_hi, x_hi = max(y_hi, y_lo + 1e-9), max(x_hi, x_lo + 1e-9)
-  to_px = lambda x, y: np.stack([left + (x - x_lo) / (x_hi - x_lo) * (w - left - right),
-                                 h - bottom - (tf(y) - y_lo) / (y_hi - y_lo) * (h - top - bottom)],
-                                -1)
+  to_px = lambda x, y: np.stack(
+    [
+      left + (x - x_lo) / (x_hi - x_lo) * (w - left - right),
+      h - bottom - (tf(y) - y_lo) / (y_hi - y_lo) * (h - top - bottom),
+    ],
+    -1,
+  )
   axis = [(left, top), (left, h - bottom), (w - right, h - bottom)]
   io.draw_polyline(image, axis, (0, 0, 0))
   dark = (0, 0, 0)
   for frac in (0.0, 0.5, 1.0):
     yv = y_lo + frac * (y_hi - y_lo)
-    label = f"{10 ** yv:.3g}" if log_y else f"{yv:.3g}"
-    io.put_text(image, label, (4, int(h - bottom - frac * (h - top - bottom)) + 4), 0.35, dark,
-                outline=False)
+    label = f"{10**yv:.3g}" if log_y else f"{yv:.3g}"
+    io.put_text(
+      image, label, (4, int(h - bottom - frac * (h - top - bottom)) + 4), 0.35, dark, outline=False
+    )
     xv = x_lo + frac * (x_hi - x_lo)
-    io.put_text(image, f"{xv:.4g}", (int(left + frac * (w - left - right)) - 12, h - bottom + 14),
-                0.35, dark, outline=False)
+    io.put_text(
+      image,
+      f"{xv:.4g}",
+      (int(left + frac * (w - left - right)) - 12, h - bottom + 14),
+      0.35,
+      dark,
+      outline=False,
+    )
   io.put_text(image, title, (left, 18), 0.45, dark, outline=False)
   io.put_text(image, xlabel, ((w - right + left) // 2 - 12, h - 6), 0.4, dark, outline=False)
   io.put_text(image, ylabel, (4, 18), 0.4, dark, outline=False)
   for i, (label, (x, y)) in enumerate(series.items()):
     colour = _PALETTE[i % len(_PALETTE)]
-    io.draw_polyline(image, to_px(np.asarray(x, np.float64), np.asarray(y, np.float64)), colour,
-                     2)
+    io.draw_polyline(image, to_px(np.asarray(x, np.float64), np.asarray(y, np.float64)), colour, 2)
     yl = top + 16 * i + 8
     io.draw_polyline(image, [(w - right + 8, yl), (w - right + 24, yl)], colour, 2)
     io.put_text(image, str(label)[:18], (w - right + 28, yl + 4), 0.35, dark, outline=False)

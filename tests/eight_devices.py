@@ -8,8 +8,9 @@ import os
 import re
 import sys
 
-os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + \
-    " --xla_force_host_platform_device_count=8"
+os.environ["XLA_FLAGS"] = (
+  os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
+)
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
@@ -19,8 +20,14 @@ from panojax import parallel  # noqa: E402
 from panojax.training import state as state_lib  # noqa: E402
 from panojax.training import step as step_lib  # noqa: E402
 
-COLLECTIVES = ("all-reduce", "all-gather", "all-to-all", "collective-permute",
-               "reduce-scatter", "collective-broadcast")
+COLLECTIVES = (
+  "all-reduce",
+  "all-gather",
+  "all-to-all",
+  "collective-permute",
+  "reduce-scatter",
+  "collective-broadcast",
+)
 
 
 def collectives(hlo):
@@ -43,15 +50,23 @@ def main():
   mesh = parallel.make_mesh()
   graphdef, _ = state_lib.create_state(c)
   abstract = state_lib.abstract_state(c)
-  state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype,
-                                                      sharding=jax.NamedSharding(mesh, jax.P())),
-                       abstract)
+  state = jax.tree.map(
+    lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=jax.NamedSharding(mesh, jax.P())),
+    abstract,
+  )
   batch = state_lib.abstract_batch(c, jax.NamedSharding(mesh, jax.P("data")))
   step = step_lib.make_train_step(graphdef, c)
   hlo = step.lower(state, batch).compile().as_text()
   largest = max(x.size for x in jax.tree.leaves(abstract))
-  print(json.dumps({"collectives": collectives(hlo), "largest_state_leaf": largest,
-                    "activation": c.data.height * 2 * c.data.height}))
+  print(
+    json.dumps(
+      {
+        "collectives": collectives(hlo),
+        "largest_state_leaf": largest,
+        "activation": c.data.height * 2 * c.data.height,
+      }
+    )
+  )
 
 
 if __name__ == "__main__":

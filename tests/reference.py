@@ -4,8 +4,9 @@ import numpy as np
 
 
 def pixel_to_angles(i, j, h, w):
-  return np.pi / 2 - np.pi * (np.asarray(i, np.float64) + 0.5) / h, \
-      2 * np.pi * (np.asarray(j, np.float64) + 0.5) / w - np.pi
+  return np.pi / 2 - np.pi * (np.asarray(i, np.float64) + 0.5) / h, 2 * np.pi * (
+    np.asarray(j, np.float64) + 0.5
+  ) / w - np.pi
 
 
 def rays(lat, lon):

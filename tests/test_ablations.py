@@ -25,8 +25,7 @@ def tiny_row(row, steps=2):
   c = ablations.row_config(row)
   t = models.tiny(c.model.mode)
   c.model.coarse = t.coarse
-  for k in ("width", "blocks", "feature_channels", "spp_scales", "volume_channels",
-            "hourglasses"):
+  for k in ("width", "blocks", "feature_channels", "spp_scales", "volume_channels", "hourglasses"):
     c.model.stereo[k] = t.stereo[k]
   c.data.num_train, c.data.num_val, c.data.num_test = 8, 2, 2
   c.train.batch_size, c.eval.batch_size = 2, 2
@@ -42,8 +41,9 @@ def test_every_row_builds(row):
   assert c.ablation_row == row
   model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(c.model, rngs=nnx.Rngs(0)))
   assert panodepth.num_params(model) > 0
-  np.testing.assert_allclose(np.asarray(c.data.views).reshape(-1, 3),
-                             np.asarray(c.model.views).reshape(-1, 3))
+  np.testing.assert_allclose(
+    np.asarray(c.data.views).reshape(-1, 3), np.asarray(c.model.views).reshape(-1, 3)
+  )
   assert c.data.with_views == (c.model.mode == "stereo")
   wd.check_config(c)
 
@@ -51,9 +51,17 @@ def test_every_row_builds(row):
 def test_rows_of_a_table_share_budget_data_and_seed():
   for name, suite in ablations.SUITES.items():
     cs = [ablations.row_config(r) for r in suite["rows"]]
-    for key in ("train.num_steps", "train.batch_size", "seed", "data.num_train",
-                "data.num_val", "data.num_test", "data.height", "data.seed"):
-      vals = {eval(f"c.{key}", {"c": c}) for c in cs}   # noqa: S307 - fixed field names
+    for key in (
+      "train.num_steps",
+      "train.batch_size",
+      "seed",
+      "data.num_train",
+      "data.num_val",
+      "data.num_test",
+      "data.height",
+      "data.seed",
+    ):
+      vals = {eval(f"c.{key}", {"c": c}) for c in cs}  # noqa: S307 - fixed field names
       assert len(vals) == 1, (name, key, vals)
     for better, worse in suite["claims"]:
       for side in (better, worse):
@@ -89,17 +97,34 @@ def fake_result(row, seed, abs_rel, n=8, noise=0.0, coarse=None):
   rng = np.random.default_rng([seed, len(row)])
   base = abs_rel + noise * rng.standard_normal() + 0.01 * np.linspace(-1, 1, n)
   names = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
-  per_image = {f"{p}/{k}": list(base * (1 + i / 10)) for p in ("metric", "median")
-               for i, k in enumerate(names)}
+  per_image = {
+    f"{p}/{k}": list(base * (1 + i / 10)) for p in ("metric", "median") for i, k in enumerate(names)
+  }
   if coarse is not None:
-    per_image |= {f"coarse/{p}/{k}": list((base - abs_rel + coarse) * (1 + i / 10))
-                  for p in ("metric", "median") for i, k in enumerate(names)}
-  return {"row": row, "seed": seed, "steps": 10, "params": 12345, "train_seconds": 60.0,
-          "eval_seconds": 5.0, "per_image": per_image,
-          "pair_median": {"abs_rel": list(base[::2] * 1.1)},
-          "machine": {"cpu": "test CPU", "cores": 2, "python": "3.12", "jax": "0.0",
-                      "jaxlib": "0.0", "flax": "0.0"},
-          "curve": {"train": [[s, 1.0 / s, s * 0.5] for s in (1, 5, 10)], "val": []}}
+    per_image |= {
+      f"coarse/{p}/{k}": list((base - abs_rel + coarse) * (1 + i / 10))
+      for p in ("metric", "median")
+      for i, k in enumerate(names)
+    }
+  return {
+    "row": row,
+    "seed": seed,
+    "steps": 10,
+    "params": 12345,
+    "train_seconds": 60.0,
+    "eval_seconds": 5.0,
+    "per_image": per_image,
+    "pair_median": {"abs_rel": list(base[::2] * 1.1)},
+    "machine": {
+      "cpu": "test CPU",
+      "cores": 2,
+      "python": "3.12",
+      "jax": "0.0",
+      "jaxlib": "0.0",
+      "flax": "0.0",
+    },
+    "curve": {"train": [[s, 1.0 / s, s * 0.5] for s in (1, 5, 10)], "val": []},
+  }
 
 
 def write_fake(results, row, seed, abs_rel, **kw):
@@ -115,11 +140,13 @@ def test_paired_t_matches_scipy_and_holm_matches_the_definition():
   mean, low, high, p = stats.paired_t(d)
   ref = scipy_stats.ttest_1samp(d, 0.0)
   ci = ref.confidence_interval(0.95)
-  np.testing.assert_allclose([mean, low, high, p], [d.mean(), ci.low, ci.high, ref.pvalue],
-                             rtol=1e-10)
-  np.testing.assert_allclose(stats.holm([0.01, 0.04, 0.03, np.nan, 0.2]),
-                             [0.04, 0.09, 0.09, np.nan, 0.2])      # 4 tests: 4p, 3p, 2p, p
-  np.testing.assert_allclose(stats.holm([0.01, 0.04], num_tests=3), [0.03, 0.08])   # 1 to come
+  np.testing.assert_allclose(
+    [mean, low, high, p], [d.mean(), ci.low, ci.high, ref.pvalue], rtol=1e-10
+  )
+  np.testing.assert_allclose(
+    stats.holm([0.01, 0.04, 0.03, np.nan, 0.2]), [0.04, 0.09, 0.09, np.nan, 0.2]
+  )  # 4 tests: 4p, 3p, 2p, p
+  np.testing.assert_allclose(stats.holm([0.01, 0.04], num_tests=3), [0.03, 0.08])  # 1 to come
   assert stats.verdict(-0.01, 0.01) == "holds" and stats.verdict(0.01, 0.01) == "fails"
   assert stats.verdict(-0.01, 0.2) == "inconclusive"
 
@@ -137,10 +164,10 @@ def test_two_level_bootstrap_matches_a_numpy_reference():
 
 def test_runner_resumes_seed_major_and_never_reruns(tmp_path):
   suite = ablations.SUITES["swl"]
-  write_fake(tmp_path, "stereo_base", 0, 0.1)            # a result left by an earlier piece
+  write_fake(tmp_path, "stereo_base", 0, 0.1)  # a result left by an earlier piece
   ran = []
 
-  def fake_run(row, seed):                               # the training: the slow test below
+  def fake_run(row, seed):  # the training: the slow test below
     ran.append((row, seed))
     write_fake(tmp_path, row, seed, 0.2)
     return json.loads(runner.result_path(tmp_path, row, seed).read_text())
@@ -156,8 +183,19 @@ def test_runner_resumes_seed_major_and_never_reruns(tmp_path):
 
 
 def report(tmp_path):
-  subprocess.run([sys.executable, "bin/report.py", "--results", str(tmp_path / "results"),
-                  "--out", str(tmp_path / "docs")], capture_output=True, text=True, check=True)
+  subprocess.run(
+    [
+      sys.executable,
+      "bin/report.py",
+      "--results",
+      str(tmp_path / "results"),
+      "--out",
+      str(tmp_path / "docs"),
+    ],
+    capture_output=True,
+    text=True,
+    check=True,
+  )
   return (tmp_path / "docs" / "REPORT.md").read_text()
 
 
@@ -165,43 +203,55 @@ def test_report_judges_by_interval_and_is_rebuilt_byte_for_byte(tmp_path):
   res = tmp_path / "results"
   for seed in ablations.STEREO_SEEDS:
     write_fake(res, "stereo_base", seed, 0.10, noise=0.002)
-    write_fake(res, "swl_1level", seed, 0.15, noise=0.002)       # clearly worse: holds
+    write_fake(res, "swl_1level", seed, 0.15, noise=0.002)  # clearly worse: holds
     write_fake(res, "disparity_1level", seed, 0.13, noise=0.002)  # better than swl: fails
   for seed in ablations.STAGES_SEEDS:
     write_fake(res, "panodepth", seed, 0.180, noise=0.03, coarse=0.17)
-    write_fake(res, "coarse_only", seed, 0.181, noise=0.03)      # within the noise
+    write_fake(res, "coarse_only", seed, 0.181, noise=0.03)  # within the noise
   first = report(tmp_path)
-  assert report(tmp_path) == first                               # the same bytes again
-  claims = {line.split("|")[2].strip(): line for line in first.splitlines()
-            if line.startswith("| [")}
+  assert report(tmp_path) == first  # the same bytes again
+  claims = {
+    line.split("|")[2].strip(): line for line in first.splitlines() if line.startswith("| [")
+  }
   assert "**holds**" in claims["`stereo_base` < `swl_1level`"]
   assert "**fails**" in claims["`swl_1level` < `disparity_1level`"]
   assert "**inconclusive**" in claims["`panodepth` < `coarse_only`"]
   assert "| 5 |" in claims["`stereo_base` < `swl_1level`"]
-  assert "| 3 | -0.05" in claims["`panodepth@coarse` < `coarse_only`"]   # the coarse head
+  assert "| 3 | -0.05" in claims["`panodepth@coarse` < `coarse_only`"]  # the coarse head
   assert "The same rows' coarse depth, metric protocol" in first
-  assert "`panodepth` < `coarse_refine` (stages)" in first       # one row missing: not judged
-  assert "| `stereo_base` | two-level SWL (linear), D1=24, D2=12, inverse depth, V ±0.24 m | 12k | 5 | 0.10" in first
-  assert "0.1264" in first and "CoordNet with Refinement" in first   # the paper's numbers
+  assert "`panodepth` < `coarse_refine` (stages)" in first  # one row missing: not judged
+  assert (
+    "| `stereo_base` | two-level SWL (linear), D1=24, D2=12, inverse depth, V ±0.24 m | 12k | 5 | 0.10"
+    in first
+  )
+  assert "0.1264" in first and "CoordNet with Refinement" in first  # the paper's numbers
   assert "## directions\n\n**Claim 4" in first and "Not run yet." in first
   assert "- 21 row/seeds: test CPU, 2 cores" in first
 
 
 @pytest.mark.slow
 def test_run_row_trains_evaluates_and_records_a_row(tmp_path):
-  rec = runner.run_row("swl_1level", 7, tiny_row("swl_1level"), tmp_path / "wd",
-                       tmp_path / "results", progress=False)
+  rec = runner.run_row(
+    "swl_1level", 7, tiny_row("swl_1level"), tmp_path / "wd", tmp_path / "results", progress=False
+  )
   saved = json.loads(runner.result_path(tmp_path / "results", "swl_1level", 7).read_text())
   assert saved == json.loads(json.dumps(rec))
   assert rec["seed"] == 7 and rec["steps"] == 2 and rec["params"] > 0
   assert len(rec["per_image"]["metric/abs_rel"]) == 2 == 2 * len(rec["pair_median"]["abs_rel"])
   assert np.isfinite(rec["per_image"]["median/rmse"]).all()
   assert [p[0] for p in rec["curve"]["train"]] == [1, 2]
-  assert json.loads((tmp_path / "wd" / "rows" / "swl_1level" / "seed7" / "config.json")
-                    .read_text())["seed"] == 7
+  assert (
+    json.loads((tmp_path / "wd" / "rows" / "swl_1level" / "seed7" / "config.json").read_text())[
+      "seed"
+    ]
+    == 7
+  )
 
 
 def test_report_refuses_a_missing_results_folder(tmp_path):
-  r = subprocess.run([sys.executable, "bin/report.py", "--results", str(tmp_path / "none")],
-                     capture_output=True, text=True)
+  r = subprocess.run(
+    [sys.executable, "bin/report.py", "--results", str(tmp_path / "none")],
+    capture_output=True,
+    text=True,
+  )
   assert r.returncode == 1 and "no results folder" in r.stderr

@@ -15,10 +15,16 @@ from tests import two_processes
 
 def state_tree():
   rng = np.random.default_rng(0)
-  return {"params": {"w": jnp.asarray(rng.normal(size=(3, 4)), jnp.float32),
-                     "b": jnp.zeros((4,), jnp.float32), "empty": jnp.zeros((0, 2), jnp.float32)},
-          "opt": [jnp.asarray(7, jnp.int32), jnp.asarray(rng.normal(size=(5,)), jnp.float32)],
-          "step": jnp.asarray(12, jnp.uint32), "host": np.arange(3, dtype=np.float32)}
+  return {
+    "params": {
+      "w": jnp.asarray(rng.normal(size=(3, 4)), jnp.float32),
+      "b": jnp.zeros((4,), jnp.float32),
+      "empty": jnp.zeros((0, 2), jnp.float32),
+    },
+    "opt": [jnp.asarray(7, jnp.int32), jnp.asarray(rng.normal(size=(5,)), jnp.float32)],
+    "step": jnp.asarray(12, jnp.uint32),
+    "host": np.arange(3, dtype=np.float32),
+  }
 
 
 def abstract(tree):
@@ -37,8 +43,9 @@ def test_pack_unpack_round_trip():
   packed, layout = checkpoint.pack(tree)
   assert sorted(packed) == ["float32", "int32", "uint32"]
   assert packed["float32"].size == 12 + 4 + 0 + 5 + 3
-  assert [row[0] for row in layout] == [jax.tree_util.keystr(p) for p, _ in
-                                        jax.tree_util.tree_flatten_with_path(tree)[0]]
+  assert [row[0] for row in layout] == [
+    jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(tree)[0]
+  ]
   back = checkpoint.unpack(packed, layout, abstract(tree))
   assert_same(back, tree)
   assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(back))
@@ -73,15 +80,17 @@ def test_pack_rejects_typed_prng_keys():
 def train_state():
   """Shaped as `nnx.state((model, optimizer))`: entry 0 the model, 1 the optimizer."""
   tree = state_tree()
-  return {0: {"params": tree["params"], "host": tree["host"]},
-          1: {"opt": tree["opt"], "step": tree["step"]}}
+  return {
+    0: {"params": tree["params"], "host": tree["host"]},
+    1: {"opt": tree["opt"], "step": tree["step"]},
+  }
 
 
 @pytest.mark.parametrize("async_save", [True, False])
 def test_save_restore_and_the_interval(tmp_path, async_save):
   tree = train_state()
   ck = checkpoint.Checkpoints(tmp_path, save_every=2, async_save=async_save)
-  assert not ck.save(1, tree, {"pos": 1})                 # not on the interval: nothing written
+  assert not ck.save(1, tree, {"pos": 1})  # not on the interval: nothing written
   assert ck.save(2, tree, {"pos": 2})
   assert ck.save(3, tree, {"pos": 3}, force=True)
   ck.wait()
@@ -90,17 +99,16 @@ def test_save_restore_and_the_interval(tmp_path, async_save):
   state, data = ck.restore(2, abstract(tree))
   assert data == {"pos": 2}
   assert_same(state, tree)
-  assert_same(ck.restore_model(3, abstract(tree[0])), tree[0])   # the model item alone
+  assert_same(ck.restore_model(3, abstract(tree[0])), tree[0])  # the model item alone
   assert ck.choose() == 3 and ck.choose("2") == 2 and ck.choose("best") == 3
   ck.close()
 
 
 def test_retention_keeps_the_latest_and_the_best_evaluated_only(tmp_path):
   tree = train_state()
-  ck = checkpoint.Checkpoints(tmp_path, save_every=1, keep_latest=1, keep_best=1,
-                              async_save=False)
-  abs_rel = {5 * k: 0.5 - 0.01 * k for k in range(1, 11)}     # evaluated every 5th step
-  abs_rel[15] = 0.01                                          # the best, long past
+  ck = checkpoint.Checkpoints(tmp_path, save_every=1, keep_latest=1, keep_best=1, async_save=False)
+  abs_rel = {5 * k: 0.5 - 0.01 * k for k in range(1, 11)}  # evaluated every 5th step
+  abs_rel[15] = 0.01  # the best, long past
   for step in range(1, 51):
     metrics = {"abs_rel": abs_rel[step]} if step in abs_rel else None
     ck.save(step, tree, {"pos": step}, metrics=metrics)
@@ -115,10 +123,13 @@ def test_restore_of_another_model_is_a_checkpoint_error(tmp_path):
   tree = train_state()
   ck = checkpoint.Checkpoints(tmp_path, save_every=1)
   ck.save(1, tree, {})
-  other = {0: dict(tree[0], params=dict(tree[0]["params"], b=jnp.zeros((8,), jnp.float32))),
-           1: tree[1]}
-  with pytest.raises(checkpoint.CheckpointError,
-                     match=r"step 1 .*cannot be restored.*\['params'\]\['b'\] \(8,\)"):
+  other = {
+    0: dict(tree[0], params=dict(tree[0]["params"], b=jnp.zeros((8,), jnp.float32))),
+    1: tree[1],
+  }
+  with pytest.raises(
+    checkpoint.CheckpointError, match=r"step 1 .*cannot be restored.*\['params'\]\['b'\] \(8,\)"
+  ):
     ck.restore(1, abstract(other))
   ck.close()
 
@@ -136,7 +147,7 @@ def test_a_checkpoint_without_the_model_item_is_a_checkpoint_error(tmp_path):
 def test_two_processes_save_and_restore_a_replicated_state(tmp_path):
   results = two_processes.run("tests/two_processes_checkpoint.py", tmp_path / "ck", timeout=300)
   for i, res in enumerate(results):
-    assert res["process"] == i and not res["fully_addressable"]   # the multi-process path
+    assert res["process"] == i and not res["fully_addressable"]  # the multi-process path
     assert res["w"] == [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]] and res["count"] == 3
     assert res["data"] == {"position": 7}
     assert res["replicated"] and res["devices"] == 2
@@ -146,6 +157,7 @@ def no_space(monkeypatch, steps=None):
   """The checkpoints of `steps` (default: all) fail to write as on a full disk: the JSON items
   ("data", "layout"), which orbax writes with its own writer, raise ENOSPC."""
   from orbax.checkpoint._src.handlers import json_checkpoint_handler
+
   write = json_checkpoint_handler.JsonCheckpointHandler._save_fn
 
   async def full(self, x, directory):
@@ -153,6 +165,7 @@ def no_space(monkeypatch, steps=None):
     if steps is None or step in steps:
       raise OSError(errno.ENOSPC, "No space left on device", str(directory))
     return await write(self, x, directory)
+
   monkeypatch.setattr(json_checkpoint_handler.JsonCheckpointHandler, "_save_fn", full)
 
 
@@ -163,23 +176,28 @@ def test_a_full_disk_is_a_clear_error_and_the_previous_checkpoint_stays(tmp_path
   ck.wait()
   with monkeypatch.context() as m:
     no_space(m)
-    with pytest.raises(checkpoint.CheckpointError,
-                       match=r"saving a checkpoint .*failed.*No space left on device.*"
-                             r"last complete checkpoint is step 1"):
+    with pytest.raises(
+      checkpoint.CheckpointError,
+      match=r"saving a checkpoint .*failed.*No space left on device.*"
+      r"last complete checkpoint is step 1",
+    ):
       ck.save(2, tree, {"pos": 2})
-      ck.save(3, tree, {"pos": 3})       # an asynchronous failure surfaces by the next save
+      ck.save(3, tree, {"pos": 3})  # an asynchronous failure surfaces by the next save
       ck.wait()
   ck.close()
   # close() waited for the writes that orbax left running after the first failed one
-  assert not [t.name for t in threading.enumerate()
-              if type(t).__module__.startswith("orbax.") and t.is_alive()]
-  assert any(".orbax-checkpoint-tmp" in p.name for p in tmp_path.iterdir())   # the partial one
-  ck = checkpoint.Checkpoints(tmp_path, save_every=1, writer=True)   # a resumed run
+  assert not [
+    t.name
+    for t in threading.enumerate()
+    if type(t).__module__.startswith("orbax.") and t.is_alive()
+  ]
+  assert any(".orbax-checkpoint-tmp" in p.name for p in tmp_path.iterdir())  # the partial one
+  ck = checkpoint.Checkpoints(tmp_path, save_every=1, writer=True)  # a resumed run
   state, data = ck.restore(ck.latest_step(), abstract(tree))
   assert ck.steps() == [1] and data == {"pos": 1}
   assert_same(state, tree)
   ck.close()
-  assert sorted(p.name for p in tmp_path.iterdir()) == ["1"]     # its leftovers are removed
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["1"]  # its leftovers are removed
 
 
 def test_every_truncated_or_missing_file_restores_exactly_or_is_a_checkpoint_error(tmp_path):
@@ -187,8 +205,9 @@ def test_every_truncated_or_missing_file_restores_exactly_or_is_a_checkpoint_err
   ck = checkpoint.Checkpoints(tmp_path / "ck", save_every=1, async_save=False)
   ck.save(1, tree, {"pos": 1})
   ck.close()
-  files = sorted(p.relative_to(tmp_path / "ck") for p in (tmp_path / "ck").rglob("*")
-                 if p.is_file())
+  files = sorted(
+    p.relative_to(tmp_path / "ck") for p in (tmp_path / "ck").rglob("*") if p.is_file()
+  )
   assert len(files) >= 10
   outcomes = {"restored": 0, "refused": 0}
   for rel in files:
@@ -206,7 +225,7 @@ def test_every_truncated_or_missing_file_restores_exactly_or_is_a_checkpoint_err
       except checkpoint.CheckpointError as e:
         assert f"step 1 ({work / '1'}) cannot be restored" in str(e), (rel, fault, e)
         outcomes["refused"] += 1
-      else:                   # orbax did not need that file: then the state is exact
+      else:  # orbax did not need that file: then the state is exact
         assert_same(state, tree)
         assert data == {"pos": 1}
         outcomes["restored"] += 1

@@ -12,9 +12,18 @@ import configs
 from panojax.models import panodepth
 from panojax.training import workdir as wd
 
-CONFIGS = [("quickstart", None), ("quickstart", "sweep"), ("quickstart", "coarse_only"), ("tiny", None),
-           ("tiny", "stereo"), ("panodepth_3d60", None), ("panodepth_stanford2d3d", None),
-           ("stereo_3d60", None), ("stereo_3d60", "one_level"), ("stereo_3d60", "disparity")]
+CONFIGS = [
+  ("quickstart", None),
+  ("quickstart", "sweep"),
+  ("quickstart", "coarse_only"),
+  ("tiny", None),
+  ("tiny", "stereo"),
+  ("panodepth_3d60", None),
+  ("panodepth_stanford2d3d", None),
+  ("stereo_3d60", None),
+  ("stereo_3d60", "one_level"),
+  ("stereo_3d60", "disparity"),
+]
 
 
 @pytest.mark.parametrize("name,arg", CONFIGS)
@@ -22,8 +31,10 @@ def test_config_builds(name, arg):
   c = importlib.import_module(f"configs.{name}").get_config(arg)
   model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(c.model, rngs=nnx.Rngs(0)))
   assert panodepth.num_params(model) > 0
-  np.testing.assert_allclose(np.asarray(c.data.views, np.float32).reshape(-1, 3),
-                             np.asarray(c.model.views, np.float32).reshape(-1, 3))
+  np.testing.assert_allclose(
+    np.asarray(c.data.views, np.float32).reshape(-1, 3),
+    np.asarray(c.model.views, np.float32).reshape(-1, 3),
+  )
   wd.check_config(c)
   assert c.train.num_steps > 0
 
@@ -36,21 +47,27 @@ def test_unknown_variant_is_refused():
 def test_load_and_override_parse_fields_as_their_types():
   c = configs.load("configs/quickstart.py:coarse_only")
   assert c.model.mode == "coarse"
-  for name, text, want in (("train.num_steps", "200", 200), ("optim.lr_stereo", "1e-3", 1e-3),
-                           ("data.augment.flip", "false", False), ("data.name", "3d60", "3d60"),
-                           ("model.stereo.planes", "(16, 8)", (16, 8)),
-                           ("model.views", "[[0, 0.3, 0]]", ([0, 0.3, 0],)),
-                           ("eval.max_batches", "3", 3)):
+  for name, text, want in (
+    ("train.num_steps", "200", 200),
+    ("optim.lr_stereo", "1e-3", 1e-3),
+    ("data.augment.flip", "false", False),
+    ("data.name", "3d60", "3d60"),
+    ("model.stereo.planes", "(16, 8)", (16, 8)),
+    ("model.views", "[[0, 0.3, 0]]", ([0, 0.3, 0],)),
+    ("eval.max_batches", "3", 3),
+  ):
     configs.override(c, name, text)
     node = c
     for key in name.split("."):
       node = node[key]
     assert node == want, (name, node)
-  np.testing.assert_allclose(np.asarray(c.data.views), [[0, 0.3, 0]])   # a shared reference
-  for name, text, match in (("train.num_stpes", "1", "no such field"),
-                            ("trian.num_steps", "1", "no field 'trian'"),
-                            ("train.num_steps", "2.5", "expected an integer"),
-                            ("data.augment.flip", "maybe", "expected true or false")):
+  np.testing.assert_allclose(np.asarray(c.data.views), [[0, 0.3, 0]])  # a shared reference
+  for name, text, match in (
+    ("train.num_stpes", "1", "no such field"),
+    ("trian.num_steps", "1", "no field 'trian'"),
+    ("train.num_steps", "2.5", "expected an integer"),
+    ("data.augment.flip", "maybe", "expected true or false"),
+  ):
     with pytest.raises(ValueError, match=match):
       configs.override(c, name, text)
   with pytest.raises(FileNotFoundError, match="no config file"):
@@ -58,8 +75,19 @@ def test_load_and_override_parse_fields_as_their_types():
 
 
 def test_train_cli_refuses_a_bad_field_before_training(tmp_path):
-  res = subprocess.run([sys.executable, "bin/train.py", "--config", "configs/tiny.py",
-                        "--workdir", str(tmp_path / "run"), "--config.train.num_stpes=3"],
-                       capture_output=True, text=True, timeout=120)
+  res = subprocess.run(
+    [
+      sys.executable,
+      "bin/train.py",
+      "--config",
+      "configs/tiny.py",
+      "--workdir",
+      str(tmp_path / "run"),
+      "--config.train.num_stpes=3",
+    ],
+    capture_output=True,
+    text=True,
+    timeout=120,
+  )
   assert res.returncode == 2 and "no such field" in res.stderr, res.stderr[-2000:]
   assert not (tmp_path / "run").exists()

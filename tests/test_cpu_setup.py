@@ -23,8 +23,9 @@ print(json.dumps({"xla_flags": os.environ.get("XLA_FLAGS"), "before": before,
                   "cpu_setup": "panojax.cpu_setup" in sys.modules}))
 """
   env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-  out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True,
-                       check=True, timeout=300)
+  out = subprocess.run(
+    [sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True, timeout=300
+  )
   state = json.loads(out.stdout.strip().splitlines()[-1])
   assert state == {"xla_flags": None, "before": None, "async": True, "cpu_setup": False}
 
@@ -55,8 +56,9 @@ libc = cpu_setup._glibc()
 print(t._glibc_trims(libc), cpu_setup.apply()["allocator"], t._glibc_trims(libc))
 """
   env = {k: v for k, v in os.environ.items() if k != "PANOJAX_CPU_SETUP"}
-  out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True,
-                       check=True, timeout=300)
+  out = subprocess.run(
+    [sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True, timeout=300
+  )
   assert out.stdout.split() == ["True", "True", "False"]
 
 
@@ -64,18 +66,19 @@ def test_set_xla_flags_adds_the_flag_and_keeps_other_flags(monkeypatch):
   monkeypatch.setattr(cpu_setup, "_jaxlib_version", lambda: (0, 10))
   env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
   assert cpu_setup.set_xla_flags(env)
-  assert env["XLA_FLAGS"] == ("--xla_force_host_platform_device_count=2 "
-                              "--xla_cpu_experimental_ynn_fusion_type=dot")
-  assert cpu_setup.set_xla_flags(env)                      # idempotent
+  assert env["XLA_FLAGS"] == (
+    "--xla_force_host_platform_device_count=2 --xla_cpu_experimental_ynn_fusion_type=dot"
+  )
+  assert cpu_setup.set_xla_flags(env)  # idempotent
   assert env["XLA_FLAGS"].count(cpu_setup.YNN_FLAG) == 1
 
 
 def test_set_xla_flags_respects_the_user_and_untested_jaxlibs(monkeypatch):
   monkeypatch.setattr(cpu_setup, "_jaxlib_version", lambda: (0, 10))
   env = {"XLA_FLAGS": "--xla_cpu_experimental_ynn_fusion_type=eltwise"}
-  assert not cpu_setup.set_xla_flags(env)                  # the user's choice stands
+  assert not cpu_setup.set_xla_flags(env)  # the user's choice stands
   assert env["XLA_FLAGS"] == "--xla_cpu_experimental_ynn_fusion_type=eltwise"
-  for version in ((0, 9), (0, 13), None):                  # an unknown flag would abort XLA
+  for version in ((0, 9), (0, 13), None):  # an unknown flag would abort XLA
     monkeypatch.setattr(cpu_setup, "_jaxlib_version", lambda v=version: v)
     env = {}
     assert not cpu_setup.set_xla_flags(env) and "XLA_FLAGS" not in env
@@ -93,8 +96,9 @@ y = jax.lax.conv_general_dilated(jnp.ones((1, 8, 8, 4)), jnp.ones((3, 3, 4, 2)),
                                  dimension_numbers=("NHWC", "HWIO", "NHWC"))
 print(added, float(y.sum()))
 """
-  out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True,
-                       check=True, timeout=300)
+  out = subprocess.run(
+    [sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True, timeout=300
+  )
   assert out.stdout.split() == ["True", str(36.0 * 36 * 2)]
 
 
@@ -134,6 +138,6 @@ def test_keep_freed_memory_asks_glibc_then_dispatches_on_the_calling_thread():
   # M_ARENA_MAX, M_MMAP_MAX, M_TRIM_THRESHOLD, M_TOP_PAD
   assert calls == [(-8, 2), (-4, 0), (-1, -1), (-2, 64 << 20)]
   assert config.values == {"jax_cpu_enable_async_dispatch": False}
-  config = _FakeConfig()                               # glibc refused: async dispatch stays
+  config = _FakeConfig()  # glibc refused: async dispatch stays
   assert not cpu_setup.keep_freed_memory(FakeLibc(False), config)
   assert config.values == {}

@@ -80,7 +80,7 @@ def test_soft_z_buffer_prefers_the_nearer_surface():
   image = np.zeros((h, w, 1), np.float32)
   depth = np.full((h, w), 3.0, np.float32)
   image[:, 16] = 1.0
-  depth[:, 16] = 1.0       # a near column in front of a far wall
+  depth[:, 16] = 1.0  # a near column in front of a far wall
   t = np.float32([-1.0 * np.sin(2 * np.pi / w), 0, 0])  # the near column moves ~1 pixel right
   out, _ = render(image, depth, t, tau=0.05)
   out = np.asarray(out)[4:-4, :, 0]
@@ -117,9 +117,9 @@ def test_gradients_reach_colour_and_depth():
   with jax.enable_x64(True):
     f = lambda im, d: dibr.render_view(im, d, t, tau=0.5)[0]
     check_grads(f, (image, depth), order=1, modes=["rev"], eps=1e-6, atol=1e-3, rtol=1e-3)
-  g = jax.grad(lambda d: jnp.sum(dibr.render_view(image.astype(np.float32), d,
-                                                  t.astype(np.float32))[0] ** 2))(
-      depth.astype(np.float32))
+  g = jax.grad(
+    lambda d: jnp.sum(dibr.render_view(image.astype(np.float32), d, t.astype(np.float32))[0] ** 2)
+  )(depth.astype(np.float32))
   assert np.all(np.isfinite(g)) and np.abs(g).sum() > 0
 
 

@@ -56,7 +56,7 @@ def test_pixel_ray_pixel_round_trip_including_seam(i, j):
   lat, lon = pixel_to_angles(np.float32(i), np.float32(j), H, W)
   i2, j2 = angles_to_pixel(*rays_to_angles(angles_to_rays(lat, lon)), H, W)
   np.testing.assert_allclose(i2, i, atol=2e-3)
-  dj = (float(j2) - j + W / 2) % W - W / 2       # equal modulo W: the seam
+  dj = (float(j2) - j + W / 2) % W - W / 2  # equal modulo W: the seam
   assert abs(dj) < 2e-3
 
 
@@ -89,8 +89,9 @@ def test_yaw_roll_equals_rotation_by_whole_columns():
     rolled = geometry.yaw_roll(image, k)
     rotated = geometry.rotate_panorama(image, geometry.yaw_matrix(2 * np.pi * k / W))
     np.testing.assert_allclose(rotated, rolled, atol=1e-3)
-    nearest = geometry.rotate_panorama(image, geometry.yaw_matrix(2 * np.pi * k / W),
-                                       interpolation="nearest")
+    nearest = geometry.rotate_panorama(
+      image, geometry.yaw_matrix(2 * np.pi * k / W), interpolation="nearest"
+    )
     np.testing.assert_array_equal(nearest, rolled)
 
 
@@ -130,8 +131,9 @@ def test_fast_atan2_matches_numpy_everywhere():
   x[100], y[100] = 0.0, 0.0
   y32, x32 = np.float32(y), np.float32(x)
   out = np.asarray(jax.jit(geometry.atan2)(y32, x32), np.float64)
-  np.testing.assert_allclose(out, np.arctan2(y32.astype(np.float64), x32.astype(np.float64)),
-                             atol=4e-7)
+  np.testing.assert_allclose(
+    out, np.arctan2(y32.astype(np.float64), x32.astype(np.float64)), atol=4e-7
+  )
   g = jax.grad(lambda a, b: geometry.atan2(a, b).sum(), argnums=(0, 1))(y32[200:300], x32[200:300])
   xs, ys = x32[200:300].astype(np.float64), y32[200:300].astype(np.float64)
   r2 = xs**2 + ys**2

@@ -21,9 +21,10 @@ def import_graph():
       if isinstance(node, ast.Import):
         deps |= {a.name for a in node.names if a.name.startswith("panojax")}
       elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("panojax"):
-        for a in node.names:     # `from panojax import io` names a module; `from x import f` not
-          deps.add(f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules
-                   else node.module)
+        for a in node.names:  # `from panojax import io` names a module; `from x import f` not
+          deps.add(
+            f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module
+          )
     graph[name] = {d for d in deps if d in modules and d != name}
   return graph
 
@@ -40,7 +41,7 @@ def _reachable(graph, start):
 
 def test_no_import_cycle():
   graph = import_graph()
-  assert "panojax.training.step" in graph["panojax.training.loop"]    # the graph sees imports
+  assert "panojax.training.step" in graph["panojax.training.loop"]  # the graph sees imports
   assert sorted(m for m in graph if m in _reachable(graph, m)) == []
 
 

@@ -33,8 +33,10 @@ def _images(n=2, h=64):
 
 
 def test_the_summary_names_the_split_that_chose_the_checkpoint(workdir):
-  assert ("chosen (`best`) on the validation split: synthetic scenes 16-19, disjoint from the "
-          "train and test scenes") in (workdir / "summary.md").read_text()
+  assert (
+    "chosen (`best`) on the validation split: synthetic scenes 16-19, disjoint from the "
+    "train and test scenes"
+  ) in (workdir / "summary.md").read_text()
 
 
 def test_single_batch_uint8_and_compile_once(predictor):
@@ -47,17 +49,22 @@ def test_single_batch_uint8_and_compile_once(predictor):
   u8 = np.round(images * 255).astype(np.uint8)
   np.testing.assert_allclose(predictor(u8), predictor(u8.astype(np.float32) / 255), atol=1e-5)
   predictor(images)
-  assert predictor.fn._cache_size() == traces + 1   # the single-image shape compiled once, no more
+  assert predictor.fn._cache_size() == traces + 1  # the single-image shape compiled once, no more
   assert np.all(batch >= predictor.d_min) and np.all(batch <= predictor.d_max)
   with pytest.raises(ValueError, match=r"float values in \[0, 255\]; the model takes RGB in"):
-    predictor(u8.astype(np.float32))           # 0-255 floats gave a silently wrong depth
+    predictor(u8.astype(np.float32))  # 0-255 floats gave a silently wrong depth
 
 
-def test_evaluate_workdir_matches_the_predictor_and_writes_its_files(workdir, predictor,
-                                                                     tmp_path):
+def test_evaluate_workdir_matches_the_predictor_and_writes_its_files(workdir, predictor, tmp_path):
   # 3 images in batches of 2: the short last batch is padded for the step and cut back.
-  res = evaluation.evaluate_workdir(workdir, max_images=3, save_predictions=True,
-                                    lat_weighted=True, baseline="constant", out=tmp_path)
+  res = evaluation.evaluate_workdir(
+    workdir,
+    max_images=3,
+    save_predictions=True,
+    lat_weighted=True,
+    baseline="constant",
+    out=tmp_path,
+  )
   assert res["num_images"] == 3 and res["constant"]["num_images"] == 3
   c = get_config()
   val = sources.make_source(c.data, "val")
@@ -67,8 +74,9 @@ def test_evaluate_workdir_matches_the_predictor_and_writes_its_files(workdir, pr
   lat = np.pi / 2 - np.pi * (np.arange(64) + 0.5) / 64
   cos_lat = np.broadcast_to(np.cos(lat)[:, None], (64, 128))
   for i, ex in enumerate(exs):
-    np.testing.assert_allclose(np.load(tmp_path / "predictions" / f"{i:05d}_depth.npy"),
-                               pred[i], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(
+      np.load(tmp_path / "predictions" / f"{i:05d}_depth.npy"), pred[i], rtol=1e-4, atol=1e-4
+    )
     assert (tmp_path / "predictions" / f"{i:05d}_panel.png").is_file()
     gt = ex["depth"].astype(np.float64)
     valid = (gt > c.eval.d_min) & (gt <= c.eval.d_max) & ex["mask"].astype(bool)
@@ -85,10 +93,11 @@ def test_evaluate_workdir_matches_the_predictor_and_writes_its_files(workdir, pr
   with pytest.raises(FileExistsError, match=r"eval_val.json exists .*--overwrite"):
     evaluation.evaluate_workdir(workdir, max_images=1, out=tmp_path)
   assert json.loads((tmp_path / "eval_val.json").read_text()) == saved
-  assert not list(tmp_path.glob(".*partial*"))             # no temporary left behind
-  with pytest.raises(ValueError, match="unknown keys"):      # a misspelt key did nothing
-    evaluation.evaluate_workdir(workdir, data_overrides={"nmae": "stanford2d3d"}, out=tmp_path,
-                                overwrite=True)
+  assert not list(tmp_path.glob(".*partial*"))  # no temporary left behind
+  with pytest.raises(ValueError, match="unknown keys"):  # a misspelt key did nothing
+    evaluation.evaluate_workdir(
+      workdir, data_overrides={"nmae": "stanford2d3d"}, out=tmp_path, overwrite=True
+    )
   for bad in ({"batch_size": 0}, {"max_images": 0}):
     with pytest.raises(ValueError, match=next(iter(bad))):
       evaluation.evaluate_workdir(workdir, out=tmp_path, overwrite=True, **bad)
@@ -112,10 +121,10 @@ def test_pure_function_and_export_round_trip(predictor, tmp_path):
   images = _images(1)
   direct = np.asarray(predictor.fn(predictor.variables, images))
   np.testing.assert_allclose(direct, predictor(images), rtol=1e-5, atol=1e-5)
-  path = predictor.export(tmp_path / "model.jaxexport")     # for the CPU, CUDA and TPU
+  path = predictor.export(tmp_path / "model.jaxexport")  # for the CPU, CUDA and TPU
   lowered = jax.export.deserialize(bytearray(path.read_bytes()))
   assert lowered.platforms == ("cpu", "cuda", "tpu")
-  assert "stablehlo.case" in lowered.mlir_module()    # the CPU's kernels and the others'
+  assert "stablehlo.case" in lowered.mlir_module()  # the CPU's kernels and the others'
   exported = inference.load_exported(path)
   # Weights become constants of the exported program, so XLA fuses differently: float noise.
   np.testing.assert_allclose(np.asarray(exported(images)), direct, rtol=1e-4, atol=1e-4)
@@ -125,15 +134,19 @@ def test_pure_function_and_export_round_trip(predictor, tmp_path):
 
 
 def test_predictor_holds_the_model_alone_and_imports_no_training_code(predictor):
-  paths = [jax.tree_util.keystr(p) for p, _ in
-           jax.tree_util.tree_flatten_with_path(predictor.variables)[0]]
+  paths = [
+    jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(predictor.variables)[0]
+  ]
   assert paths and not any("opt_state" in p or "step" in p.split(".")[0] for p in paths)
   n_model = len(jax.tree.leaves(inference.abstract_model(predictor.config.model)[1]))
   assert len(paths) == n_model
-  probe = ("import sys, panojax.inference; "
-           "print(sorted(m for m in sys.modules if m.startswith('panojax.training')))")
-  out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
-                       check=True, timeout=300)
+  probe = (
+    "import sys, panojax.inference; "
+    "print(sorted(m for m in sys.modules if m.startswith('panojax.training')))"
+  )
+  out = subprocess.run(
+    [sys.executable, "-c", probe], capture_output=True, text=True, check=True, timeout=300
+  )
   assert out.stdout.strip() == "[]", out.stdout
 
 
@@ -143,10 +156,13 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
 
 
 def test_checkpoint_step_choices_are_checked(workdir, predictor):
-  assert predictor.step == 2                   # the latest
-  for bad, match in (("abc", "expected 'latest', 'best' or a step number, got 'abc'"),
-                     (999, r"999 is not among the checkpoints \[2\]"),
-                     ("999", r"999 is not among the checkpoints \[2\]"), (1.5, "got 1.5")):
+  assert predictor.step == 2  # the latest
+  for bad, match in (
+    ("abc", "expected 'latest', 'best' or a step number, got 'abc'"),
+    (999, r"999 is not among the checkpoints \[2\]"),
+    ("999", r"999 is not among the checkpoints \[2\]"),
+    (1.5, "got 1.5"),
+  ):
     with pytest.raises(ValueError, match=match):
       inference.load_model(workdir, bad)
   # The whole train state (what train.init_from warm-starts from): the same model variables.
@@ -157,10 +173,16 @@ def test_checkpoint_step_choices_are_checked(workdir, predictor):
 
 
 def test_evaluate_cli_rejects_bad_data_overrides_before_loading(workdir):
-  for data, msg in (("{bad", "argument --data: not valid JSON"),
-                    ("[1]", "argument --data: need a JSON object")):
-    res = subprocess.run([sys.executable, "bin/evaluate.py", str(workdir), "--data", data],
-                         capture_output=True, text=True, timeout=60)
+  for data, msg in (
+    ("{bad", "argument --data: not valid JSON"),
+    ("[1]", "argument --data: need a JSON object"),
+  ):
+    res = subprocess.run(
+      [sys.executable, "bin/evaluate.py", str(workdir), "--data", data],
+      capture_output=True,
+      text=True,
+      timeout=60,
+    )
     assert res.returncode == 2 and msg in res.stderr, res.stderr[-2000:]
 
 
@@ -185,28 +207,42 @@ def test_predict_files_with_the_default_formats(predictor, tmp_path):
   # Depth alone (npy + color, the CLI's default): the predictor returns the map itself, not a
   # dict; this crashed with an IndexError on every image.
   io.write_image(tmp_path / "pano.png", _images(1)[0])
-  report = predict.predict_files(predictor, [tmp_path / "pano.png"], tmp_path / "out",
-                                 predict.Options(), progress=False)
+  report = predict.predict_files(
+    predictor, [tmp_path / "pano.png"], tmp_path / "out", predict.Options(), progress=False
+  )
   assert report["failed"] == [] and len(report["written"]) == 2
-  np.testing.assert_allclose(np.load(tmp_path / "out" / "pano_depth.npy"),
-                             predictor(io.read_image(tmp_path / "pano.png")), rtol=1e-5,
-                             atol=1e-5)
+  np.testing.assert_allclose(
+    np.load(tmp_path / "out" / "pano_depth.npy"),
+    predictor(io.read_image(tmp_path / "pano.png")),
+    rtol=1e-5,
+    atol=1e-5,
+  )
   assert (tmp_path / "out" / "pano_depth_color.png").is_file()
   # A format added later is written; the existing files are kept (the image was skipped).
   before = (tmp_path / "out" / "pano_depth.npy").stat().st_mtime_ns
-  report = predict.predict_files(predictor, [tmp_path / "pano.png"], tmp_path / "out",
-                                 predict.Options(formats=("npy", "color", "ply")),
-                                 progress=False)
+  report = predict.predict_files(
+    predictor,
+    [tmp_path / "pano.png"],
+    tmp_path / "out",
+    predict.Options(formats=("npy", "color", "ply")),
+    progress=False,
+  )
   assert report["written"] == [str(tmp_path / "out" / "pano.ply")]
   assert report["skipped_existing"] == [] and report["failed"] == []
   assert (tmp_path / "out" / "pano_depth.npy").stat().st_mtime_ns == before
   # A folder or a glob that gives no image is a failure, not a silent "0 failed".
   (tmp_path / "empty").mkdir()
-  report = predict.predict_files(predictor, [tmp_path / "empty", str(tmp_path / "*.jpeg")],
-                                 tmp_path / "out", predict.Options(), progress=False)
+  report = predict.predict_files(
+    predictor,
+    [tmp_path / "empty", str(tmp_path / "*.jpeg")],
+    tmp_path / "out",
+    predict.Options(),
+    progress=False,
+  )
   assert report["written"] == [] and [r for _, r in report["failed"]] == [
-      "a folder with no images (.png, .jpg, .jpeg, .bmp, .tif, .tiff, .webp)",
-      "no files match this pattern"]
+    "a folder with no images (.png, .jpg, .jpeg, .bmp, .tif, .tiff, .webp)",
+    "no files match this pattern",
+  ]
 
 
 def test_predict_mirrors_the_input_tree_so_outputs_never_collide(predictor, tmp_path):
@@ -214,19 +250,25 @@ def test_predict_mirrors_the_input_tree_so_outputs_never_collide(predictor, tmp_
   images = _images(3)
   for name, im in zip(("a/x.png", "b/x.jpg", "b/x.png"), images, strict=True):
     io.write_image(tmp_path / "in" / name, im)
-  out = tmp_path / "in" / "depth"         # inside the input folder: not read back as input
+  out = tmp_path / "in" / "depth"  # inside the input folder: not read back as input
   io.write_image(out / "old_color.png", images[0])
-  io.write_image(tmp_path / "in" / ".cache" / "y.png", images[0])       # hidden: left alone
-  report = predict.predict_files(predictor, [tmp_path / "in"], out,
-                                 predict.Options(formats=("npy",)), progress=False)
+  io.write_image(tmp_path / "in" / ".cache" / "y.png", images[0])  # hidden: left alone
+  report = predict.predict_files(
+    predictor, [tmp_path / "in"], out, predict.Options(formats=("npy",)), progress=False
+  )
   assert report["failed"] == [] and report["skipped_existing"] == []
-  assert sorted(report["written"]) == [str(out / "a" / "x_depth.npy"),
-                                       str(out / "b" / "x_jpg_depth.npy"),
-                                       str(out / "b" / "x_png_depth.npy")]
+  assert sorted(report["written"]) == [
+    str(out / "a" / "x_depth.npy"),
+    str(out / "b" / "x_jpg_depth.npy"),
+    str(out / "b" / "x_png_depth.npy"),
+  ]
   for src, dst in (("a/x.png", "a/x"), ("b/x.jpg", "b/x_jpg"), ("b/x.png", "b/x_png")):
-    np.testing.assert_allclose(np.load(out / f"{dst}_depth.npy"),
-                               predictor(io.read_image(tmp_path / "in" / src)), rtol=1e-5,
-                               atol=1e-5)
+    np.testing.assert_allclose(
+      np.load(out / f"{dst}_depth.npy"),
+      predictor(io.read_image(tmp_path / "in" / src)),
+      rtol=1e-5,
+      atol=1e-5,
+    )
   assert not list(out.rglob(".*partial*"))
 
 
@@ -246,16 +288,25 @@ def test_odd_inputs_are_predicted_or_refused_by_name(predictor, tmp_path):
   (tmp_path / "notes").mkdir()
   (tmp_path / "notes" / "readme.txt").write_text("not an image")
   (tmp_path / "broken.png").write_bytes(b"\x89PNG cut")
-  report = predict.predict_files(predictor, [good, tmp_path / "empty", tmp_path / "notes",
-                                             tmp_path / "broken.png"], tmp_path / "out",
-                                 predict.Options(formats=("npy",)), progress=False)
+  report = predict.predict_files(
+    predictor,
+    [good, tmp_path / "empty", tmp_path / "notes", tmp_path / "broken.png"],
+    tmp_path / "out",
+    predict.Options(formats=("npy",)),
+    progress=False,
+  )
   failed = dict(report["failed"])
-  assert sorted(failed) == sorted(str(p) for p in (tmp_path / "empty", tmp_path / "notes",
-                                                   tmp_path / "broken.png"))
+  assert sorted(failed) == sorted(
+    str(p) for p in (tmp_path / "empty", tmp_path / "notes", tmp_path / "broken.png")
+  )
   assert "a folder with no images" in failed[str(tmp_path / "notes")]
   assert "cannot decode image" in failed[str(tmp_path / "broken.png")]
-  for name, shape in (("tiny", (1, 2)), ("deep", (64, 128)), ("gray", (32, 64)),
-                      ("rgba", (64, 128))):
+  for name, shape in (
+    ("tiny", (1, 2)),
+    ("deep", (64, 128)),
+    ("gray", (32, 64)),
+    ("rgba", (64, 128)),
+  ):
     depth = np.load(tmp_path / "out" / "good" / f"{name}_depth.npy")
     assert depth.shape == shape and np.all(np.isfinite(depth)) and np.all(depth > 0), name
 
@@ -264,11 +315,12 @@ def test_writes_are_atomic(tmp_path, monkeypatch):
   target = tmp_path / "d" / "x.png"
   io.write_image(target, np.zeros((4, 8, 3)))
   before = target.read_bytes()
-  monkeypatch.setattr(io.cv2, "imwrite", lambda path, a: False)    # e.g. a full disk
+  monkeypatch.setattr(io.cv2, "imwrite", lambda path, a: False)  # e.g. a full disk
   with pytest.raises(OSError, match="could not write image"):
     io.write_image(target, np.ones((4, 8, 3)))
   assert target.read_bytes() == before and sorted(p.name for p in target.parent.iterdir()) == [
-      "x.png"]
+    "x.png"
+  ]
 
   def cut(*args, **kwargs):
     raise OSError(28, "No space left on device")
@@ -280,16 +332,31 @@ def test_writes_are_atomic(tmp_path, monkeypatch):
 
 
 def test_predict_options_are_checked_before_the_checkpoint_is_loaded(tmp_path):
-  for bad, match in (({"formats": ("npy", "jpg")}, r"formats: unknown \['jpg'\]"),
-                     ({"formats": ()}, "formats: none given"),
-                     ({"ply_stride": 0}, "ply_stride: need >= 1"),
-                     ({"ply_max_depth": -1.0}, "ply_max_depth: need > 0")):
+  for bad, match in (
+    ({"formats": ("npy", "jpg")}, r"formats: unknown \['jpg'\]"),
+    ({"formats": ()}, "formats: none given"),
+    ({"ply_stride": 0}, "ply_stride: need >= 1"),
+    ({"ply_max_depth": -1.0}, "ply_max_depth: need > 0"),
+  ):
     with pytest.raises(ValueError, match=match):
       predict.Options(**bad)
   # The CLI reports it as a usage error (exit 2), before it looks for the checkpoint.
-  res = subprocess.run([sys.executable, "bin/predict.py", "x.png", "--checkpoint",
-                        str(tmp_path / "no_run"), "--out", str(tmp_path), "--formats", "jpg"],
-                       capture_output=True, text=True, timeout=120)
+  res = subprocess.run(
+    [
+      sys.executable,
+      "bin/predict.py",
+      "x.png",
+      "--checkpoint",
+      str(tmp_path / "no_run"),
+      "--out",
+      str(tmp_path),
+      "--formats",
+      "jpg",
+    ],
+    capture_output=True,
+    text=True,
+    timeout=120,
+  )
   assert res.returncode == 2 and "formats: unknown ['jpg']" in res.stderr, res.stderr[-2000:]
 
 
@@ -301,15 +368,37 @@ def test_predict_cli_end_to_end(workdir, tmp_path):
   io.write_image(inp / "square.png", np.zeros((64, 64, 3)))
   (inp / "corrupt.png").write_bytes(b"\x89PNG broken")
   out = tmp_path / "out"
-  cmd = [sys.executable, "bin/predict.py", str(inp), "--checkpoint", str(workdir), "--out",
-         str(out), "--formats", "npy", "png16", "exr", "color", "ply", "views", "panel",
-         "--no-progress"]
+  cmd = [
+    sys.executable,
+    "bin/predict.py",
+    str(inp),
+    "--checkpoint",
+    str(workdir),
+    "--out",
+    str(out),
+    "--formats",
+    "npy",
+    "png16",
+    "exr",
+    "color",
+    "ply",
+    "views",
+    "panel",
+    "--no-progress",
+  ]
   res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
   assert res.returncode == 1, res.stderr[-2000:]
   assert "square.png: not a 2:1 equirectangular image: 64x64" in res.stderr
   assert "corrupt.png" in res.stderr and "2 failed" in res.stdout
-  for suffix in ("_depth.npy", "_depth.png", "_depth.exr", "_depth_color.png", ".ply",
-                 "_view0.png", "_panel.png"):
+  for suffix in (
+    "_depth.npy",
+    "_depth.png",
+    "_depth.exr",
+    "_depth_color.png",
+    ".ply",
+    "_view0.png",
+    "_panel.png",
+  ):
     assert (out / f"good0{suffix}").exists(), suffix
   depth = np.load(out / "good0_depth.npy")
   assert depth.shape == (64, 128)
@@ -324,16 +413,35 @@ def test_predict_cli_end_to_end(workdir, tmp_path):
 
 @pytest.mark.slow
 def test_evaluate_cli_end_to_end(workdir, tmp_path):
-  res = subprocess.run([sys.executable, "bin/evaluate.py", str(workdir), "--step", "2",
-                        "--max-images", "2", "--baseline", "constant", "--out", str(tmp_path)],
-                       capture_output=True, text=True, timeout=600)
+  res = subprocess.run(
+    [
+      sys.executable,
+      "bin/evaluate.py",
+      str(workdir),
+      "--step",
+      "2",
+      "--max-images",
+      "2",
+      "--baseline",
+      "constant",
+      "--out",
+      str(tmp_path),
+    ],
+    capture_output=True,
+    text=True,
+    timeout=600,
+  )
   assert res.returncode == 0, res.stderr[-2000:]
   assert "synthetic val, step 2, 2 images" in res.stdout and "constant" in res.stdout
   saved = json.loads((tmp_path / "eval_val.json").read_text())
   assert saved["num_images"] == 2 and saved["step"] == 2
   assert f"{saved['metric/abs_rel']:.4f}" in res.stdout
-  res = subprocess.run([sys.executable, "bin/evaluate.py", str(workdir), "--step", "7"],
-                       capture_output=True, text=True, timeout=600)
+  res = subprocess.run(
+    [sys.executable, "bin/evaluate.py", str(workdir), "--step", "7"],
+    capture_output=True,
+    text=True,
+    timeout=600,
+  )
   assert res.returncode == 1 and "step: 7 is not among the checkpoints [2]" in res.stderr
 
 
@@ -342,18 +450,52 @@ def test_render_cli_and_example_script(workdir, tmp_path):
   img = tmp_path / "p.png"
   io.write_image(img, _images(1)[0])
   np.save(tmp_path / "d.npy", np.full((64, 128), 2.0, np.float32))
-  res = subprocess.run([sys.executable, "bin/render.py", str(img), "--depth",
-                        str(tmp_path / "d.npy"), "--translation", "0", "0.1", "0", "--out",
-                        str(tmp_path / "m.png")], capture_output=True, text=True, timeout=300)
+  res = subprocess.run(
+    [
+      sys.executable,
+      "bin/render.py",
+      str(img),
+      "--depth",
+      str(tmp_path / "d.npy"),
+      "--translation",
+      "0",
+      "0.1",
+      "0",
+      "--out",
+      str(tmp_path / "m.png"),
+    ],
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   assert res.returncode == 0, res.stderr[-2000:]
   assert io.read_image(tmp_path / "m.png").shape == (64, 128, 3)
-  before = (tmp_path / "m.png").read_bytes()               # an existing output is not replaced
-  res = subprocess.run([sys.executable, "bin/render.py", str(img), "--depth",
-                        str(tmp_path / "d.npy"), "--translation", "0", "0.2", "0", "--out",
-                        str(tmp_path / "m.png")], capture_output=True, text=True, timeout=300)
+  before = (tmp_path / "m.png").read_bytes()  # an existing output is not replaced
+  res = subprocess.run(
+    [
+      sys.executable,
+      "bin/render.py",
+      str(img),
+      "--depth",
+      str(tmp_path / "d.npy"),
+      "--translation",
+      "0",
+      "0.2",
+      "0",
+      "--out",
+      str(tmp_path / "m.png"),
+    ],
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   assert res.returncode == 2 and "m.png exists; --overwrite replaces it" in res.stderr
   assert (tmp_path / "m.png").read_bytes() == before
-  res = subprocess.run([sys.executable, "examples/quickstart.py", str(workdir)],
-                       capture_output=True, text=True, timeout=600)
+  res = subprocess.run(
+    [sys.executable, "examples/quickstart.py", str(workdir)],
+    capture_output=True,
+    text=True,
+    timeout=600,
+  )
   assert res.returncode == 0, res.stderr[-2000:]
   assert "AbsRel" in res.stdout and "novel view" in res.stdout

@@ -18,7 +18,7 @@ def _fresh_rng():
   RNG = np.random.default_rng(0)
 
 
-@pytest.mark.parametrize("kernels", ["cpu"])   # each tested against "xla"
+@pytest.mark.parametrize("kernels", ["cpu"])  # each tested against "xla"
 @pytest.mark.parametrize("stride", [1, 2])
 def test_conv3d_fast_forms_equal_xla(stride, kernels):
   x = jnp.asarray(RNG.normal(size=(2, 8, 8, 16, 3)), jnp.float32)
@@ -34,7 +34,7 @@ def test_conv3d_fast_forms_equal_xla(stride, kernels):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("kernels", ["cpu"])   # each tested against "xla"
+@pytest.mark.parametrize("kernels", ["cpu"])  # each tested against "xla"
 @pytest.mark.parametrize("cout", [1, 5])
 @pytest.mark.parametrize("stride,depth", [(1, 6), (2, 6), (2, 5), (2, 1)])
 def test_erp_conv3d_forms_equal_xla_on_the_padded_volume(stride, depth, cout, kernels):
@@ -43,8 +43,9 @@ def test_erp_conv3d_forms_equal_xla_on_the_padded_volume(stride, depth, cout, ke
   # values and gradients.
   x = jnp.asarray(RNG.normal(size=(2, depth, 8, 16, 3)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, cout)), jnp.float32)
-  ref = lambda a, b: ops.conv3d_valid(ops.pad_depth(ops.pad_erp(a, 1, 1), 1, 1), b,
-                                         stride=(stride,) * 3, kernels="xla")
+  ref = lambda a, b: ops.conv3d_valid(
+    ops.pad_depth(ops.pad_erp(a, 1, 1), 1, 1), b, stride=(stride,) * 3, kernels="xla"
+  )
   fast = lambda a, b: ops.conv3d_erp(a, b, stride=stride, kernels=kernels)
   assert fast(x, k).shape == (2, -(-depth // stride), 8 // stride, 16 // stride, cout)
   np.testing.assert_allclose(jax.jit(fast)(x, k), ref(x, k), rtol=1e-4, atol=1e-4)
@@ -80,7 +81,7 @@ def test_erp_conv3d_rejects_other_kernels_and_strides():
     ops.conv3d_erp(x, jnp.zeros((3, 3, 3, 3, 4)), stride=3)
 
 
-@pytest.mark.parametrize("kernels", ["cpu"])   # each tested against "xla"
+@pytest.mark.parametrize("kernels", ["cpu"])  # each tested against "xla"
 def test_conv_transpose_phases_equal_xla(kernels):
   x = jnp.asarray(RNG.normal(size=(2, 4, 4, 8, 3)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, 5)), jnp.float32)
@@ -88,8 +89,9 @@ def test_conv_transpose_phases_equal_xla(kernels):
   b = ops.conv_transpose3d_x2(x, k, kernels="xla")
   assert a.shape == (2, 8, 8, 16, 5)
   np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
-  loss = lambda kernels: lambda xx, kk: jnp.sum(jnp.sin(ops.conv_transpose3d_x2(xx, kk,
-                                                                                kernels=kernels)))
+  loss = lambda kernels: (
+    lambda xx, kk: jnp.sum(jnp.sin(ops.conv_transpose3d_x2(xx, kk, kernels=kernels)))
+  )
   ga = jax.grad(loss(kernels), argnums=(0, 1))(x, k)
   gb = jax.grad(loss("xla"), argnums=(0, 1))(x, k)
   for u, v in zip(ga, gb, strict=True):
@@ -101,12 +103,14 @@ def test_conv_transpose_is_the_transpose_of_a_strided_conv():
   y = jnp.asarray(RNG.normal(size=(1, 8, 8, 16, 3)), jnp.float32)
   x = jnp.asarray(RNG.normal(size=(1, 4, 4, 8, 5)), jnp.float32)
   k = jnp.asarray(RNG.normal(size=(3, 3, 3, 3, 5)), jnp.float32)
-  fwd = lambda t: ops.conv3d_valid(ops.pad_depth(ops.pad_erp(t, 1, 1), 1, 1), k,
-                                      stride=(2, 2, 2), kernels="xla")
+  fwd = lambda t: ops.conv3d_valid(
+    ops.pad_depth(ops.pad_erp(t, 1, 1), 1, 1), k, stride=(2, 2, 2), kernels="xla"
+  )
   _, vjp = jax.vjp(fwd, y)
   kt = jnp.transpose(k, (0, 1, 2, 4, 3))
-  np.testing.assert_allclose(vjp(x)[0], ops.conv_transpose3d_x2(x, kt, kernels="cpu"),
-                             rtol=1e-4, atol=1e-3)
+  np.testing.assert_allclose(
+    vjp(x)[0], ops.conv_transpose3d_x2(x, kt, kernels="cpu"), rtol=1e-4, atol=1e-3
+  )
 
 
 def test_he_normal_has_flax_statistics_and_the_same_numbers_under_jit_and_vmap():
@@ -153,7 +157,7 @@ def test_upsample_wraps_at_the_seam():
 
 def test_modules_run_and_keep_shapes():
   rngs = nnx.Rngs(0)
-  run = nnx.jit(lambda m, a: m(a))          # one compile per module, not one per op
+  run = nnx.jit(lambda m, a: m(a))  # one compile per module, not one per op
   x = jnp.ones((2, 16, 32, 4))
   assert run(layers.ConvBN(4, 8, 3, stride=2, rngs=rngs), x).shape == (2, 8, 16, 8)
   assert run(layers.ASPP(4, 8, 6, (1, 2, 3), rngs=rngs), x).shape == (2, 16, 32, 6)
@@ -170,17 +174,20 @@ def test_avg_pool_equals_a_numpy_window_mean(kh, kw, h, w):
   ref = np.zeros((2, oh, ow, 3))
   for i in range(oh):
     for j in range(ow):
-      ref[:, i, j] = x[:, i * kh: (i + 1) * kh, j * kw: (j + 1) * kw].mean(axis=(1, 2))
+      ref[:, i, j] = x[:, i * kh : (i + 1) * kh, j * kw : (j + 1) * kw].mean(axis=(1, 2))
   xf = jnp.asarray(x, jnp.float32)
-  np.testing.assert_allclose(jax.jit(ops.avg_pool, static_argnums=(1, 2))(xf, kh, kw), ref,
-                             rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(
+    jax.jit(ops.avg_pool, static_argnums=(1, 2))(xf, kh, kw), ref, rtol=1e-5, atol=1e-6
+  )
   # The gradient spreads each window's cotangent evenly over its pixels; the cropped edge
   # rows and columns get none.
-  g = jax.grad(lambda a: jnp.sum(ops.avg_pool(a, kh, kw) * jnp.arange(oh * ow).reshape(
-      1, oh, ow, 1)))(xf)
+  g = jax.grad(
+    lambda a: jnp.sum(ops.avg_pool(a, kh, kw) * jnp.arange(oh * ow).reshape(1, oh, ow, 1))
+  )(xf)
   want = np.zeros((2, h, w, 3))
-  want[:, : oh * kh, : ow * kw] = np.repeat(np.repeat(
-      np.arange(oh * ow).reshape(oh, ow), kh, 0), kw, 1)[None, :, :, None] / (kh * kw)
+  want[:, : oh * kh, : ow * kw] = np.repeat(
+    np.repeat(np.arange(oh * ow).reshape(oh, ow), kh, 0), kw, 1
+  )[None, :, :, None] / (kh * kw)
   np.testing.assert_allclose(g, want, rtol=1e-6, atol=1e-7)
 
 
@@ -195,32 +202,55 @@ def test_avg_pool_rejects_windows_larger_than_the_map():
 def test_stride2_space_to_depth_conv_equals_the_strided_conv(k, h, w):
   x = jnp.asarray(RNG.normal(size=(2, h, w, 3)), jnp.float32)
   kern = jnp.asarray(RNG.normal(size=(k, k, 3, 4)), jnp.float32)
-  plain = lambda a, b: jax.lax.conv_general_dilated(a, b, (2, 2), "VALID",
-                                                    dimension_numbers=("NHWC", "HWIO", "NHWC"))
-  np.testing.assert_allclose(ops.conv.conv2d_stride2_s2d(x, kern), plain(x, kern), rtol=1e-4,
-                             atol=1e-4)
+  plain = lambda a, b: jax.lax.conv_general_dilated(
+    a, b, (2, 2), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+  )
+  np.testing.assert_allclose(
+    ops.conv.conv2d_stride2_s2d(x, kern), plain(x, kern), rtol=1e-4, atol=1e-4
+  )
   loss = lambda f: lambda a, b: jnp.sum(jnp.sin(f(a, b)))
-  for u, v in zip(jax.grad(loss(ops.conv.conv2d_stride2_s2d), argnums=(0, 1))(x, kern),
-                  jax.grad(loss(plain), argnums=(0, 1))(x, kern), strict=True):
+  for u, v in zip(
+    jax.grad(loss(ops.conv.conv2d_stride2_s2d), argnums=(0, 1))(x, kern),
+    jax.grad(loss(plain), argnums=(0, 1))(x, kern),
+    strict=True,
+  ):
     np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("k,stride,dilation,h,w,cout", [
-    (1, 1, 1, 7, 12, 3), (1, 2, 1, 7, 13, 3), (3, 1, 1, 8, 16, 3), (3, 1, 2, 9, 14, 3),
-    (3, 2, 1, 9, 14, 3), (7, 1, 1, 10, 16, 1), (3, 2, 1, 9, 14, 1), (3, 1, 2, 9, 14, 1)])
+@pytest.mark.parametrize(
+  "k,stride,dilation,h,w,cout",
+  [
+    (1, 1, 1, 7, 12, 3),
+    (1, 2, 1, 7, 13, 3),
+    (3, 1, 1, 8, 16, 3),
+    (3, 1, 2, 9, 14, 3),
+    (3, 2, 1, 9, 14, 3),
+    (7, 1, 1, 10, 16, 1),
+    (3, 2, 1, 9, 14, 1),
+    (3, 1, 2, 9, 14, 1),
+  ],
+)
 def test_conv2d_dispatch_equals_the_plain_convolution(k, stride, dilation, h, w, cout):
   # conv2d's own forms (1x1 as a matmul of the strided pixels, stride 2 by space-to-depth,
   # one output channel as tap outputs) against lax.conv_general_dilated: values and gradients.
   x = jnp.asarray(RNG.normal(size=(2, h, w, 5)), jnp.float32)
   kern = jnp.asarray(RNG.normal(size=(k, k, 5, cout)), jnp.float32)
   plain = lambda a, b: jax.lax.conv_general_dilated(
-      a, b, (stride, stride), "VALID", rhs_dilation=(dilation, dilation),
-      dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    a,
+    b,
+    (stride, stride),
+    "VALID",
+    rhs_dilation=(dilation, dilation),
+    dimension_numbers=("NHWC", "HWIO", "NHWC"),
+  )
   fast = lambda a, b: ops.conv2d(a, b, stride=stride, dilation=dilation)
   np.testing.assert_allclose(jax.jit(fast)(x, kern), plain(x, kern), rtol=1e-4, atol=1e-4)
   loss = lambda f: lambda a, b: jnp.sum(jnp.sin(f(a, b)))
-  for u, v in zip(jax.jit(jax.grad(loss(fast), argnums=(0, 1)))(x, kern),
-                  jax.grad(loss(plain), argnums=(0, 1))(x, kern), strict=True):
+  for u, v in zip(
+    jax.jit(jax.grad(loss(fast), argnums=(0, 1)))(x, kern),
+    jax.grad(loss(plain), argnums=(0, 1))(x, kern),
+    strict=True,
+  ):
     np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-4)
 
 
@@ -246,8 +276,9 @@ def _batch_norm_jnp(x, scale, bias, eps, relu):
 # The channel sums of arrays of 2^18 values or more halve their rows (the product of all axes
 # but the last two) while the count is even: 128 rows to one, 3 * 2^13 to 3 then summed.
 # Smaller arrays take one sum.
-@pytest.mark.parametrize("shape", [(2, 3, 5, 7, 4), (3, 6, 10, 8), (2, 64, 64, 32),
-                                   (3, 8, 1024, 4, 3)])
+@pytest.mark.parametrize(
+  "shape", [(2, 3, 5, 7, 4), (3, 6, 10, 8), (2, 64, 64, 32), (3, 8, 1024, 4, 3)]
+)
 def test_fused_batch_norm_matches_numpy_and_its_gradient_checks(shape, relu):
   x = jnp.asarray(RNG.normal(1.5, 2.0, size=shape), jnp.float32)
   scale = jnp.asarray(RNG.uniform(0.5, 1.5, size=shape[-1:]), jnp.float32)
@@ -263,7 +294,8 @@ def test_fused_batch_norm_matches_numpy_and_its_gradient_checks(shape, relu):
   cot = tuple(jnp.asarray(RNG.normal(size=o.shape), jnp.float32) for o in got)
   fused = jax.jit(lambda *a: jax.vjp(f, *a)[1](cot))(x, scale, bias)
   plain = jax.jit(lambda *a: jax.vjp(lambda *b: _batch_norm_jnp(*b, 1e-5, relu), *a)[1](cot))(
-      x, scale, bias)
+    x, scale, bias
+  )
   for a, b in zip(fused, plain, strict=True):
     np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-3 * float(np.abs(b).max()))
   if not relu:
@@ -285,7 +317,7 @@ def test_batch_norm_statistics_are_the_same_under_both_policies(shape):
   for a, b in zip(jax.tree.leaves(cpu), jax.tree.leaves(xla), strict=True):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(np.abs(b).max()))
   text = str(jax.make_jaxpr(lambda: out_and_vjp("xla"))())
-  assert "slice" not in text           # one jnp.sum per statistic, no halving
+  assert "slice" not in text  # one jnp.sum per statistic, no halving
 
 
 def test_batch_norm_variance_keeps_precision_when_the_mean_dominates():
@@ -310,7 +342,10 @@ def test_batch_norm_module_is_nnx_batch_norm_with_a_fused_kernel():
   g_ref = nnx.grad(lambda m: jnp.sum(jnp.sin(m(x))))(ref)
   for a, b in zip(jax.tree.leaves(g_ours), jax.tree.leaves(g_ref), strict=True):
     np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
-  ev_ours, ev_ref = nnx.view(ours, use_running_average=True), nnx.view(ref, use_running_average=True)
+  ev_ours, ev_ref = (
+    nnx.view(ours, use_running_average=True),
+    nnx.view(ref, use_running_average=True),
+  )
   np.testing.assert_allclose(ev_ours(x), ev_ref(x), rtol=1e-5, atol=1e-5)
 
 
@@ -339,15 +374,20 @@ def test_rematerialised_blocks_keep_one_map_each_and_the_same_gradient():
   def loss(params, x):
     for block in nnx.merge(graphdef, params):
       x = layers.block_call(block, x)
-    return jnp.sum(x ** 2)
+    return jnp.sum(x**2)
 
   temp, grads = {}, {}
   for mode in layers.REMAT:
+
     def grad(params, x, mode=mode):
       with layers.rematerialise(mode):
         return jax.grad(loss)(params, x)
-    compiled = jax.jit(grad, compiler_options=layers.remat_compiler_options(
-        mode, jax.default_backend())).lower(params, x).compile()
+
+    compiled = (
+      jax.jit(grad, compiler_options=layers.remat_compiler_options(mode, jax.default_backend()))
+      .lower(params, x)
+      .compile()
+    )
     temp[mode] = compiled.memory_analysis().temp_size_in_bytes
     grads[mode] = compiled(params, x)
   # 24 maps of 1 MB kept without remat; the 6 blocks' inputs and one block's maps with it

@@ -25,8 +25,9 @@ def test_berhu_matches_reference_and_stops_gradient_through_c():
   pred = RNG.uniform(0.5, 8, (2, 8, 16))
   gt = RNG.uniform(0.5, 8, (2, 8, 16))
   valid = RNG.uniform(size=gt.shape) > 0.3
-  np.testing.assert_allclose(losses.berhu(jnp.float32(pred), jnp.float32(gt), valid),
-                             berhu_ref(pred, gt, valid), rtol=1e-5)
+  np.testing.assert_allclose(
+    losses.berhu(jnp.float32(pred), jnp.float32(gt), valid), berhu_ref(pred, gt, valid), rtol=1e-5
+  )
   # Gradient: sign(e) inside the L1 zone, e / c outside, per valid pixel / count; c constant.
   g = jax.grad(lambda p: losses.berhu(p, jnp.float32(gt), valid))(jnp.float32(pred))
   e = pred - gt
@@ -57,8 +58,15 @@ def test_total_loss_weights():
   valid = gt > 0
   d1, d2, d3 = (gt + k for k in (0.1, 0.2, 0.3))
   out = {"coarse": d1, "depth": d3, "levels": [d2, d3], "intermediates": [[d1, d2], [d3]]}
-  loss, terms = losses.total_loss(out, gt, valid, coarse_weight=1.0, stereo_weight=0.02,
-                                  level_weights=(1.0, 2.0), intermediate_weights=(0.7, 1.0))
+  loss, terms = losses.total_loss(
+    out,
+    gt,
+    valid,
+    coarse_weight=1.0,
+    stereo_weight=0.02,
+    level_weights=(1.0, 2.0),
+    intermediate_weights=(0.7, 1.0),
+  )
   b = lambda d: berhu_ref(np.asarray(d), np.asarray(gt), np.asarray(valid))
   expect = b(d1) + 0.02 * ((0.7 * b(d1) + b(d2)) + 2.0 * b(d3))
   np.testing.assert_allclose(loss, expect, rtol=1e-5)
@@ -73,10 +81,15 @@ def metrics_ref(pred, gt, d_min, d_max, protocol, weights=None):
     p = p * np.median(g) / np.median(p)
   avg = lambda v: np.sum(v * w) / np.sum(w)
   ratio = np.maximum(p / g, g / p)
-  return {"abs_rel": avg(np.abs(p - g) / g), "sq_rel": avg((p - g) ** 2 / g),
-          "rmse": np.sqrt(avg((p - g) ** 2)), "rmse_log": np.sqrt(avg((np.log(p) - np.log(g)) ** 2)),
-          "delta1": avg(ratio < 1.25), "delta2": avg(ratio < 1.25**2),
-          "delta3": avg(ratio < 1.25**3)}
+  return {
+    "abs_rel": avg(np.abs(p - g) / g),
+    "sq_rel": avg((p - g) ** 2 / g),
+    "rmse": np.sqrt(avg((p - g) ** 2)),
+    "rmse_log": np.sqrt(avg((np.log(p) - np.log(g)) ** 2)),
+    "delta1": avg(ratio < 1.25),
+    "delta2": avg(ratio < 1.25**2),
+    "delta3": avg(ratio < 1.25**3),
+  }
 
 
 @pytest.mark.parametrize("protocol", metrics.PROTOCOLS)
@@ -86,8 +99,11 @@ def test_metrics_match_reference(protocol, lat_weighted):
   pred = (gt * RNG.uniform(0.6, 1.5, gt.shape)).astype(np.float32)
   lat = np.pi / 2 - np.pi * (np.arange(16) + 0.5) / 16
   weights = np.broadcast_to(np.cos(lat)[:, None], gt.shape) if lat_weighted else None
-  got = jax.jit(lambda p, g: metrics.image_metrics(p, g, d_min=0.1, d_max=10.0, protocol=protocol,
-                                                   lat_weighted=lat_weighted))(pred, gt)
+  got = jax.jit(
+    lambda p, g: metrics.image_metrics(
+      p, g, d_min=0.1, d_max=10.0, protocol=protocol, lat_weighted=lat_weighted
+    )
+  )(pred, gt)
   ref = metrics_ref(pred, gt, 0.1, 10.0, protocol, weights)
   for k in metrics.NAMES:
     # The median of an even count: numpy averages the two middle values, we take the lower.
@@ -126,7 +142,7 @@ def test_a_non_finite_prediction_is_not_skipped(protocol):
   m = jax.jit(lambda p, g: metrics.batch_metrics(p, g, protocol=protocol))(pred, gt)
   for k in ("abs_rel", "sq_rel", "rmse", "rmse_log"):
     assert np.isfinite(m[k][0]) and np.all(np.isposinf(m[k][1:])), (k, m[k])
-  np.testing.assert_allclose(m["delta1"], [1.0, 31 / 32, 31 / 32])   # the bad pixel misses
+  np.testing.assert_allclose(m["delta1"], [1.0, 31 / 32, 31 / 32])  # the bad pixel misses
   acc = metrics.Accumulator()
   acc.add(m, prefix=f"{protocol}/")
   r = acc.result()

@@ -23,10 +23,11 @@ def lowered_step(config, platforms):
   """The StableHLO text of `config`'s end-to-end training step lowered for `platforms`, which
   take the same kernels (one trace)."""
   graphdef, _ = state_lib.create_state(config)
-  step = step_lib.make_train_step(graphdef, config)        # a fresh jit: traced anew here
+  step = step_lib.make_train_step(graphdef, config)  # a fresh jit: traced anew here
   with ops.policy.target(platforms[0]):
-    exp = export.export(step, platforms=platforms)(state_lib.abstract_state(config),
-                                                   state_lib.abstract_batch(config))
+    exp = export.export(step, platforms=platforms)(
+      state_lib.abstract_state(config), state_lib.abstract_batch(config)
+    )
   return exp.mlir_module()
 
 
@@ -43,8 +44,10 @@ def callbacks(text):
 @pytest.fixture
 def no_winograd(monkeypatch):
   """Tracing a Winograd transform fails: the CPU's wide-layer form is not reached."""
+
   def refuse(*args, **kwargs):
     raise AssertionError("a Winograd transform was traced")
+
   for name in dir(winograd):
     if callable(getattr(winograd, name)) and not name.startswith("_"):
       monkeypatch.setattr(winograd, name, refuse)
@@ -53,7 +56,7 @@ def no_winograd(monkeypatch):
 def test_the_training_step_lowers_for_accelerators_with_their_kernels(no_winograd):
   text = lowered_step(get_config(), ("cuda", "tpu"))
   ranks = convolutions(text)
-  assert 3 in ranks and 2 in ranks          # native 3D convolutions (cost volumes), and 2D
+  assert 3 in ranks and 2 in ranks  # native 3D convolutions (cost volumes), and 2D
   assert callbacks(text) == []
 
 
@@ -73,11 +76,13 @@ def test_the_paper_model_lowers_for_accelerators(no_winograd):
   assert ranks.count(3) >= 20 and callbacks(text) == []
   # Inference: the predictor's pure function, the weights an argument.
   from panojax import inference
+
   graphdef, variables = inference.abstract_model(c.model)
   predict = inference.Predictor(c, graphdef, variables, 0)._predict(("depth",))
   with ops.policy.target("cuda"):
     exp = export.export(jax.jit(predict), platforms=("cuda", "tpu"))(
-        variables, jax.ShapeDtypeStruct((1, 256, 512, 3), jnp.float32))
+      variables, jax.ShapeDtypeStruct((1, 256, 512, 3), jnp.float32)
+    )
   text = exp.mlir_module()
   assert convolutions(text).count(3) >= 10 and callbacks(text) == []
 
@@ -89,8 +94,9 @@ def test_a_sharded_step_moves_no_feature_maps_between_devices(kernels):
   # all-reduces of gradients and BatchNorm statistics, none larger than a state array (a
   # feature map of one image has 8192 values per channel here). The CPU's halving sums once
   # paired rows of different examples: 3773 collectives, collective-permutes of 65536 values.
-  out = subprocess.run([sys.executable, "tests/eight_devices.py", kernels], capture_output=True,
-                       text=True, timeout=600)
+  out = subprocess.run(
+    [sys.executable, "tests/eight_devices.py", kernels], capture_output=True, text=True, timeout=600
+  )
   assert out.returncode == 0, out.stderr[-3000:]
   res = json.loads(out.stdout.strip().splitlines()[-1])
   ops = {op for op, _ in res["collectives"]}

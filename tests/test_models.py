@@ -9,7 +9,7 @@ from panojax import dibr, losses, metrics
 from panojax.models import coordnet, panodepth, stereo
 
 H, W = 64, 128
-QUICKSTART_COUNTS = (124_227, 156_538, 280_765)    # its CPU-scale widths: unchanged
+QUICKSTART_COUNTS = (124_227, 156_538, 280_765)  # its CPU-scale widths: unchanged
 
 
 @pytest.fixture(scope="module")
@@ -26,25 +26,31 @@ def stereo_net(c, seed=0):
 
 def _counts(model_config):
   model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(model_config, rngs=nnx.Rngs(0)))
-  return (panodepth.num_params(model.coarse), panodepth.num_params(model.stereo),
-          panodepth.num_params(model))
+  return (
+    panodepth.num_params(model.coarse),
+    panodepth.num_params(model.stereo),
+    panodepth.num_params(model),
+  )
 
 
 def test_parameter_counts():
   from benchmarks import suites
   from configs import quickstart
 
-  counts = {"paper": _counts(models.panodepth()), "table": _counts(models.panodepth("table")),
-            "reference-equivalent": _counts(suites._model_config("reference-equivalent")),
-            "quickstart": _counts(quickstart.get_config().model)}
+  counts = {
+    "paper": _counts(models.panodepth()),
+    "table": _counts(models.panodepth("table")),
+    "reference-equivalent": _counts(suites._model_config("reference-equivalent")),
+    "quickstart": _counts(quickstart.get_config().model),
+  }
   for name, (coarse, st, total) in counts.items():
     print(f"\n{name}: CoordNet {coarse:,}, stereo {st:,}, total {total:,}")
     assert total == coarse + st
-  coarse, st, total = counts["paper"]                # the paper's text: 6.1M and 16.6M
+  coarse, st, total = counts["paper"]  # the paper's text: 6.1M and 16.6M
   assert abs(coarse / 6.1e6 - 1) < 0.1 and abs(total / 16.6e6 - 1) < 0.1
   assert counts["paper"] == (6_068_451, 10_404_666, 16_473_117)
-  assert counts["table"] == (1_680_419, 5_668_470, 7_348_889)        # the appendix table
-  assert counts["reference-equivalent"] == counts["table"]   # planes and views hold no weights
+  assert counts["table"] == (1_680_419, 5_668_470, 7_348_889)  # the appendix table
+  assert counts["reference-equivalent"] == counts["table"]  # planes and views hold no weights
   assert counts["quickstart"] == QUICKSTART_COUNTS
   with pytest.raises(ValueError, match="width: expected one of"):
     models.panodepth("wide")
@@ -55,7 +61,7 @@ def test_output_shapes_and_dtypes(batch, mode):
   images, _ = batch
   model = panodepth.PanoDepth.from_config(models.tiny(mode), rngs=nnx.Rngs(0))
   views = jnp.repeat(images[:, None], 3, axis=1) if mode == "stereo" else None
-  out = nnx.jit(lambda m, x, v: m(x, v))(model, images, views)   # eager: ~45 s of compiles
+  out = nnx.jit(lambda m, x, v: m(x, v))(model, images, views)  # eager: ~45 s of compiles
   assert out["depth"].shape == (2, H, W) and out["depth"].dtype == jnp.float32
   assert np.all(np.isfinite(np.asarray(out["depth"]))) and np.all(np.asarray(out["depth"]) > 0)
   if mode != "stereo":
@@ -75,8 +81,9 @@ def test_uint8_images_are_the_same_input_as_their_float_values(batch):
   pixels = np.round(np.asarray(images) * 255).astype(np.uint8)
   model = panodepth.PanoDepth.from_config(models.tiny("coarse"), rngs=nnx.Rngs(0))
   run = nnx.jit(lambda m, x: m(x)["depth"])
-  np.testing.assert_allclose(run(model, pixels), run(model, pixels.astype(np.float32) / 255),
-                             rtol=1e-6)
+  np.testing.assert_allclose(
+    run(model, pixels), run(model, pixels.astype(np.float32) / 255), rtol=1e-6
+  )
 
 
 def _rel(a, b):
@@ -96,14 +103,17 @@ def test_kernel_policies_and_bfloat16_give_the_same_model(batch):
   under the "xla" policy (plain lax ops) and the "cpu" one from the same variables (each op's
   gradients are compared form by form in test_layers), and in bfloat16 compute."""
   images, _ = batch
-  out = {(k, d): _forward(models.tiny(), images, d, k)
-         for k, d in (("xla", "float32"), ("cpu", "float32"), ("cpu", "bfloat16"))}
-  np.testing.assert_allclose(out["cpu", "float32"]["depth"], out["xla", "float32"]["depth"],
-                             rtol=1e-4, atol=1e-4)
+  out = {
+    (k, d): _forward(models.tiny(), images, d, k)
+    for k, d in (("xla", "float32"), ("cpu", "float32"), ("cpu", "bfloat16"))
+  }
+  np.testing.assert_allclose(
+    out["cpu", "float32"]["depth"], out["xla", "float32"]["depth"], rtol=1e-4, atol=1e-4
+  )
   # bfloat16, freshly initialised weights (the untrained stereo's softmax is flat, so its depth
   # moves most): coarse depth within 0.2% at worst, final depth 1% on average, 8% at worst.
   f32, bf16 = out["cpu", "float32"], out["cpu", "bfloat16"]
-  assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(bf16))      # outputs stay float32
+  assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(bf16))  # outputs stay float32
   assert _rel(f32["coarse"], bf16["coarse"]).max() < 0.005
   rel = _rel(f32["depth"], bf16["depth"])
   assert rel.mean() < 0.02 and rel.max() < 0.15, (rel.mean(), rel.max())
@@ -117,6 +127,7 @@ def test_kernel_policies_and_bfloat16_give_the_same_model(batch):
 @pytest.mark.slow
 def test_bfloat16_quickstart_model_stays_close_to_float32():
   from configs import quickstart
+
   c = quickstart.get_config()
   images = jnp.asarray(np.random.default_rng(1).uniform(size=(2, 128, 256, 3)), jnp.float32)
   f32, bf16 = (_forward(c.model, images, d) for d in ("float32", "bfloat16"))
@@ -129,9 +140,13 @@ def test_bfloat16_quickstart_model_stays_close_to_float32():
 def _primitives(jaxpr):
   """(primitive name, input dtypes, output dtypes) of every equation, sub-jaxprs included."""
   from jax.extend import core
+
   for e in jaxpr.eqns:
-    yield (e.primitive.name, tuple(str(v.aval.dtype) for v in e.invars),
-           tuple(v.aval for v in e.outvars))
+    yield (
+      e.primitive.name,
+      tuple(str(v.aval.dtype) for v in e.invars),
+      tuple(v.aval for v in e.outvars),
+    )
     for sub in core.jaxprs_in_params(e.params):
       yield from _primitives(sub)
 
@@ -147,8 +162,11 @@ def test_bfloat16_runs_the_convolutions_in_it_and_the_listed_numerics_in_float32
   convs = [(ins, outs) for name, ins, outs in eqns if name == "conv_general_dilated"]
   matmuls = [ins for name, ins, _ in eqns if name == "dot_general"]
   # Every convolution in bfloat16 but the output heads (one channel, float32).
-  assert all(ins == ("float32", "float32") and outs[0].shape[-1] == 1 for ins, outs in convs
-             if ins != ("bfloat16", "bfloat16"))
+  assert all(
+    ins == ("float32", "float32") and outs[0].shape[-1] == 1
+    for ins, outs in convs
+    if ins != ("bfloat16", "bfloat16")
+  )
   assert sum(ins == ("bfloat16", "bfloat16") for ins, _ in convs) >= 0.9 * len(convs)
   assert ("bfloat16", "bfloat16") in matmuls
   # Float32: BatchNorm's statistics and normalisation (rsqrt), the softmax (exp, max) and the
@@ -156,7 +174,7 @@ def test_bfloat16_runs_the_convolutions_in_it_and_the_listed_numerics_in_float32
   for name in ("rsqrt", "exp", "log", "reduce_max", "reduce_sum"):
     dtypes = {ins[0] for n, ins, _ in eqns if n == name}
     assert dtypes <= {"float32"}, (name, dtypes)
-  assert {ins[0] for n, ins, _ in eqns if n == "scatter-add"} == {"float32"}   # DIBR's sums
+  assert {ins[0] for n, ins, _ in eqns if n == "scatter-add"} == {"float32"}  # DIBR's sums
 
 
 def test_float32_model_with_x64_enabled(batch):
@@ -171,8 +189,7 @@ def test_float32_model_with_x64_enabled(batch):
     for a, b in zip(want, jax.tree.leaves(nnx.state(model)), strict=True):
       assert a.dtype == b.dtype and np.array_equal(a, b)
     graphdef, state = nnx.split(model)
-    out = jax.eval_shape(lambda s, x: nnx.merge(graphdef, s)(x), state,
-                         images.astype(jnp.float64))
+    out = jax.eval_shape(lambda s, x: nnx.merge(graphdef, s)(x), state, images.astype(jnp.float64))
   floats = [o for o in jax.tree.leaves(out) if jnp.issubdtype(o.dtype, jnp.floating)]
   assert floats and all(o.dtype == jnp.float32 for o in floats)
 
@@ -215,7 +232,7 @@ def test_yaw_roll_of_input_rolls_output(batch):
   c = models.tiny()
   c.coarse.coords = False
   net = coordnet.CoordNet(**c.coarse, rngs=nnx.Rngs(1))
-  net.head.kernel[...] = net.head.kernel[...] * 300.0          # a non-flat output
+  net.head.kernel[...] = net.head.kernel[...] * 300.0  # a non-flat output
   net = nnx.view(net, use_running_average=True)
   fwd = nnx.jit(lambda m, *x: m(*x))
   a, b = np.asarray(fwd(net, images)), np.asarray(fwd(net, jnp.roll(images, 32, axis=2)))
@@ -239,8 +256,9 @@ def tiny_loss_and_grad():
   model = panodepth.PanoDepth.from_config(models.tiny(), rngs=nnx.Rngs(0))
 
   def loss_fn(m, images, gt, valid, weights):
-    return losses.total_loss(m(images), gt, valid, coarse_weight=weights[0],
-                             stereo_weight=weights[1])[0]
+    return losses.total_loss(
+      m(images), gt, valid, coarse_weight=weights[0], stereo_weight=weights[1]
+    )[0]
 
   return model, nnx.jit(nnx.value_and_grad(loss_fn))
 
@@ -248,7 +266,7 @@ def tiny_loss_and_grad():
 def test_stereo_loss_gradient_reaches_coarse_through_dibr(batch, tiny_loss_and_grad):
   images, gt = batch
   model, loss_and_grad = tiny_loss_and_grad
-  _, grads = loss_and_grad(model, images, gt, gt > 0, jnp.array([0.0, 1.0]))   # stereo only
+  _, grads = loss_and_grad(model, images, gt, gt > 0, jnp.array([0.0, 1.0]))  # stereo only
   g = jax.tree.leaves(nnx.state(grads.coarse, nnx.Param))
   total = sum(float(jnp.sum(jnp.abs(x))) for x in g)
   assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
@@ -259,14 +277,16 @@ def test_dibr_of_coarse_depth_is_differentiable_in_depth():
   rng = np.random.default_rng(0)
   im = jnp.asarray(rng.uniform(size=(16, 32, 3)), jnp.float32)
   d = jnp.asarray(rng.uniform(1, 3, (16, 32)), jnp.float32)
-  g = jax.jit(jax.grad(lambda dd: jnp.sum(dibr.render_view(im, dd, jnp.array([0, 0.2, 0.]))[0])))(d)
+  g = jax.jit(jax.grad(lambda dd: jnp.sum(dibr.render_view(im, dd, jnp.array([0, 0.2, 0.0]))[0])))(
+    d
+  )
   assert float(jnp.abs(g).sum()) > 0
 
 
 def test_loss_is_finite_with_holes_and_invalid_depth(batch, tiny_loss_and_grad):
   images, gt = batch
-  gt = gt.at[:, :10].set(0.0).at[:, -5:].set(20.0)       # invalid (0) and out-of-range depth
-  images = images.at[:, 20:30, 40:60].set(0.0)           # and black holes in the image
+  gt = gt.at[:, :10].set(0.0).at[:, -5:].set(20.0)  # invalid (0) and out-of-range depth
+  images = images.at[:, 20:30, 40:60].set(0.0)  # and black holes in the image
   model, loss_and_grad = tiny_loss_and_grad
   valid = metrics.valid_depth(gt, 0.2, 8.0)
   loss, grads = loss_and_grad(model, images, gt, valid, jnp.array([1.0, 0.02]))

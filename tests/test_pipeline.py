@@ -11,13 +11,15 @@ from tests import reference as ref
 
 @pytest.fixture(scope="module")
 def source():
-  return synthetic.SyntheticScenes(seed=1, height=16, width=32, length=6,
-                                   translations=[(0, 0.24, 0), (0, -0.24, 0)])
+  return synthetic.SyntheticScenes(
+    seed=1, height=16, width=32, length=6, translations=[(0, 0.24, 0), (0, -0.24, 0)]
+  )
 
 
 def batches(source, seed, n=3, augment=None):
-  it = pipeline.to_iterator(pipeline.train_dataset(source, batch_size=2, seed=seed,
-                                                   augment=augment))
+  it = pipeline.to_iterator(
+    pipeline.train_dataset(source, batch_size=2, seed=seed, augment=augment)
+  )
   return [next(it) for _ in range(n)]
 
 
@@ -35,14 +37,13 @@ def test_training_images_cross_as_uint8_rounded(source):
   assert batch["rgb"].dtype == np.uint8 and batch["views"].dtype == np.uint8
   assert batch["depth"].dtype == np.float32
   for i in range(len(batch["rgb"])):
-    j = next(j for j in range(len(source))
-             if np.array_equal(source[j]["depth"], batch["depth"][i]))
+    j = next(j for j in range(len(source)) if np.array_equal(source[j]["depth"], batch["depth"][i]))
     np.testing.assert_array_equal(batch["rgb"][i], np.round(255 * source[j]["rgb"]))
     np.testing.assert_array_equal(batch["views"][i], np.round(255 * source[j]["views"]))
   decoded = np.arange(256, dtype=np.uint8).reshape(1, 16, 16, 1)[..., [0, 0, 0]]
-  as_read = decoded.astype(np.float32) / 255          # as the readers give an 8-bit file
+  as_read = decoded.astype(np.float32) / 255  # as the readers give an 8-bit file
   np.testing.assert_array_equal(pipeline.to_wire({"rgb": as_read})["rgb"], decoded)
-  as_read[0, 3, 4, 1] = np.nan                          # not a black pixel: an error
+  as_read[0, 3, 4, 1] = np.nan  # not a black pixel: an error
   with pytest.raises(ValueError, match="rgb has 1 non-finite values"):
     pipeline.to_wire({"rgb": as_read})
 
@@ -64,10 +65,9 @@ def test_the_iterator_reads_a_bounded_number_of_batches_ahead():
 
   for prefetch in (1, 2):
     src = Counting()
-    it = pipeline.to_iterator(pipeline.train_dataset(src, batch_size=2, seed=0),
-                              prefetch=prefetch)
+    it = pipeline.to_iterator(pipeline.train_dataset(src, batch_size=2, seed=0), prefetch=prefetch)
     next(it)
-    time.sleep(0.5)                            # a slow step: the threads could read on
+    time.sleep(0.5)  # a slow step: the threads could read on
     assert src.reads <= 2 * (1 + prefetch + 1), (prefetch, src.reads)
     assert next(it)["depth"].shape == (2, 4, 8)
   with pytest.raises(ValueError, match="prefetch: need >= 1"):
@@ -97,15 +97,21 @@ def test_augmentation_is_consistent_with_the_renderer(source):
   # Recover the applied roll k (and flip) by matching depth, then check every array agrees.
   d = ex["depth"]
   for flip in (False, True):
-    base = {k: (v[:, ::-1] if flip and k in ("rgb", "depth", "mask") else
-                v[:, :, ::-1] if flip and k in ("views", "view_depths") else v)
-            for k, v in ex.items()}
+    base = {
+      k: (
+        v[:, ::-1]
+        if flip and k in ("rgb", "depth", "mask")
+        else v[:, :, ::-1]
+        if flip and k in ("views", "view_depths")
+        else v
+      )
+      for k, v in ex.items()
+    }
     for k in range(32):
       if np.array_equal(np.roll(base["depth"], k, axis=1), out["depth"]):
         np.testing.assert_array_equal(np.roll(base["rgb"], k, axis=1), out["rgb"])
         np.testing.assert_array_equal(np.roll(base["views"], k, axis=2), out["views"])
-        np.testing.assert_array_equal(np.roll(base["view_depths"], k, axis=2),
-                                      out["view_depths"])
+        np.testing.assert_array_equal(np.roll(base["view_depths"], k, axis=2), out["view_depths"])
         np.testing.assert_array_equal(out["translations"], ex["translations"])
         return
   del d
@@ -124,19 +130,20 @@ def test_flip_is_a_mirror_of_the_scene():
 def test_colour_jitter_is_shared_by_views_and_bounded(source):
   ex = source[1]
   ex["views"] = np.repeat(ex["rgb"][None], 2, axis=0)
-  out = pipeline.Augment(roll=False, flip=False, brightness=0.3, contrast=0.3, saturation=0.3,
-                         gamma=0.3)(ex, np.random.default_rng(0))
+  out = pipeline.Augment(
+    roll=False, flip=False, brightness=0.3, contrast=0.3, saturation=0.3, gamma=0.3
+  )(ex, np.random.default_rng(0))
   np.testing.assert_array_equal(out["views"][0], out["rgb"])
   assert out["rgb"].min() >= 0 and out["rgb"].max() <= 1 and out["rgb"].dtype == np.float32
   assert not np.array_equal(out["rgb"], ex["rgb"])
 
 
 def test_horizontal_rigs_are_not_rolled():
-  ds = synthetic.SyntheticScenes(seed=1, height=16, width=32, length=2,
-                                 translations=[(0.24, 0, 0)])
+  ds = synthetic.SyntheticScenes(seed=1, height=16, width=32, length=2, translations=[(0.24, 0, 0)])
   ex = ds[0]
   out = pipeline.Augment(brightness=0, contrast=0, saturation=0, gamma=0)(
-      ex, np.random.default_rng(0))
+    ex, np.random.default_rng(0)
+  )
   np.testing.assert_array_equal(out["depth"], ex["depth"])
 
 
@@ -164,8 +171,11 @@ def test_eval_dataset_takes_the_first_max_images_in_order(source):
 def test_a_killed_worker_is_a_clear_error_not_a_hang(source):
   it = pipeline.to_iterator(pipeline.train_dataset(source, batch_size=2, seed=0), num_workers=2)
   next(it)
-  workers = [pid for pid in map(int, filter(str.isdigit, os.listdir("/proc")))
-             if _parent(pid) == os.getpid() and b"spawn_main" in _cmdline(pid)]
+  workers = [
+    pid
+    for pid in map(int, filter(str.isdigit, os.listdir("/proc")))
+    if _parent(pid) == os.getpid() and b"spawn_main" in _cmdline(pid)
+  ]
   assert len(workers) == 2
   os.kill(workers[0], signal.SIGKILL)
   t0 = time.monotonic()
@@ -203,9 +213,9 @@ def test_views_from_dibr_are_dibr_renders_of_the_ground_truth_depth():
   c.views_from = "dibr"
   ex = sources.make_source(c, "train")[1]
   want, _ = dibr.render_views(exact["rgb"], exact["depth"], np.float32([[0.0, 0.24, 0.0]]))
-  np.testing.assert_allclose(ex["views"], want, atol=1e-4)     # jitted there, eager here
+  np.testing.assert_allclose(ex["views"], want, atol=1e-4)  # jitted there, eager here
   np.testing.assert_array_equal(ex["rgb"], exact["rgb"])
-  assert not np.allclose(ex["views"], exact["views"])       # holes and splats, not a render
+  assert not np.allclose(ex["views"], exact["views"])  # holes and splats, not a render
   c.views_from = "exact"
   with pytest.raises(ValueError, match="data.views_from"):
     sources.make_source(c, "train")

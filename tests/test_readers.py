@@ -33,7 +33,7 @@ def make_3d60(root, n=2, views=("Left_Down", "Up", "Right"), size=(16, 32)):
     for v in views:
       rgb = _rgb(h, w).astype(np.float32)
       depth = RNG.uniform(0.5, 8, (h, w)).astype(np.float32)
-      depth[0, :3] = np.inf                                    # invalid values in the file
+      depth[0, :3] = np.inf  # invalid values in the file
       io.write_image(f"{prefix}_color_0_{v}_0.0.png", rgb)
       io.write_exr_depth(f"{prefix}_depth_0_{v}_0.0.exr", depth)
       truth[(i, v)] = (rgb, depth)
@@ -46,8 +46,9 @@ def test_exr_round_trip(tmp_path):
   np.testing.assert_array_equal(io.read_exr_depth(tmp_path / "d.exr"), d)
 
 
-@pytest.mark.parametrize("shape,size", [((8, 16), (16, 32)), ((10, 20, 3), (27, 54)),
-                                        ((12, 24, 2), (13, 26))])
+@pytest.mark.parametrize(
+  "shape,size", [((8, 16), (16, 32)), ((10, 20, 3), (27, 54)), ((12, 24, 2), (13, 26))]
+)
 def test_enlarging_wraps_around_the_seam(shape, size):
   x = RNG.uniform(size=shape).astype(np.float32)
   h, w = size
@@ -55,15 +56,16 @@ def test_enlarging_wraps_around_the_seam(shape, size):
   # Reference: OpenCV's bilinear resize of three copies side by side, the middle third; the
   # edge handling of OpenCV is then never reached for it.
   tiled = cv2.resize(np.concatenate([x, x, x], axis=1), (3 * w, h), interpolation=cv2.INTER_LINEAR)
-  np.testing.assert_allclose(out, tiled.reshape((h, 3 * w) + shape[2:])[:, w:2 * w], atol=1e-5)
+  np.testing.assert_allclose(out, tiled.reshape((h, 3 * w) + shape[2:])[:, w : 2 * w], atol=1e-5)
   plain = cv2.resize(x, (w, h), interpolation=cv2.INTER_LINEAR).reshape(out.shape)
-  np.testing.assert_allclose(out[:, 2:-2], plain[:, 2:-2], atol=1e-5)   # same away from it
-  assert np.abs(out[:, 0] - plain[:, 0]).max() > 1e-3                  # OpenCV repeats the edge
+  np.testing.assert_allclose(out[:, 2:-2], plain[:, 2:-2], atol=1e-5)  # same away from it
+  assert np.abs(out[:, 0] - plain[:, 0]).max() > 1e-3  # OpenCV repeats the edge
   # A yaw of one source column is a yaw of w / W output columns.
   if w % shape[1] == 0:
     k = w // shape[1]
-    np.testing.assert_allclose(io.resize(np.roll(x, 1, axis=1), h, w), np.roll(out, k, axis=1),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+      io.resize(np.roll(x, 1, axis=1), h, w), np.roll(out, k, axis=1), atol=1e-6
+    )
   src = (x * 255).astype(np.uint8)
   u8 = io.resize(src, h, w)
   assert u8.dtype == np.uint8
@@ -75,8 +77,9 @@ def test_3d60_reads_views_rotations_and_masks(tmp_path):
   split = tmp_path / "train.txt"
   # Two columns (rgb depth), a './' prefix, and a rotated entry.
   split.write_text(
-      "./Matterport3D/scene0_color_0_Left_Down_0.0.png ./Matterport3D/scene0_depth_0_Left_Down_0.0.exr\n"
-      "Matterport3D/scene1_color_0_Left_Down_90.0.png Matterport3D/scene1_depth_0_Left_Down_90.0.exr\n")
+    "./Matterport3D/scene0_color_0_Left_Down_0.0.png ./Matterport3D/scene0_depth_0_Left_Down_0.0.exr\n"
+    "Matterport3D/scene1_color_0_Left_Down_90.0.png Matterport3D/scene1_depth_0_Left_Down_90.0.exr\n"
+  )
   ds = threed60.ThreeD60(tmp_path, split, height=16, views=("Up",))
   assert len(ds) == 2
   ex = ds[0]
@@ -88,15 +91,18 @@ def test_3d60_reads_views_rotations_and_masks(tmp_path):
   np.testing.assert_allclose(ex["views"][0], truth[(0, "Up")][0], atol=1e-6)
   np.testing.assert_allclose(ex["translations"], [[0, 0.26, 0]], rtol=1e-6)
   rolled = ds[1]
-  np.testing.assert_allclose(rolled["rgb"], np.roll(truth[(1, "Left_Down")][0], 8, axis=1),
-                             atol=1e-6)
+  np.testing.assert_allclose(
+    rolled["rgb"], np.roll(truth[(1, "Left_Down")][0], 8, axis=1), atol=1e-6
+  )
 
 
 def test_3d60_errors_name_the_problem(tmp_path):
   make_3d60(tmp_path, n=1, views=("Left_Down",))
   split = tmp_path / "s.txt"
-  split.write_text("Matterport3D/scene0_color_0_Left_Down_0.0.png\n"
-                   "Matterport3D/missing_color_0_Left_Down_0.0.png\n")
+  split.write_text(
+    "Matterport3D/scene0_color_0_Left_Down_0.0.png\n"
+    "Matterport3D/missing_color_0_Left_Down_0.0.png\n"
+  )
   with pytest.raises(readers.DataError, match="missing.*missing_color_0_Left_Down"):
     threed60.ThreeD60(tmp_path, split, height=16)
   split.write_text("Matterport3D/scene0_rgb.png\n")
@@ -117,17 +123,21 @@ def _depth(fill):
   def write(path):
     d = io.read_exr_depth(path)
     io.write_exr_depth(path, fill(d))
+
   return write
 
 
-FAULTS = {   # fault -> (how it is made on scene1's files, what the error says)
-    "not an image": ("color", lambda p: p.write_bytes(b"not a png"), "cannot decode image"),
-    "truncated PNG": ("color", _truncate, "cannot decode image"),
-    "truncated EXR": ("depth", _truncate, "cannot decode"),
-    "depth of another size": ("depth", _depth(lambda d: np.ones((8, 16), np.float32)),
-                              "depth map is 8x16, the image 16x32"),
-    "negative depth": ("depth", _depth(lambda d: np.where(d > 4, -d, d)), "negative depth"),
-    "all-NaN depth": ("depth", _depth(lambda d: np.full_like(d, np.nan)), "no valid depth"),
+FAULTS = {  # fault -> (how it is made on scene1's files, what the error says)
+  "not an image": ("color", lambda p: p.write_bytes(b"not a png"), "cannot decode image"),
+  "truncated PNG": ("color", _truncate, "cannot decode image"),
+  "truncated EXR": ("depth", _truncate, "cannot decode"),
+  "depth of another size": (
+    "depth",
+    _depth(lambda d: np.ones((8, 16), np.float32)),
+    "depth map is 8x16, the image 16x32",
+  ),
+  "negative depth": ("depth", _depth(lambda d: np.where(d > 4, -d, d)), "negative depth"),
+  "all-NaN depth": ("depth", _depth(lambda d: np.full_like(d, np.nan)), "no valid depth"),
 }
 
 
@@ -145,14 +155,15 @@ def test_a_bad_file_raises_with_its_path_or_is_skipped_and_counted(tmp_path, fau
   ds = threed60.ThreeD60(tmp_path, split, height=16, on_error="skip")
   ex = ds[1]
   assert ds.skipped == 1
-  np.testing.assert_array_equal(ex["rgb"], ds[2]["rgb"])        # the next entry instead
+  np.testing.assert_array_equal(ex["rgb"], ds[2]["rgb"])  # the next entry instead
 
 
 def test_a_missing_file_is_named_with_its_split_list_line_or_dropped_and_counted(tmp_path):
   make_3d60(tmp_path, n=3, views=("Left_Down",))
   split = tmp_path / "s.txt"
-  split.write_text("# scenes\n" + "".join(f"Matterport3D/scene{i}_color_0_Left_Down_0.0.png\n"
-                                         for i in range(3)))
+  split.write_text(
+    "# scenes\n" + "".join(f"Matterport3D/scene{i}_color_0_Left_Down_0.0.png\n" for i in range(3))
+  )
   (tmp_path / "Matterport3D" / "scene1_depth_0_Left_Down_0.0.exr").unlink()
   with pytest.raises(readers.DataError, match=r"1 of 6 files are missing.*scene1_depth.*s\.txt:3"):
     threed60.ThreeD60(tmp_path, split, height=16)
@@ -174,7 +185,7 @@ def make_stanford(root, areas=("area_1", "area_5a"), size=(16, 32), per_area=1):
       name = f"camera_{a}_office_{k:02d}_frame_equirectangular_domain"
       rgb = _rgb(h, w)
       raw = RNG.integers(100, 4000, (h, w)).astype(np.uint16)
-      raw[:2] = 65535                                  # blank top rows: invalid
+      raw[:2] = 65535  # blank top rows: invalid
       io.write_image(root / a / "pano" / "rgb" / f"{name}_rgb.png", rgb)
       io.write_depth_png(root / a / "pano" / "depth" / f"{name}_depth.png", raw, scale=1.0)
       truth[a] = truth.get(a, ()) + ((rgb, raw),)
@@ -182,8 +193,9 @@ def make_stanford(root, areas=("area_1", "area_5a"), size=(16, 32), per_area=1):
 
 
 def test_stanford_units_invalid_and_nearest_resize(tmp_path):
-  truth = make_stanford(tmp_path, areas=("area_1", "area_2", "area_3", "area_4", "area_6",
-                                          "area_5a", "area_5b"))
+  truth = make_stanford(
+    tmp_path, areas=("area_1", "area_2", "area_3", "area_4", "area_6", "area_5a", "area_5b")
+  )
   ds = stanford2d3d.Stanford2D3D(tmp_path, "test", height=16)
   assert len(ds) == 2
   ex = ds[0]
@@ -201,23 +213,35 @@ def test_stanford_units_invalid_and_nearest_resize(tmp_path):
 
 def test_stanford_validation_is_held_out_of_the_training_areas(tmp_path):
   # It was the test areas (5a + 5b), so the "best" checkpoint was chosen on the test split.
-  make_stanford(tmp_path, areas=(*stanford2d3d.TRAIN_AREAS, "area_5a", "area_5b"), size=(8, 16),
-                per_area=12)
-  split = {s: stanford2d3d.Stanford2D3D(tmp_path, s, height=8).entries
-           for s in ("train", "val", "test")}
+  make_stanford(
+    tmp_path, areas=(*stanford2d3d.TRAIN_AREAS, "area_5a", "area_5b"), size=(8, 16), per_area=12
+  )
+  split = {
+    s: stanford2d3d.Stanford2D3D(tmp_path, s, height=8).entries for s in ("train", "val", "test")
+  }
   names = {s: {pathlib.Path(rgb).name for rgb, _ in e} for s, e in split.items()}
   assert len(names["val"]) == 5 and len(names["train"]) == 5 * 11 and len(names["test"]) == 24
-  assert all("office_09" in n for n in names["val"])            # the 10th of each area
+  assert all("office_09" in n for n in names["val"])  # the 10th of each area
   assert not names["val"] & names["train"] and not names["val"] & names["test"]
   assert all("area_5" not in n for n in names["val"] | names["train"])
 
 
 def test_a_validation_list_that_is_the_test_list_is_refused(tmp_path):
   import ml_collections
+
   (tmp_path / "list.txt").write_text("x\n")
-  cfg = ml_collections.ConfigDict(dict(name="3d60", root=str(tmp_path), train_list="list.txt",
-                                       val_list="list.txt", test_list=str(tmp_path / "list.txt"),
-                                       height=16, extra_views=(), on_error="raise"))
+  cfg = ml_collections.ConfigDict(
+    dict(
+      name="3d60",
+      root=str(tmp_path),
+      train_list="list.txt",
+      val_list="list.txt",
+      test_list=str(tmp_path / "list.txt"),
+      height=16,
+      extra_views=(),
+      on_error="raise",
+    )
+  )
   with pytest.raises(ValueError, match="data.val_list: the same file as data.test_list"):
     sources.make_source(cfg, "val")
   assert "the list list.txt" in sources.describe_validation(cfg)
@@ -247,8 +271,19 @@ def test_matterport_unifuse_layout(tmp_path):
 
 def test_synthetic_splits_never_overlap():
   import ml_collections
-  cfg = ml_collections.ConfigDict(dict(name="synthetic", seed=0, height=16, num_train=5,
-                                       num_val=3, num_test=2, views=(), with_views=False))
+
+  cfg = ml_collections.ConfigDict(
+    dict(
+      name="synthetic",
+      seed=0,
+      height=16,
+      num_train=5,
+      num_val=3,
+      num_test=2,
+      views=(),
+      with_views=False,
+    )
+  )
   spans = {s: sources.make_source(cfg, s) for s in ("train", "val", "test")}
   ranges = [set(range(d.start, d.start + len(d))) for d in spans.values()]
   assert not (ranges[0] & ranges[1]) and not (ranges[0] & ranges[2]) and not (ranges[1] & ranges[2])
@@ -260,11 +295,22 @@ def test_synthetic_splits_never_overlap():
 def test_a_real_dataset_without_its_paths_names_the_missing_field(tmp_path):
   # It was "split list not found: ." (the empty default read as the current folder).
   import ml_collections
-  cfg = ml_collections.ConfigDict(dict(name="3d60", root="", train_list="", val_list="",
-                                       test_list="", height=16, extra_views=(), on_error="raise"))
+
+  cfg = ml_collections.ConfigDict(
+    dict(
+      name="3d60",
+      root="",
+      train_list="",
+      val_list="",
+      test_list="",
+      height=16,
+      extra_views=(),
+      on_error="raise",
+    )
+  )
   with pytest.raises(ValueError, match=r"data.val_list: not set, .*--config.data.val_list="):
     sources.make_source(cfg, "val")
-  cfg.name = "stanford2d3d"              # its folders give the split: it needs a root
+  cfg.name = "stanford2d3d"  # its folders give the split: it needs a root
   with pytest.raises(ValueError, match="data.root: not set"):
     sources.make_source(cfg, "train")
   cfg.root = str(tmp_path)
@@ -272,17 +318,18 @@ def test_a_real_dataset_without_its_paths_names_the_missing_field(tmp_path):
     sources.make_source(cfg, "train")
 
 
-def test_the_cache_serves_the_decoded_arrays_and_rereads_a_changed_file(tmp_path, monkeypatch,
-                                                                        caplog):
+def test_the_cache_serves_the_decoded_arrays_and_rereads_a_changed_file(
+  tmp_path, monkeypatch, caplog
+):
   make_stanford(tmp_path / "data", areas=("area_5a", "area_5b"), size=(32, 64), per_area=2)
   plain = stanford2d3d.Stanford2D3D(tmp_path / "data", "test", height=16)
   cache = tmp_path / "cache"
   first = stanford2d3d.Stanford2D3D(tmp_path / "data", "test", height=16, cache_dir=cache)
   decoded = [first[i] for i in range(4)]
   files = sorted(cache.glob("*.npz"))
-  assert len(files) == 4 and not list(cache.glob(".*"))    # whole files, no temporary ones
+  assert len(files) == 4 and not list(cache.glob(".*"))  # whole files, no temporary ones
   expect = [plain[i] for i in range(4)]
-  with monkeypatch.context() as m:                         # a new reader reads the cache alone
+  with monkeypatch.context() as m:  # a new reader reads the cache alone
     m.setattr(io, "read_image", lambda *a, **k: pytest.fail("decoded instead of cached"))
     again = stanford2d3d.Stanford2D3D(tmp_path / "data", "test", height=16, cache_dir=cache)
     for i in range(4):
@@ -315,10 +362,10 @@ def test_an_unwritable_cache_is_logged_and_the_example_served(tmp_path, monkeypa
 
   def full(*a, **k):
     raise OSError(28, "No space left on device")
+
   monkeypatch.setattr(np, "savez", full)
   with caplog.at_level("WARNING", logger="panojax.data"):
-    ds = stanford2d3d.Stanford2D3D(tmp_path / "data", "test", height=16,
-                                   cache_dir=tmp_path / "c")
+    ds = stanford2d3d.Stanford2D3D(tmp_path / "data", "test", height=16, cache_dir=tmp_path / "c")
     assert ds[0]["rgb"].shape == (16, 32, 3)
   assert "cannot write the cache file" in caplog.text and "No space left" in caplog.text
   assert not list((tmp_path / "c").iterdir())
@@ -327,8 +374,16 @@ def test_an_unwritable_cache_is_logged_and_the_example_served(tmp_path, monkeypa
 def test_the_config_names_the_cache(tmp_path):
   make_stanford(tmp_path, areas=("area_5a", "area_5b"))
   import ml_collections
-  cfg = ml_collections.ConfigDict(dict(name="stanford2d3d", root=str(tmp_path), height=16,
-                                       on_error="raise", cache_dir=str(tmp_path / "c")))
+
+  cfg = ml_collections.ConfigDict(
+    dict(
+      name="stanford2d3d",
+      root=str(tmp_path),
+      height=16,
+      on_error="raise",
+      cache_dir=str(tmp_path / "c"),
+    )
+  )
   sources.make_source(cfg, "test")[0]
   assert len(list((tmp_path / "c").glob("Stanford2D3D-*.npz"))) == 1
   (tmp_path / "a_file").write_text("")

@@ -21,23 +21,26 @@ from panojax import io
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 COMMANDS = {
-    'pip install -e ".[test]"': None,                   # .ci/run
-    "python bin/train.py": [],                          # the main job, as it is
-    "python -m pytest -q": None,                        # .ci/run
-    "python bin/train.py --config configs/tiny.py --workdir /tmp/tiny": [],
-    "python bin/train.py --config configs/quickstart.py:coarse_only --workdir runs/qs_coarse":
-        ["--config.train.num_steps=20"],
-    "python bin/train.py --workdir runs/lr --config.optim.lr_stereo=5e-4":
-        ["--config.train.num_steps=6", "--config.train.coarse_only_steps=4"],
-    "python bin/train.py --workdir runs/two_stage --config.train.init_from=runs/qs_coarse "
-    "--config.train.coarse_only_steps=0": ["--config.train.num_steps=2"],
-    "python bin/evaluate.py runs/quickstart --split test --baseline constant --lat-weighted": [],
-    "python bin/predict.py my_panos/ --checkpoint runs/quickstart --out depth_out "
-    "--formats npy png16 exr color ply views panel": [],
-    "python bin/render.py pano.png --checkpoint runs/quickstart --translation 0 0.1 0 "
-    "--out up.png": [],
-    "python bin/demo.py --out demo.png": [],
-    "python bin/bench.py --suite foundation": [],
+  'pip install -e ".[test]"': None,  # .ci/run
+  "python bin/train.py": [],  # the main job, as it is
+  "python -m pytest -q": None,  # .ci/run
+  "python bin/train.py --config configs/tiny.py --workdir /tmp/tiny": [],
+  "python bin/train.py --config configs/quickstart.py:coarse_only --workdir runs/qs_coarse": [
+    "--config.train.num_steps=20"
+  ],
+  "python bin/train.py --workdir runs/lr --config.optim.lr_stereo=5e-4": [
+    "--config.train.num_steps=6",
+    "--config.train.coarse_only_steps=4",
+  ],
+  "python bin/train.py --workdir runs/two_stage --config.train.init_from=runs/qs_coarse "
+  "--config.train.coarse_only_steps=0": ["--config.train.num_steps=2"],
+  "python bin/evaluate.py runs/quickstart --split test --baseline constant --lat-weighted": [],
+  "python bin/predict.py my_panos/ --checkpoint runs/quickstart --out depth_out "
+  "--formats npy png16 exr color ply views panel": [],
+  "python bin/render.py pano.png --checkpoint runs/quickstart --translation 0 0.1 0 "
+  "--out up.png": [],
+  "python bin/demo.py --out demo.png": [],
+  "python bin/bench.py --suite foundation": [],
 }
 
 
@@ -99,7 +102,7 @@ def test_every_readme_command_does_what_it_says(tmp_path):
     assert (repo / "runs" / run / "summary.md").is_file(), run
   assert "init_from:" in outputs[next(c for c in COMMANDS if "init_from" in c)]
   assert list((repo / "runs" / "quickstart").glob("eval_test*.json"))
-  for stem in ("a/x", "b/x"):                      # the input tree, mirrored
+  for stem in ("a/x", "b/x"):  # the input tree, mirrored
     assert (repo / "depth_out" / f"{stem}_depth.npy").is_file(), stem
   assert (repo / "up.png").is_file() and (repo / "demo.png").is_file()
   assert (repo / "bench.json").is_file() and "| " in (repo / "bench.md").read_text()

@@ -52,11 +52,13 @@ def small_stereo_config(warp):
 def make_scenes():
   c = get_config("stereo")
   n = NUM_TRAIN + NUM_HELD_OUT
-  ds = synthetic.SyntheticScenes(seed=11, height=64, width=128, length=n,
-                                 translations=np.asarray(c.model.views))
+  ds = synthetic.SyntheticScenes(
+    seed=11, height=64, width=128, length=n, translations=np.asarray(c.model.views)
+  )
   exs = [ds[i] for i in range(n)]
-  stack = lambda idx: {k: jnp.asarray(np.stack([exs[i][k] for i in idx]))
-                       for k in evaluation.MODEL_INPUTS}
+  stack = lambda idx: {
+    k: jnp.asarray(np.stack([exs[i][k] for i in idx])) for k in evaluation.MODEL_INPUTS
+  }
   return [stack([i, i + 1]) for i in range(0, NUM_TRAIN, 2)], stack(range(NUM_TRAIN, n))
 
 
@@ -76,20 +78,28 @@ def train_and_eval(scenes, warp, seed):
 def held_out_abs_rel():
   """{warp: [held-out AbsRel per seed]} of the three warps."""
   scenes = make_scenes()
-  return {w: [train_and_eval(scenes, w, seed) for seed in SEEDS]
-          for w in ("exact", "linear", "disparity")}
+  return {
+    w: [train_and_eval(scenes, w, seed) for seed in SEEDS] for w in ("exact", "linear", "disparity")
+  }
 
 
 @pytest.mark.slow
 def test_spherical_warp_beats_disparity_sampling():
   env = dict(os.environ)
   env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
-  child = subprocess.run([sys.executable, "-m", "tests.test_stereo_training"], env=env,
-                         capture_output=True, text=True, timeout=3000)
+  child = subprocess.run(
+    [sys.executable, "-m", "tests.test_stereo_training"],
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=3000,
+  )
   assert child.returncode == 0, child.stderr[-3000:]
   per_seed = json.loads(child.stdout.strip().splitlines()[-1])
-  print(f"\nheld-out AbsRel after {STEPS} steps, seeds {SEEDS}:",
-        {k: [round(v, 4) for v in vs] for k, vs in per_seed.items()})
+  print(
+    f"\nheld-out AbsRel after {STEPS} steps, seeds {SEEDS}:",
+    {k: [round(v, 4) for v in vs] for k, vs in per_seed.items()},
+  )
   results = {w: float(np.mean(vs)) for w, vs in per_seed.items()}
   for w in ("exact", "linear"):
     assert results[w] < 0.9 * results["disparity"], per_seed

@@ -31,6 +31,7 @@ def warp(source, depth, baseline, mode):
 
 # --- planes -------------------------------------------------------------------------------------
 
+
 @hypothesis.given(d_min=st.floats(0.1, 1.0), ratio=st.floats(1.5, 100.0), num=st.integers(2, 96))
 def test_inverse_planes_are_eq1(d_min, ratio, num):
   d_max = d_min * ratio
@@ -93,27 +94,33 @@ def test_cascade_windows_contain_narrow_and_stay_in_range(seed):
 
 # --- warps against the reference ----------------------------------------------------------------
 
+
 @pytest.mark.parametrize("b", [0.24, -0.3])
 def test_linear_warp_matches_reference(b):
   depth = RNG.uniform(0.5, 6, (3, H, W)).astype(np.float32)
   rows = ref.warp_rows_linear(H, W, depth, b)
   cols = np.broadcast_to(np.arange(W), rows.shape)
-  np.testing.assert_allclose(warp(SOURCE, depth, b, "linear"),
-                             ref.bilinear(SOURCE, rows, cols), atol=1e-4)
+  np.testing.assert_allclose(
+    warp(SOURCE, depth, b, "linear"), ref.bilinear(SOURCE, rows, cols), atol=1e-4
+  )
   shift = b / depth * H / np.pi
-  np.testing.assert_allclose(warp(SOURCE, depth, b, "disparity"),
-                             ref.bilinear(SOURCE, np.arange(H)[:, None] + shift, cols), atol=1e-4)
+  np.testing.assert_allclose(
+    warp(SOURCE, depth, b, "disparity"),
+    ref.bilinear(SOURCE, np.arange(H)[:, None] + shift, cols),
+    atol=1e-4,
+  )
 
 
-@pytest.mark.parametrize("t", [(0.0, 0.4, 0.0), (0.0, -0.24, 0.0), (0.3, 0.0, 0.0),
-                               (0.1, 0.2, -0.25)])
+@pytest.mark.parametrize(
+  "t", [(0.0, 0.4, 0.0), (0.0, -0.24, 0.0), (0.3, 0.0, 0.0), (0.1, 0.2, -0.25)]
+)
 def test_exact_warp_matches_reference(t):
   depth = RNG.uniform(0.6, 6, (2, H, W)).astype(np.float32)
   rows, cols = ref.warp_exact(H, W, depth, t)
   expect = ref.bilinear(SOURCE, rows, cols)
   out = warp(SOURCE, depth, np.float32(t), "exact")
   np.testing.assert_allclose(out, expect, atol=2e-4)
-  if t[0] == 0 and t[2] == 0:      # the scalar (vertical) form is the same warp
+  if t[0] == 0 and t[2] == 0:  # the scalar (vertical) form is the same warp
     np.testing.assert_allclose(warp(SOURCE, depth, np.float32(t[1]), "exact"), expect, atol=2e-4)
 
 
@@ -121,8 +128,9 @@ def test_zero_depth_means_no_shift():
   depth = np.zeros((H, W), np.float32)
   for mode in swl.WARP_MODES:
     np.testing.assert_allclose(warp(SOURCE, depth, 0.3, mode), SOURCE, atol=1e-6)
-  np.testing.assert_allclose(warp(SOURCE, depth, np.float32([0.2, 0.1, 0]), "exact"), SOURCE,
-                             atol=1e-6)
+  np.testing.assert_allclose(
+    warp(SOURCE, depth, np.float32([0.2, 0.1, 0]), "exact"), SOURCE, atol=1e-6
+  )
 
 
 def test_variance_cost_volume_matches_reference():
@@ -148,7 +156,7 @@ def test_regress_depth_matches_reference(num):
   p = np.exp(logits - logits.max(0)) / np.exp(logits - logits.max(0)).sum(0)
   expect = 1 / (p / planes[:, None, None]).sum(0)
   np.testing.assert_allclose(jax.jit(swl.regress_depth)(logits, planes), expect, rtol=1e-5)
-  for kernels in ("xla", "cpu"):       # a new function each: the policy is read when traced
+  for kernels in ("xla", "cpu"):  # a new function each: the policy is read when traced
     with ops.use(kernels):
       got = jax.jit(lambda lg, pl: swl.regress_depth(lg, pl))(logits, planes)
     np.testing.assert_allclose(got, expect, rtol=1e-5)
@@ -156,15 +164,21 @@ def test_regress_depth_matches_reference(num):
   np.testing.assert_allclose(jax.jit(swl.peak_probability)(logits), p.max(0), rtol=1e-5)
   # Per-pixel planes (level 2's windows).
   pix = planes[:, None, None] * RNG.uniform(0.8, 1.2, (1, H, W)).astype(np.float32)
-  np.testing.assert_allclose(jax.jit(swl.regress_depth)(logits, pix),
-                             1 / (p / pix).sum(0), rtol=1e-5)
+  np.testing.assert_allclose(
+    jax.jit(swl.regress_depth)(logits, pix), 1 / (p / pix).sum(0), rtol=1e-5
+  )
   # A one-hot distribution returns that plane.
   onehot = np.full((num, H, W), -1e4, np.float32)
   onehot[3] = 0
   np.testing.assert_allclose(swl.regress_depth(onehot, planes), planes[3], rtol=1e-5)
   with jax.enable_x64(True):
-    check_grads(lambda lg: swl.regress_depth(lg, planes), (logits[:, :4, :6].astype(np.float64),),
-                order=1, modes=["rev"], eps=1e-4)
+    check_grads(
+      lambda lg: swl.regress_depth(lg, planes),
+      (logits[:, :4, :6].astype(np.float64),),
+      order=1,
+      modes=["rev"],
+      eps=1e-4,
+    )
 
 
 def test_bad_warp_input():
@@ -183,6 +197,7 @@ def test_bad_warp_input():
 
 
 # --- exact geometry against scenes rendered at two camera centres -------------------------------
+
 
 def _visible(scene, key, mode="exact"):
   """Reference pixels whose point is visible from the moved camera, away from depth edges."""

@@ -33,7 +33,9 @@ def final_params(workdir, config):
   return jax.tree.map(np.asarray, state), data
 
 
-@pytest.mark.parametrize("field,value,match", [
+@pytest.mark.parametrize(
+  "field,value,match",
+  [
     ("train.log_every", 0, "train.log_every: need an integer >= 1, got 0"),
     ("eval.every", 0, "eval.every: need an integer >= 1"),
     ("train.checkpoint_every", -5, "train.checkpoint_every: need an integer >= 1"),
@@ -41,9 +43,10 @@ def final_params(workdir, config):
     ("train.num_steps", -1, "train.num_steps: need an integer >= 0"),
     ("eval.max_batches", 0, "eval.max_batches: need an integer >= 1"),
     ("train.on_nonfinite", "skipp", "train.on_nonfinite: expected 'stop' or 'skip'"),
-    ("eval.d_max", 0.05, "need 0 <= d_min < d_max")])
-def test_bad_loop_settings_are_refused_before_anything_is_written(tmp_path, field, value,
-                                                                  match):
+    ("eval.d_max", 0.05, "need 0 <= d_min < d_max"),
+  ],
+)
+def test_bad_loop_settings_are_refused_before_anything_is_written(tmp_path, field, value, match):
   # A zero interval stopped the run with a ZeroDivisionError after its first step; a misspelt
   # on_nonfinite skipped non-finite steps instead of stopping.
   c = tiny()
@@ -55,15 +58,20 @@ def test_bad_loop_settings_are_refused_before_anything_is_written(tmp_path, fiel
   assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.parametrize("overrides,match", [
+@pytest.mark.parametrize(
+  "overrides,match",
+  [
     ({"model.mode": "bogus"}, "config.model: mode: expected one of"),
     ({"model.kernels": "gpu"}, "config.model: kernels: expected one of"),
     ({"data.height": "40"}, "data.height: the stereo network needs a multiple of 16, got 40"),
     ({"model.mode": "coarse", "data.height": "8"}, r"model.coarse.aspp_dilations: \(2, 4, 6\)"),
     ({"data.name": "nope"}, "data.name: unknown dataset 'nope'"),
-    ({"train.coarse_only_steps": "6"}, r"train.coarse_only_steps \(6\) >= train.num_steps \(6\)")])
-def test_bad_model_and_data_settings_are_refused_before_anything_is_written(tmp_path, overrides,
-                                                                            match):
+    ({"train.coarse_only_steps": "6"}, r"train.coarse_only_steps \(6\) >= train.num_steps \(6\)"),
+  ],
+)
+def test_bad_model_and_data_settings_are_refused_before_anything_is_written(
+  tmp_path, overrides, match
+):
   c = tiny()
   for name, text in overrides.items():
     configs.override(c, name, text)
@@ -78,8 +86,11 @@ def test_the_paper_model_at_32x64_is_refused_by_name(tmp_path):
   c.model = models.panodepth()
   c.data.views = c.model.views
   c.data.height = 32
-  with pytest.raises(ValueError, match=r"aspp_dilations: \(6, 12, 18\) need .* at least 18 "
-                                       r"pixels wide; data.height 32 gives 16"):
+  with pytest.raises(
+    ValueError,
+    match=r"aspp_dilations: \(6, 12, 18\) need .* at least 18 "
+    r"pixels wide; data.height 32 gives 16",
+  ):
     training.train(c, tmp_path / "run", progress=False)
   assert not (tmp_path / "run").exists()
 
@@ -103,7 +114,7 @@ def test_a_few_dozen_steps_lower_the_loss(tmp_path, dtype):
   c.optim.lr_coarse = 3e-3
   c.optim.lr_stereo = 2e-3
   c.train.log_every = 1
-  c.train.checkpoint_every = 30     # checkpoints are not what this test is about (1-2 s each)
+  c.train.checkpoint_every = 30  # checkpoints are not what this test is about (1-2 s each)
   c.eval.every = 30
   res = training.train(c, tmp_path / "run", progress=False)
   losses = [r["loss"] for r in res.history]
@@ -120,18 +131,19 @@ def test_a_few_dozen_steps_lower_the_loss(tmp_path, dtype):
 
 def test_a_full_disk_stops_the_run_and_resuming_continues_exactly(tmp_path, monkeypatch):
   c = tiny(4)
-  c.train.checkpoint_every = 2      # straight: 2 and 4; stopped: 2 (4 fails); resumed: 4
+  c.train.checkpoint_every = 2  # straight: 2 and 4; stopped: 2 (4 fails); resumed: 4
   c.eval.every = 4
   training.train(c, tmp_path / "straight", progress=False)
   with monkeypatch.context() as m:
     test_checkpoint.no_space(m, steps=(4,))
-    with pytest.raises(checkpoint.CheckpointError, match="No space left.*last complete "
-                       "checkpoint is step 2"):
+    with pytest.raises(
+      checkpoint.CheckpointError, match="No space left.*last complete checkpoint is step 2"
+    ):
       training.train(c, tmp_path / "stopped", progress=False)
   assert checkpoint.saved_steps(tmp_path / "stopped" / "checkpoints") == [2]
   stopped = tmp_path / "stopped"
   saved = (stopped / "config.json").read_text()
-  with open(stopped / "metrics.jsonl", "a") as f:     # as if killed after logging step 3
+  with open(stopped / "metrics.jsonl", "a") as f:  # as if killed after logging step 3
     f.write(json.dumps({"kind": "train", "step": 3, "loss": 999.0}) + "\n" + '{"kind": "tr')
   # Refused before anything is written: a fresh run over these checkpoints, another model.
   with pytest.raises(ValueError, match="resume=False, but .* holds checkpoints at steps \\[2\\]"):
@@ -141,14 +153,14 @@ def test_a_full_disk_stops_the_run_and_resuming_continues_exactly(tmp_path, monk
   with pytest.raises(ValueError, match="another model .*model.coarse.width"):
     training.train(other, stopped, progress=False)
   assert (stopped / "config.json").read_text() == saved
-  c.train.keep_latest = 3                                              # may change on resume
-  res = training.train(c, stopped, progress=False)                       # resumes at 2
+  c.train.keep_latest = 3  # may change on resume
+  res = training.train(c, stopped, progress=False)  # resumes at 2
   assert res.history[0]["step"] == 4
   assert json.loads((stopped / "config.json").read_text())["train"]["keep_latest"] == 3
   records = [json.loads(line) for line in (stopped / "metrics.jsonl").read_text().splitlines()]
-  assert 999.0 not in [r.get("loss") for r in records]               # the step-3 record dropped
+  assert 999.0 not in [r.get("loss") for r in records]  # the step-3 record dropped
   assert len({(r["kind"], r["step"]) for r in records}) == len(records)
-  c.train.num_steps = 3              # fewer steps than the checkpoints hold: refused
+  c.train.num_steps = 3  # fewer steps than the checkpoints hold: refused
   with pytest.raises(ValueError, match="train.num_steps: 3, but .* already holds step 4"):
     training.train(c, stopped, progress=False)
   c.train.num_steps = 4
@@ -165,32 +177,40 @@ def test_the_loop_reads_nothing_from_the_device_between_logs(tmp_path, monkeypat
   # CPU jax's transfer guard sees no transfers, so the reads are counted where arrays give up
   # their values.
   from jax._src import array
+
   c = tiny(6)
   c.train.log_every = c.train.checkpoint_every = c.eval.every = 3
   calls, reads = [0], []
   value, to_numpy = array.ArrayImpl._value, array.ArrayImpl.__array__
-  monkeypatch.setattr(array.ArrayImpl, "_value",
-                      property(lambda a: (reads.append(calls[0]), value.fget(a))[1]))
-  monkeypatch.setattr(array.ArrayImpl, "__array__",
-                      lambda a, *args, **kw: (reads.append(calls[0]), to_numpy(a, *args, **kw))[1])
+  monkeypatch.setattr(
+    array.ArrayImpl, "_value", property(lambda a: (reads.append(calls[0]), value.fget(a))[1])
+  )
+  monkeypatch.setattr(
+    array.ArrayImpl,
+    "__array__",
+    lambda a, *args, **kw: (reads.append(calls[0]), to_numpy(a, *args, **kw))[1],
+  )
   real = step_lib.train_steps
 
   def counted(step):
     def run(*args):
       calls[0] += 1
       return step(*args)
+
     return run
-  monkeypatch.setattr(step_lib, "train_steps",
-                      lambda g, cfg: {k: counted(f) for k, f in real(g, cfg).items()})
+
+  monkeypatch.setattr(
+    step_lib, "train_steps", lambda g, cfg: {k: counted(f) for k, f in real(g, cfg).items()}
+  )
   reads.clear()
   training.train(c, tmp_path / "run", progress=False)
   between = sorted({n for n in reads if 0 < n < 6})
-  assert between == [3], between        # after step 3 only: its log, evaluation and checkpoint
+  assert between == [3], between  # after step 3 only: its log, evaluation and checkpoint
 
 
 def test_runs_with_the_same_steps_share_their_jitted_functions():
   a, b = tiny(6), tiny(30)
-  b.train.checkpoint_every, b.eval.every, b.seed = 2, 3, 5    # the steps do not depend on these
+  b.train.checkpoint_every, b.eval.every, b.seed = 2, 3, 5  # the steps do not depend on these
   graphdef, _ = state_lib.create_state(a)
   model_graphdef = inference.abstract_model(a.model)[0]
   steps_a, eval_a = step_lib.train_steps(graphdef, a), step_lib.eval_step(model_graphdef, a)
@@ -199,7 +219,7 @@ def test_runs_with_the_same_steps_share_their_jitted_functions():
   c = tiny(6)
   c.optim.lr_coarse *= 2
   assert step_lib.train_steps(graphdef, c)[False] is not steps_a[False]
-  assert step_lib.eval_step(model_graphdef, c) is eval_a       # the model alone decides it
+  assert step_lib.eval_step(model_graphdef, c) is eval_a  # the model alone decides it
   d = tiny(6)
   d.eval.d_max = 5.0
   assert step_lib.eval_step(model_graphdef, d) is not eval_a
@@ -212,7 +232,7 @@ def test_corrupt_checkpoint_is_a_clear_error_and_newer_good_one_resumes(tmp_path
   ckdir = tmp_path / "run" / "checkpoints"
   # Corrupt the older checkpoint (step 2): resuming uses the newer, good one (step 4).
   corrupted = [f for f in (ckdir / "2").rglob("*") if f.is_file() and f.parent.name != "2"]
-  assert corrupted                   # the item folders hold files to corrupt
+  assert corrupted  # the item folders hold files to corrupt
   for f in corrupted:
     f.write_bytes(b"garbage")
   c8 = tiny(6)
@@ -249,12 +269,14 @@ def test_nan_stops_with_last_good_checkpoint_or_is_skipped(tmp_path, monkeypatch
   c.train.on_nonfinite = policy
   c.train.checkpoint_every = 4
   c.eval.every = 8
-  training.train(c, tmp_path / "run", progress=False, max_steps=4)     # 4 good steps, saved
+  training.train(c, tmp_path / "run", progress=False, max_steps=4)  # 4 good steps, saved
   good, _ = final_params(tmp_path / "run", c)
   real = sources.make_source
-  monkeypatch.setattr(sources, "make_source",
-                      lambda cfg, split: _Poisoned(real(cfg, split)) if split == "train"
-                      else real(cfg, split))
+  monkeypatch.setattr(
+    sources,
+    "make_source",
+    lambda cfg, split: _Poisoned(real(cfg, split)) if split == "train" else real(cfg, split),
+  )
   if policy == "stop":
     with pytest.raises(training.NonFiniteLossError, match="step 5.*Last good checkpoint: step 4"):
       training.train(c, tmp_path / "run", progress=False)
@@ -273,8 +295,9 @@ def test_nan_stops_with_last_good_checkpoint_or_is_skipped(tmp_path, monkeypatch
 
 @pytest.mark.slow
 def test_two_devices_equal_one_device():
-  out = subprocess.run([sys.executable, "tests/two_devices.py"], capture_output=True, text=True,
-                       timeout=900)
+  out = subprocess.run(
+    [sys.executable, "tests/two_devices.py"], capture_output=True, text=True, timeout=900
+  )
   assert out.returncode == 0, out.stderr[-3000:]
   line = [x for x in out.stdout.splitlines() if x.startswith("LOSS=")][-1]
   print("\n", line)
@@ -283,7 +306,7 @@ def test_two_devices_equal_one_device():
   g1, g2 = map(float, vals["GRAD_NORM"].split(","))
   assert abs(l1 - l2) < 1e-5 * abs(l1)
   assert abs(g1 - g2) < 1e-4 * abs(g1)
-  assert float(vals["BN_DIFF"]) < 1e-5          # BatchNorm saw the global batch on both
+  assert float(vals["BN_DIFF"]) < 1e-5  # BatchNorm saw the global batch on both
   # Adam's first step moves each parameter by about lr * sign(gradient): parameters with a
   # near-zero gradient may differ by up to 2 lr from float rounding, nothing more.
   assert float(vals["PARAM_DIFF"]) <= 2 * 5e-4 + 1e-6
@@ -294,16 +317,21 @@ def test_two_processes_train_stop_and_resume(tmp_path):
   wd = tmp_path / "run"
   res = two_processes.run("tests/two_processes_train.py", wd, timeout=900)
   assert [r["devices"] for r in res] == [2, 2]
-  assert [r["steps"] for r in res] == [[2, 4], [2, 4]]       # resumed at 2 on both
+  assert [r["steps"] for r in res] == [[2, 4], [2, 4]]  # resumed at 2 on both
   # Both processes evaluated every validation image and agree.
   assert res[0]["abs_rel"] == res[1]["abs_rel"] and np.isfinite(res[0]["abs_rel"])
   assert res[0]["num_images"] == res[1]["num_images"] == 4
   # The run's files are written once (by process 0), not once per process.
   records = [json.loads(line) for line in (wd / "metrics.jsonl").open()]
-  assert [(r["kind"], r["step"]) for r in records] == [("train", 2), ("eval", 2), ("train", 4),
-                                                        ("eval", 4)]
+  assert [(r["kind"], r["step"]) for r in records] == [
+    ("train", 2),
+    ("eval", 2),
+    ("train", 4),
+    ("eval", 4),
+  ]
   assert (wd / "summary.md").exists() and sorted(
-      int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit()) == [2, 4]
+    int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit()
+  ) == [2, 4]
 
 
 def test_first_stage_leaves_the_stereo_optimizer_untouched():
@@ -315,17 +343,22 @@ def test_first_stage_leaves_the_stereo_optimizer_untouched():
   c = tiny(mode="refine")
   graphdef, state = state_lib.create_state(c)
   rng = np.random.default_rng(0)
-  batch = {"rgb": jnp.asarray(rng.uniform(size=(2, 64, 128, 3)), jnp.float32),
-           "depth": jnp.asarray(rng.uniform(1, 3, size=(2, 64, 128)), jnp.float32)}
+  batch = {
+    "rgb": jnp.asarray(rng.uniform(size=(2, 64, 128, 3)), jnp.float32),
+    "depth": jnp.asarray(rng.uniform(1, 3, size=(2, 64, 128)), jnp.float32),
+  }
   counts = lambda st, group: sorted(
-      int(x) for p, x in jax.tree_util.tree_leaves_with_path(st)
-      if state_lib.in_group(p, group) and jax.tree_util.keystr(p).endswith("['count'].value"))
+    int(x)
+    for p, x in jax.tree_util.tree_leaves_with_path(st)
+    if state_lib.in_group(p, group) and jax.tree_util.keystr(p).endswith("['count'].value")
+  )
   before = jax.tree.map(np.asarray, state)
   state, m = step_lib.make_train_step(graphdef, c, coarse_only=True)(state, batch)
   assert int(m["skipped"]) == 0
   assert counts(state, "coarse") == [1, 1] and counts(state, "stereo") == [0, 0]
-  for (p, x), y in zip(jax.tree_util.tree_leaves_with_path(state), jax.tree.leaves(before),
-                       strict=True):
+  for (p, x), y in zip(
+    jax.tree_util.tree_leaves_with_path(state), jax.tree.leaves(before), strict=True
+  ):
     if state_lib.in_group(p, "stereo"):
       np.testing.assert_array_equal(np.asarray(x), y)
   state, _ = step_lib.make_train_step(graphdef, c)(state, batch)
@@ -338,14 +371,18 @@ def test_warm_start_takes_the_coarse_net_and_its_adam_state_only():
   _, source = state_lib.create_state(src_cfg)
   # A source that has trained: its Adam counts and the optimizer step are non-zero.
   source = jax.tree_util.tree_map_with_path(
-      lambda p, x: x + 7 if "count" in jax.tree_util.keystr(p) or "step" in
-      jax.tree_util.keystr(p) else x, source)
+    lambda p, x: (
+      x + 7 if "count" in jax.tree_util.keystr(p) or "step" in jax.tree_util.keystr(p) else x
+    ),
+    source,
+  )
   cfg = get_config()
   cfg.model.views = ((0.0, 0.3, 0.0),)
   _, fresh = state_lib.create_state(cfg)
   out, copied, total = state_lib.warm_start(fresh, source)
-  flat = lambda t: {jax.tree_util.keystr(k): np.asarray(v)
-                    for k, v in jax.tree_util.tree_flatten_with_path(t)[0]}
+  flat = lambda t: {
+    jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_flatten_with_path(t)[0]
+  }
   o, s, f = flat(out), flat(source), flat(fresh)
   coarse = [k for k in o if k.startswith("[0]['coarse']")]
   stereo = [k for k in o if k.startswith("[0]['stereo']")]
@@ -368,7 +405,7 @@ def _logged_step(workdir):
     for line in path.read_text().splitlines():
       try:
         rec = json.loads(line)
-      except ValueError:            # a line being written
+      except ValueError:  # a line being written
         continue
       if rec.get("kind") == "train":
         steps.append(rec["step"])
@@ -380,22 +417,33 @@ def test_killed_three_times_then_resumed_equals_an_uninterrupted_run_bit_for_bit
   """`kill -9` of bin/train.py right after steps 2, 4 and 6 are logged (each step's async
   checkpoint save is then in flight), then a run to the end: the final weights and input
   position equal an uninterrupted run's exactly."""
-  overrides = {"train.num_steps": "8", "train.log_every": "1", "train.checkpoint_every": "1",
-               "eval.every": "8"}
+  overrides = {
+    "train.num_steps": "8",
+    "train.log_every": "1",
+    "train.checkpoint_every": "1",
+    "eval.every": "8",
+  }
   c = tiny()
   for name, text in overrides.items():
     configs.override(c, name, text)
   training.train(c, tmp_path / "straight", progress=False)
   killed = tmp_path / "killed"
-  cmd = [sys.executable, "bin/train.py", "--config", "configs/tiny.py", "--workdir", str(killed),
-         *(f"--config.{k}={v}" for k, v in overrides.items())]
+  cmd = [
+    sys.executable,
+    "bin/train.py",
+    "--config",
+    "configs/tiny.py",
+    "--workdir",
+    str(killed),
+    *(f"--config.{k}={v}" for k, v in overrides.items()),
+  ]
   for kill_after in (2, 4, 6):
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 600
     while proc.poll() is None and _logged_step(killed) < kill_after:
       assert time.monotonic() < deadline, "the run made no progress"
       time.sleep(0.02)
-    assert proc.poll() is None, proc.stderr.read().decode()[-2000:]   # still running: kill it
+    assert proc.poll() is None, proc.stderr.read().decode()[-2000:]  # still running: kill it
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     proc.stderr.close()
@@ -406,14 +454,18 @@ def test_killed_three_times_then_resumed_equals_an_uninterrupted_run_bit_for_bit
   assert data_a == data_b
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
     np.testing.assert_array_equal(x, y)
-  steps = [json.loads(line)["step"] for line in (killed / "metrics.jsonl").read_text().splitlines()
-           if json.loads(line)["kind"] == "train"]
-  assert steps == list(range(1, 9))          # each step logged once, none lost
+  steps = [
+    json.loads(line)["step"]
+    for line in (killed / "metrics.jsonl").read_text().splitlines()
+    if json.loads(line)["kind"] == "train"
+  ]
+  assert steps == list(range(1, 9))  # each step logged once, none lost
 
 
 @pytest.mark.slow
 def test_rematerialised_blocks_give_the_same_step():
   from panojax.data import synthetic
+
   ds = synthetic.SyntheticScenes(seed=5, height=64, width=128, length=2)
   batch = {k: np.stack([ds[i][k] for i in range(2)]) for k in ("rgb", "depth", "mask")}
   res, temp = {}, {}
@@ -425,19 +477,21 @@ def test_rematerialised_blocks_give_the_same_step():
     temp[remat] = compiled.memory_analysis().temp_size_in_bytes
     new, m = compiled(state, batch)
     res[remat] = jax.tree.map(np.asarray, new), {k: float(v) for k, v in m.items()}
-  assert temp["blocks"] < 0.92 * temp["none"], temp        # 55 MB against 63
+  assert temp["blocks"] < 0.92 * temp["none"], temp  # 55 MB against 63
   (a, ma), (b, mb) = res["none"], res["blocks"]
   assert ma["loss"] == pytest.approx(mb["loss"], rel=1e-6)
   assert ma["grad_norm"] == pytest.approx(mb["grad_norm"], rel=1e-5)
-  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):   # BatchNorm stats too
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):  # BatchNorm stats too
     np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
 
 
 def test_without_progress_the_run_prints_plain_log_and_evaluation_lines(tmp_path, capsys):
   training.train(tiny(4), tmp_path / "run", progress=False)
   out = capsys.readouterr().out.splitlines()
-  assert [line.split(":")[0] for line in out if line.startswith("step ")] == ["step 2/4",
-                                                                              "step 4/4"]
+  assert [line.split(":")[0] for line in out if line.startswith("step ")] == [
+    "step 2/4",
+    "step 4/4",
+  ]
   evals = [line for line in out if line.startswith("eval step ")]
   assert [line.split(" (")[0] for line in evals] == ["eval step 3", "eval step 4"]
   assert "(4 images): Abs Rel " in evals[0] and "median protocol" in evals[0]

@@ -5,8 +5,9 @@ statistics (global over the batch) of both, and the largest parameter difference
 import os
 import sys
 
-os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + \
-    " --xla_force_host_platform_device_count=2"
+os.environ["XLA_FLAGS"] = (
+  os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+)
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
@@ -27,19 +28,28 @@ def main():
   batch = {k: np.stack([ds[i][k] for i in range(2)]) for k in ("rgb", "depth", "mask")}
   results = []
   for devices in (jax.devices()[:1], jax.devices()):
-    mesh = jax.make_mesh((len(devices),), ("data",), devices=devices,
-                         axis_types=(jax.sharding.AxisType.Auto,))
+    mesh = jax.make_mesh(
+      (len(devices),), ("data",), devices=devices, axis_types=(jax.sharding.AxisType.Auto,)
+    )
     graphdef, state = state_lib.create_state(c)
     state = parallel.replicate(state, mesh)
     step = step_lib.make_train_step(graphdef, c)
     state, m = step(state, parallel.shard_batch(batch, mesh))
     stats = nnx.state(nnx.merge(graphdef, state)[0], nnx.BatchStat)
     params = nnx.state(nnx.merge(graphdef, state)[0], nnx.Param)
-    results.append((jax.tree.map(np.asarray, stats), jax.tree.map(np.asarray, params),
-                    float(m["loss"]), float(m["grad_norm"])))
+    results.append(
+      (
+        jax.tree.map(np.asarray, stats),
+        jax.tree.map(np.asarray, params),
+        float(m["loss"]),
+        float(m["grad_norm"]),
+      )
+    )
   (b1, p1, l1, g1), (b2, p2, l2, g2) = results
-  diff = lambda t1, t2: max(float(np.max(np.abs(a - b))) if a.size else 0.0
-                            for a, b in zip(jax.tree.leaves(t1), jax.tree.leaves(t2), strict=True))
+  diff = lambda t1, t2: max(
+    float(np.max(np.abs(a - b))) if a.size else 0.0
+    for a, b in zip(jax.tree.leaves(t1), jax.tree.leaves(t2), strict=True)
+  )
   print(f"LOSS={l1},{l2} GRAD_NORM={g1},{g2} BN_DIFF={diff(b1, b2)} PARAM_DIFF={diff(p1, p2)}")
 
 

@@ -24,7 +24,14 @@ c.train.checkpoint_every = 2
 c.eval.every = 4
 first = training.train(c, workdir, progress=False, max_steps=2)
 res = training.train(c, workdir, progress=False)
-print(json.dumps({"process": pid, "devices": jax.device_count(),
-                  "abs_rel": res.final_eval["metric/abs_rel"],
-                  "num_images": res.final_eval["num_images"],
-                  "steps": [r["step"] for r in first.history + res.history]}))
+print(
+  json.dumps(
+    {
+      "process": pid,
+      "devices": jax.device_count(),
+      "abs_rel": res.final_eval["metric/abs_rel"],
+      "num_images": res.final_eval["num_images"],
+      "steps": [r["step"] for r in first.history + res.history],
+    }
+  )
+)

@@ -10,16 +10,19 @@ DEPTH_SCALE = 4000.0
 class Matterport3D(readers.FileDataset):
   name = "Matterport3D"
 
-  def __init__(self, root, split_list, *, height=256, max_depth=None, on_error="raise",
-               cache_dir=None):
+  def __init__(
+    self, root, split_list, *, height=256, max_depth=None, on_error="raise", cache_dir=None
+  ):
     super().__init__(height=height, on_error=on_error, cache_dir=cache_dir)
     rows = readers.read_split_list(split_list, root)
     if len(rows[0][1]) < 2:
-      raise readers.DataError(f"{rows[0][0]}: expected two columns (rgb depth), got "
-                              f"{len(rows[0][1])}: {rows[0][1]}")
+      raise readers.DataError(
+        f"{rows[0][0]}: expected two columns (rgb depth), got {len(rows[0][1])}: {rows[0][1]}"
+      )
     self.max_depth = max_depth
-    self.add_entries([((c[0], c[1]), where, c[:2]) for where, c in rows],
-                     f"Matterport3D ({split_list})")
+    self.add_entries(
+      [((c[0], c[1]), where, c[:2]) for where, c in rows], f"Matterport3D ({split_list})"
+    )
     self.validate()
 
   def load(self, entry):

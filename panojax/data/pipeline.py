@@ -27,10 +27,10 @@ import numpy as np
 class Augment:
   roll: bool = True
   flip: bool = True
-  brightness: float = 0.1      # multiplicative, +-
+  brightness: float = 0.1  # multiplicative, +-
   contrast: float = 0.1
   saturation: float = 0.1
-  gamma: float = 0.1           # exponent 1 +- gamma
+  gamma: float = 0.1  # exponent 1 +- gamma
 
   def __call__(self, ex, rng: np.random.Generator):
     ex = dict(ex)
@@ -77,8 +77,10 @@ def to_wire(ex):
     if key in ex and ex[key].dtype != np.uint8:
       x = np.asarray(ex[key])
       if not np.isfinite(x).all():
-        raise ValueError(f"a training example's {key} has {int((~np.isfinite(x)).sum())} "
-                         "non-finite values (NaN or inf): images must be finite, in [0, 1]")
+        raise ValueError(
+          f"a training example's {key} has {int((~np.isfinite(x)).sum())} "
+          "non-finite values (NaN or inf): images must be finite, in [0, 1]"
+        )
       ex[key] = (np.clip(x, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
   return ex
 
@@ -87,8 +89,14 @@ def augment_from_config(cfg):
   """The `Augment` of config.data.augment (configs/base.py), or None where it is disabled."""
   if not cfg.enabled:
     return None
-  return Augment(roll=cfg.roll, flip=cfg.flip, brightness=cfg.brightness, contrast=cfg.contrast,
-                 saturation=cfg.saturation, gamma=cfg.gamma)
+  return Augment(
+    roll=cfg.roll,
+    flip=cfg.flip,
+    brightness=cfg.brightness,
+    contrast=cfg.contrast,
+    saturation=cfg.saturation,
+    gamma=cfg.gamma,
+  )
 
 
 def train_dataset(source, *, batch_size, seed, augment=None, shard_index=0, shard_count=1):
@@ -100,8 +108,7 @@ def train_dataset(source, *, batch_size, seed, augment=None, shard_index=0, shar
   if shard_count > 1:
     ds = ds[shard_index::shard_count]
   if len(ds) < batch_size:
-    raise ValueError(f"source: {len(ds)} examples on this host, fewer than batch_size "
-                     f"{batch_size}")
+    raise ValueError(f"source: {len(ds)} examples on this host, fewer than batch_size {batch_size}")
   ds = ds.seed(seed).shuffle().repeat()
   if augment is not None:
     ds = ds.random_map(augment)
@@ -150,10 +157,11 @@ class _Iterator:
       if "terminated unexpectedly" not in str(e):
         raise
       raise DataWorkerError(
-          f"a data worker process died: {str(e).split('. ')[0]} (-9: killed, often by the "
-          f"out-of-memory killer). The run stops; the last checkpoint stands and a rerun "
-          f"resumes from it. Fewer workers (data.num_workers, now {self._num_workers}) or a "
-          "smaller batch need less memory") from None
+        f"a data worker process died: {str(e).split('. ')[0]} (-9: killed, often by the "
+        f"out-of-memory killer). The run stops; the last checkpoint stands and a rerun "
+        f"resumes from it. Fewer workers (data.num_workers, now {self._num_workers}) or a "
+        "smaller batch need less memory"
+      ) from None
 
   def get_state(self):
     return self._it.get_state()
@@ -172,6 +180,7 @@ def to_iterator(ds, *, num_workers=0, prefetch=2):
     raise ValueError(f"prefetch: need >= 1, got {prefetch}")
   it = ds.to_iter_dataset(grain.ReadOptions(num_threads=prefetch, prefetch_buffer_size=prefetch))
   if num_workers > 0:
-    it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers),
-                        worker_init_fn=_ignore_stop_signals)
+    it = it.mp_prefetch(
+      grain.MultiprocessingOptions(num_workers=num_workers), worker_init_fn=_ignore_stop_signals
+    )
   return _Iterator(iter(it), num_workers)

@@ -59,9 +59,17 @@ def read_split_list(path, root):
     cols = line.split()
     if rows and len(cols) != len(rows[0][1]):
       raise DataError(f"{path}:{n}: {len(cols)} columns, the first row has {len(rows[0][1])}")
-    rows.append((f"{path}:{n}", [c if pathlib.Path(c).is_absolute()
-                                 else str(pathlib.Path(root) / (c[2:] if c.startswith("./") else c))
-                                 for c in cols]))
+    rows.append(
+      (
+        f"{path}:{n}",
+        [
+          c
+          if pathlib.Path(c).is_absolute()
+          else str(pathlib.Path(root) / (c[2:] if c.startswith("./") else c))
+          for c in cols
+        ],
+      )
+    )
   if not rows:
     raise DataError(f"split list is empty: {path}")
   return rows
@@ -102,8 +110,11 @@ class FileDataset:
     exist (DataError naming the first few and their split-list lines); with "skip" the entries
     that lack one are dropped, logged and counted in `missing`."""
     lacking = [[f for f in files if not pathlib.Path(f).is_file()] for _, _, files in rows]
-    named = [f"{f} ({where})" if where else f
-             for (_, where, _), gone in zip(rows, lacking, strict=True) for f in gone]
+    named = [
+      f"{f} ({where})" if where else f
+      for (_, where, _), gone in zip(rows, lacking, strict=True)
+      for f in gone
+    ]
     if named and self.on_error == "raise":
       n = sum(len(files) for *_, files in rows)
       raise DataError(f"{what}: {len(named)} of {n} files are missing, e.g. {_first(named)}")
@@ -112,8 +123,13 @@ class FileDataset:
     self.entry_files = [list(files) for _, _, files in kept]
     self.missing = len(rows) - len(self.entries)
     if self.missing:
-      _log.warning("%s: %d of %d entries dropped (data.on_error='skip'), their files are "
-                   "missing, e.g. %s", what, self.missing, len(rows), _first(named))
+      _log.warning(
+        "%s: %d of %d entries dropped (data.on_error='skip'), their files are missing, e.g. %s",
+        what,
+        self.missing,
+        len(rows),
+        _first(named),
+      )
 
   def validate(self):
     """Checks the first example decodes to an ERP image; called by subclasses' __init__."""
@@ -122,8 +138,9 @@ class FileDataset:
     ex = self._load_checked(0)
     h, w = ex["rgb"].shape[:2]
     if (h, w) != (self.height, 2 * self.height):
-      raise DataError(f"{self.name}: first example is {h}x{w}, expected "
-                      f"{self.height}x{2 * self.height}")
+      raise DataError(
+        f"{self.name}: first example is {h}x{w}, expected {self.height}x{2 * self.height}"
+      )
 
   def __len__(self):
     return len(self.entries)
@@ -132,8 +149,9 @@ class FileDataset:
     """The cache file of entry `index`: a hash of the reader's settings and the entry's files
     (path, size, modification time)."""
     settings = {k: getattr(self, k) for k in ("height", "max_depth", "views") if hasattr(self, k)}
-    files = [(f, st.st_size, st.st_mtime_ns)
-             for f in self.entry_files[index] for st in [os.stat(f)]]
+    files = [
+      (f, st.st_size, st.st_mtime_ns) for f in self.entry_files[index] for st in [os.stat(f)]
+    ]
     key = json.dumps([self.name, settings, repr(self.entries[index]), files], default=str)
     return self.cache_dir / f"{self.name}-{hashlib.sha256(key.encode()).hexdigest()[:32]}.npz"
 
@@ -145,8 +163,9 @@ class FileDataset:
       with np.load(path, allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-      _log.warning("%s: cache file %s is unreadable (%s); reading the example again",
-                   self.name, path, e)
+      _log.warning(
+        "%s: cache file %s is unreadable (%s); reading the example again", self.name, path, e
+      )
       return None
 
   def _store(self, path, ex):
@@ -175,8 +194,10 @@ class FileDataset:
     if rw != 2 * rh:
       raise DataError(f"{self.name}: example {index} ({entry}) is {rh}x{rw}, not 2:1")
     if ex["depth"].shape != (rh, rw):
-      raise DataError(f"{self.name}: example {index} ({entry}): depth {ex['depth'].shape} "
-                      f"does not match rgb {(rh, rw)}")
+      raise DataError(
+        f"{self.name}: example {index} ({entry}): depth {ex['depth'].shape} "
+        f"does not match rgb {(rh, rw)}"
+      )
     if cached is not None:
       self._store(cached, ex)
     return ex
@@ -201,8 +222,9 @@ def finish(rgb, depth, height, max_depth=None):
   ValueError for a depth map of another size than the image, negative depth (a corrupt file:
   no dataset stores it) or no valid depth at all."""
   if depth.shape != rgb.shape[:2]:
-    raise ValueError(f"depth map is {depth.shape[0]}x{depth.shape[1]}, the image "
-                     f"{rgb.shape[0]}x{rgb.shape[1]}")
+    raise ValueError(
+      f"depth map is {depth.shape[0]}x{depth.shape[1]}, the image {rgb.shape[0]}x{rgb.shape[1]}"
+    )
   depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
   if (depth < 0).any():
     raise ValueError(f"{int((depth < 0).sum())} pixels of negative depth")

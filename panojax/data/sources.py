@@ -44,9 +44,14 @@ def synthetic_split(cfg, split):
   n = {"train": cfg.num_train, "val": cfg.num_val, "test": cfg.num_test}
   start = {"train": 0, "val": cfg.num_train, "test": cfg.num_train + cfg.num_val}[split]
   views = np.asarray(cfg.views, np.float32).reshape(-1, 3)
-  source = synthetic.SyntheticScenes(seed=cfg.seed, height=cfg.height, width=2 * cfg.height,
-                                     start=start, length=n[split],
-                                     translations=views if cfg.with_views else ())
+  source = synthetic.SyntheticScenes(
+    seed=cfg.seed,
+    height=cfg.height,
+    width=2 * cfg.height,
+    start=start,
+    length=n[split],
+    translations=views if cfg.with_views else (),
+  )
   views_from = cfg.get("views_from", "render")
   if views_from not in VIEWS_FROM:
     raise ValueError(f"data.views_from: expected one of {VIEWS_FROM}, got {views_from!r}")
@@ -61,20 +66,26 @@ _NEEDS = {"3d60": "{split}_list", "matterport3d": "{split}_list", "stanford2d3d"
 def _require(cfg, key):
   """Raises for a config.data field the dataset needs but that is not set (an empty string)."""
   if not cfg[key]:
-    raise ValueError(f"data.{key}: not set, and the {cfg.name} dataset needs it "
-                     f"(--config.data.{key}=...)")
+    raise ValueError(
+      f"data.{key}: not set, and the {cfg.name} dataset needs it (--config.data.{key}=...)"
+    )
 
 
 def describe_validation(cfg):
   """What the "val" split of `cfg` is: the split that evaluations during training, and so the
   "best" checkpoint, are chosen on (never the test split)."""
   if cfg.name == "synthetic":
-    return (f"synthetic scenes {cfg.num_train}-{cfg.num_train + cfg.num_val - 1}, disjoint "
-            "from the train and test scenes")
+    return (
+      f"synthetic scenes {cfg.num_train}-{cfg.num_train + cfg.num_val - 1}, disjoint "
+      "from the train and test scenes"
+    )
   if cfg.name == "stanford2d3d":
     from panojax.data import stanford2d3d
-    return (f"every {stanford2d3d.VAL_EVERY}th panorama of the training areas, held out of "
-            "training (the test areas 5a, 5b are not used)")
+
+    return (
+      f"every {stanford2d3d.VAL_EVERY}th panorama of the training areas, held out of "
+      "training (the test areas 5a, 5b are not used)"
+    )
   return f"the list {cfg.val_list}"
 
 
@@ -86,22 +97,33 @@ def make_source(cfg, split):
     return synthetic_split(cfg, split)
   check_split(split)
   if name not in _NEEDS:
-    raise ValueError(f"data.name: unknown dataset {name!r} "
-                     "(synthetic, 3d60, stanford2d3d, matterport3d)")
+    raise ValueError(
+      f"data.name: unknown dataset {name!r} (synthetic, 3d60, stanford2d3d, matterport3d)"
+    )
   _require(cfg, _NEEDS[name].format(split=split))
-  if split == "val" and name in ("3d60", "matterport3d") and cfg.test_list and (
-      pathlib.Path(cfg.root, cfg.val_list).resolve() == pathlib.Path(cfg.root,
-                                                                     cfg.test_list).resolve()):
-    raise ValueError(f"data.val_list: the same file as data.test_list ({cfg.val_list}): the "
-                     "best checkpoint would be chosen on the test split. Hold out a validation "
-                     "list from the training list")
+  if (
+    split == "val"
+    and name in ("3d60", "matterport3d")
+    and cfg.test_list
+    and (
+      pathlib.Path(cfg.root, cfg.val_list).resolve()
+      == pathlib.Path(cfg.root, cfg.test_list).resolve()
+    )
+  ):
+    raise ValueError(
+      f"data.val_list: the same file as data.test_list ({cfg.val_list}): the "
+      "best checkpoint would be chosen on the test split. Hold out a validation "
+      "list from the training list"
+    )
   common = dict(height=cfg.height, on_error=cfg.on_error, cache_dir=cfg.get("cache_dir") or None)
   if name == "3d60":
     from panojax.data import threed60
-    return threed60.ThreeD60(cfg.root, cfg[f"{split}_list"], views=tuple(cfg.extra_views),
-                             **common)
+
+    return threed60.ThreeD60(cfg.root, cfg[f"{split}_list"], views=tuple(cfg.extra_views), **common)
   if name == "stanford2d3d":
     from panojax.data import stanford2d3d
+
     return stanford2d3d.Stanford2D3D(cfg.root, split, **common)
   from panojax.data import matterport3d
+
   return matterport3d.Matterport3D(cfg.root, cfg[f"{split}_list"], **common)

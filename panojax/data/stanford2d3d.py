@@ -32,9 +32,11 @@ class Stanford2D3D(readers.FileDataset):
     areas = areas or FOLD1[split]
     missing = [a for a in areas if not (root / a / "pano" / "rgb").is_dir()]
     if missing:
-      raise readers.DataError(f"Stanford2D3D at {root}: missing folders "
-                              f"{readers._first(str(root / a / 'pano' / 'rgb') for a in missing)}"
-                              " (expected area_N/pano/rgb and area_N/pano/depth)")
+      raise readers.DataError(
+        f"Stanford2D3D at {root}: missing folders "
+        f"{readers._first(str(root / a / 'pano' / 'rgb') for a in missing)}"
+        " (expected area_N/pano/rgb and area_N/pano/depth)"
+      )
     rows = []
     for a in areas:
       for i, rgb in enumerate(sorted((root / a / "pano" / "rgb").glob("*_rgb.png"))):

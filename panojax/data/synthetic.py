@@ -22,16 +22,17 @@ _TILE = 256
 @dataclasses.dataclass(frozen=True)
 class Scene:
   """A procedural room. Lengths in metres, world frame = camera frame axes (y up)."""
-  room_lo: np.ndarray          # [3]
-  room_hi: np.ndarray          # [3]
-  camera: np.ndarray           # [3] reference camera centre
-  boxes: np.ndarray            # [K, 7]: centre xyz, half sizes xyz, yaw
-  cylinders: np.ndarray        # [K, 5]: cx, cz, radius, y0, y1
-  spheres: np.ndarray          # [K, 4]: centre xyz, radius
-  colours: np.ndarray          # [S, 2, 3] two albedos per surface
-  tex: np.ndarray              # [S, 4]: lattice spacing (m), u offset, v offset, angle
-  lights: np.ndarray           # [L, 4]: position xyz, intensity
-  noise: np.ndarray            # [_TILE, _TILE] value-noise lattice
+
+  room_lo: np.ndarray  # [3]
+  room_hi: np.ndarray  # [3]
+  camera: np.ndarray  # [3] reference camera centre
+  boxes: np.ndarray  # [K, 7]: centre xyz, half sizes xyz, yaw
+  cylinders: np.ndarray  # [K, 5]: cx, cz, radius, y0, y1
+  spheres: np.ndarray  # [K, 4]: centre xyz, radius
+  colours: np.ndarray  # [S, 2, 3] two albedos per surface
+  tex: np.ndarray  # [S, 4]: lattice spacing (m), u offset, v offset, angle
+  lights: np.ndarray  # [L, 4]: position xyz, intensity
+  noise: np.ndarray  # [_TILE, _TILE] value-noise lattice
 
   @property
   def num_surfaces(self):
@@ -50,24 +51,31 @@ def make_scene(seed, index, *, doorway_probability=0.5):
   lo[1] = 0.0
   hi = lo + size
   margin = 0.8
-  camera = np.array([rng.uniform(lo[0] + margin, hi[0] - margin), rng.uniform(1.0, 1.7),
-                     rng.uniform(lo[2] + margin, hi[2] - margin)])
+  camera = np.array(
+    [
+      rng.uniform(lo[0] + margin, hi[0] - margin),
+      rng.uniform(1.0, 1.7),
+      rng.uniform(lo[2] + margin, hi[2] - margin),
+    ]
+  )
   boxes, cylinders, spheres = [], [], []
 
   def far_from_camera(x, z, radius):
     return np.hypot(x - camera[0], z - camera[2]) > radius + 0.5
 
   if rng.uniform() < doorway_probability:
-    axis = int(rng.integers(2)) * 2          # 0: wall at constant x, 2: at constant z
+    axis = int(rng.integers(2)) * 2  # 0: wall at constant x, 2: at constant z
     other = 2 - axis
     pos = rng.uniform(lo[axis] + 0.6, hi[axis] - 0.6)
     if abs(pos - camera[axis]) > 0.6:
       door_w, door_h = rng.uniform(0.8, 1.4), rng.uniform(1.9, 2.2)
       door_c = rng.uniform(lo[other] + 0.4 + door_w / 2, hi[other] - 0.4 - door_w / 2)
       t = 0.06
-      segments = [(lo[other], door_c - door_w / 2, 0.0, hi[1]),
-                  (door_c + door_w / 2, hi[other], 0.0, hi[1]),
-                  (door_c - door_w / 2, door_c + door_w / 2, door_h, hi[1])]
+      segments = [
+        (lo[other], door_c - door_w / 2, 0.0, hi[1]),
+        (door_c + door_w / 2, hi[other], 0.0, hi[1]),
+        (door_c - door_w / 2, door_c + door_w / 2, door_h, hi[1]),
+      ]
       for a, b, y0, y1 in segments:
         centre, half = np.zeros(3), np.zeros(3)
         centre[axis], half[axis] = pos, t
@@ -102,15 +110,36 @@ def make_scene(seed, index, *, doorway_probability=0.5):
   spheres = np.array(spheres, np.float64).reshape(-1, 4)
   num_surfaces = 6 + len(boxes) + len(cylinders) + len(spheres)
   hue = rng.uniform(0.15, 0.95, (num_surfaces, 3))
-  colours = np.stack([hue, np.clip(hue * rng.uniform(0.3, 0.8, (num_surfaces, 1))
-                                   + rng.uniform(-0.1, 0.1, (num_surfaces, 3)), 0.02, 1)], 1)
-  tex = np.stack([rng.uniform(0.08, 0.3, num_surfaces), rng.uniform(0, _TILE, num_surfaces),
-                  rng.uniform(0, _TILE, num_surfaces), rng.uniform(0, np.pi, num_surfaces)], 1)
+  colours = np.stack(
+    [
+      hue,
+      np.clip(
+        hue * rng.uniform(0.3, 0.8, (num_surfaces, 1)) + rng.uniform(-0.1, 0.1, (num_surfaces, 3)),
+        0.02,
+        1,
+      ),
+    ],
+    1,
+  )
+  tex = np.stack(
+    [
+      rng.uniform(0.08, 0.3, num_surfaces),
+      rng.uniform(0, _TILE, num_surfaces),
+      rng.uniform(0, _TILE, num_surfaces),
+      rng.uniform(0, np.pi, num_surfaces),
+    ],
+    1,
+  )
   n_lights = int(rng.integers(2, 4))
-  lights = np.stack([rng.uniform(lo[0] + 0.3, hi[0] - 0.3, n_lights),
-                     np.full(n_lights, hi[1] - 0.15),
-                     rng.uniform(lo[2] + 0.3, hi[2] - 0.3, n_lights),
-                     rng.uniform(0.6, 1.2, n_lights)], 1)
+  lights = np.stack(
+    [
+      rng.uniform(lo[0] + 0.3, hi[0] - 0.3, n_lights),
+      np.full(n_lights, hi[1] - 0.15),
+      rng.uniform(lo[2] + 0.3, hi[2] - 0.3, n_lights),
+      rng.uniform(0.6, 1.2, n_lights),
+    ],
+    1,
+  )
   noise = rng.uniform(0.0, 1.0, (_TILE, _TILE)).astype(np.float32)
   return Scene(lo, hi, camera, boxes, cylinders, spheres, colours, tex, lights, noise)
 
@@ -171,8 +200,9 @@ def _cylinder_hits(cyl, origin, dx, dy, dz):
   disc = b * b - 4 * a * c
   t_side = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
   y_side = origin[1] + t_side * dy
-  t_side = np.where((disc > 0) & (t_side > _EPS) & (y_side >= cyl[:, 3]) & (y_side <= cyl[:, 4]),
-                    t_side, np.inf)
+  t_side = np.where(
+    (disc > 0) & (t_side > _EPS) & (y_side >= cyl[:, 3]) & (y_side <= cyl[:, 4]), t_side, np.inf
+  )
   t_cap = (cyl[:, 4] - origin[1]) / dy
   px, pz = ox + t_cap * dx, oz + t_cap * dz
   cap_ok = (t_cap > _EPS) & (px * px + pz * pz <= cyl[:, 2] ** 2) & (origin[1] > cyl[:, 4])
@@ -183,7 +213,8 @@ def _cylinder_normals(cyl, points):
   side = np.stack([points[:, 0] - cyl[:, 0], np.zeros(len(points)), points[:, 2] - cyl[:, 1]], -1)
   side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-9)
   cap = (points[:, 1] >= cyl[:, 4] - 1e-4) & (
-      np.hypot(points[:, 0] - cyl[:, 0], points[:, 2] - cyl[:, 1]) < cyl[:, 2] * (1 - 1e-4))
+    np.hypot(points[:, 0] - cyl[:, 0], points[:, 2] - cyl[:, 1]) < cyl[:, 2] * (1 - 1e-4)
+  )
   return np.where(cap[:, None], np.array([0.0, 1.0, 0.0]), side)
 
 
@@ -230,8 +261,11 @@ def _intersect(scene, origin, d):
   normals[room], ids[room] = face_n, axis * 2 + is_hi
 
   offset = 1
-  for prims, normal_fn in ((scene.boxes, _box_normals), (scene.cylinders, _cylinder_normals),
-                           (scene.spheres, None)):
+  for prims, normal_fn in (
+    (scene.boxes, _box_normals),
+    (scene.cylinders, _cylinder_normals),
+    (scene.spheres, None),
+  ):
     k = len(prims)
     sel = (winner >= offset) & (winner < offset + k)
     if k and sel.any():
@@ -258,9 +292,9 @@ def _texture(scene, points, normals, ids, footprint):
   signal = np.zeros(len(points))
   total = np.zeros(len(points))
   for octave in range(4):
-    s = spacing * 2.0 ** (2 - octave)                      # lattice spacing, coarse to fine
+    s = spacing * 2.0 ** (2 - octave)  # lattice spacing, coarse to fine
     fade = np.clip(s / footprint - 1.0, 0.0, 1.0)
-    amp = 0.8 ** octave * fade
+    amp = 0.8**octave * fade
     x = u / s + off_u + 37 * octave
     y = v / s + off_v + 91 * octave
     x0, y0 = np.floor(x), np.floor(y)
@@ -270,8 +304,9 @@ def _texture(scene, points, normals, ids, footprint):
     y0 = y0.astype(np.int64) % _TILE
     x1, y1 = (x0 + 1) % _TILE, (y0 + 1) % _TILE
     nz = scene.noise
-    val = ((nz[y0, x0] * (1 - fx) + nz[y0, x1] * fx) * (1 - fy)
-           + (nz[y1, x0] * (1 - fx) + nz[y1, x1] * fx) * fy)
+    val = (nz[y0, x0] * (1 - fx) + nz[y0, x1] * fx) * (1 - fy) + (
+      nz[y1, x0] * (1 - fx) + nz[y1, x1] * fx
+    ) * fy
     signal += amp * (val - 0.5)
     total += amp
   mix = np.clip(0.5 + signal / np.maximum(total, 1e-6) * 1.6, 0.0, 1.0)[:, None]
@@ -303,8 +338,10 @@ def render_scene(scene, height, width, translation=(0.0, 0.0, 0.0)):
   footprint = t * np.pi / height
   albedo = _texture(scene, points, normals, ids, footprint)
   rgb = np.clip(albedo * _shade(scene, points, normals)[:, None], 0.0, 1.0)
-  return (rgb.reshape(height, width, 3).astype(np.float32),
-          t.reshape(height, width).astype(np.float32))
+  return (
+    rgb.reshape(height, width, 3).astype(np.float32),
+    t.reshape(height, width).astype(np.float32),
+  )
 
 
 class SyntheticScenes:
@@ -316,8 +353,17 @@ class SyntheticScenes:
     views [M, H, W, 3], view_depths [M, H, W], translations [M, 3].
   """
 
-  def __init__(self, *, seed=0, height=256, width=512, start=0, length=1000,
-               translations=(), doorway_probability=0.5):
+  def __init__(
+    self,
+    *,
+    seed=0,
+    height=256,
+    width=512,
+    start=0,
+    length=1000,
+    translations=(),
+    doorway_probability=0.5,
+  ):
     if width != 2 * height:
       raise ValueError(f"height, width: need W == 2H, got {height}x{width}")
     if length < 1 or start < 0:
@@ -334,8 +380,7 @@ class SyntheticScenes:
     index = int(index)
     if not 0 <= index < self.length:
       raise IndexError(f"index {index} out of range for {self.length} synthetic scenes")
-    scene = make_scene(self.seed, self.start + index,
-                       doorway_probability=self.doorway_probability)
+    scene = make_scene(self.seed, self.start + index, doorway_probability=self.doorway_probability)
     rgb, depth = render_scene(scene, self.height, self.width)
     out = {"rgb": rgb, "depth": depth, "mask": depth > 0}
     if len(self.translations):
@@ -346,6 +391,8 @@ class SyntheticScenes:
     return out
 
   def __repr__(self):
-    return (f"SyntheticScenes(seed={self.seed}, {self.height}x{self.width}, "
-            f"indices [{self.start}, {self.start + self.length}), "
-            f"{len(self.translations)} extra views)")
+    return (
+      f"SyntheticScenes(seed={self.seed}, {self.height}x{self.width}, "
+      f"indices [{self.start}, {self.start + self.length}), "
+      f"{len(self.translations)} extra views)"
+    )

@@ -18,16 +18,20 @@ from panojax import io
 from panojax.data import readers
 
 VIEWS = {"Up": (0.0, 0.26, 0.0), "Right": (0.26, 0.0, 0.0)}
-_NAME = re.compile(r"^(?P<prefix>.*)_(?P<kind>color|depth)_0_(?P<view>Left_Down|Right|Up)_"
-                   r"(?P<angle>-?[0-9.]+)\.(?P<ext>png|exr)$")
+_NAME = re.compile(
+  r"^(?P<prefix>.*)_(?P<kind>color|depth)_0_(?P<view>Left_Down|Right|Up)_"
+  r"(?P<angle>-?[0-9.]+)\.(?P<ext>png|exr)$"
+)
 
 
 def parse(path, where=""):
   """(prefix, view, angle) of a 3D60 file name, or DataError (naming `where` it was read)."""
   m = _NAME.match(str(path))
   if not m:
-    raise readers.DataError(f"{where + ': ' if where else ''}not a 3D60 file name: {path} "
-                            "(expected *_color_0_Left_Down_0.0.png or *_depth_0_Left_Down_0.0.exr)")
+    raise readers.DataError(
+      f"{where + ': ' if where else ''}not a 3D60 file name: {path} "
+      "(expected *_color_0_Left_Down_0.0.png or *_depth_0_Left_Down_0.0.exr)"
+    )
   return m["prefix"], m["view"], float(m["angle"])
 
 
@@ -38,8 +42,17 @@ def file_of(prefix, kind, view):
 class ThreeD60(readers.FileDataset):
   name = "3D60"
 
-  def __init__(self, root, split_list, *, height=256, views=(), on_error="raise", max_depth=None,
-               cache_dir=None):
+  def __init__(
+    self,
+    root,
+    split_list,
+    *,
+    height=256,
+    views=(),
+    on_error="raise",
+    max_depth=None,
+    cache_dir=None,
+  ):
     super().__init__(height=height, on_error=on_error, cache_dir=cache_dir)
     for v in views:
       if v not in VIEWS:
@@ -50,10 +63,12 @@ class ThreeD60(readers.FileDataset):
     for where, cols in readers.read_split_list(split_list, root):
       prefix, view, angle = parse(cols[0], where)
       if view != "Left_Down":
-        raise readers.DataError(f"{where}: entries must be Left_Down (the reference view), got "
-                                f"{cols[0]}")
-      files = [file_of(prefix, kind, v) for v in ("Left_Down",) + self.views
-               for kind in ("color", "depth")]
+        raise readers.DataError(
+          f"{where}: entries must be Left_Down (the reference view), got {cols[0]}"
+        )
+      files = [
+        file_of(prefix, kind, v) for v in ("Left_Down",) + self.views for kind in ("color", "depth")
+      ]
       rows.append(((prefix, angle), where, files))
     self.add_entries(rows, f"3D60 ({split_list})")
     self.translations = np.asarray([VIEWS[v] for v in self.views], np.float32).reshape(-1, 3)

@@ -75,9 +75,18 @@ class CoordNet(nnx.Module):
     in_channels: 3 (RGB), or 4 for the refinement net (RGB + coarse depth).
   """
 
-  def __init__(self, *, width: int, pairs: Sequence[int], aspp_width: int,
-               aspp_dilations: Sequence[int], init_depth: float = 2.5, coords: bool = True,
-               in_channels: int = 3, rngs: nnx.Rngs):
+  def __init__(
+    self,
+    *,
+    width: int,
+    pairs: Sequence[int],
+    aspp_width: int,
+    aspp_dilations: Sequence[int],
+    init_depth: float = 2.5,
+    coords: bool = True,
+    in_channels: int = 3,
+    rngs: nnx.Rngs,
+  ):
     w1, w2, w4 = width, 2 * width, 4 * width
     self.in_channels = in_channels
     self.coords = bool(coords)
@@ -95,8 +104,9 @@ class CoordNet(nnx.Module):
     self.up1b = layers.ConvBN(w2, w2, 3, rngs=rngs)
     self.up2 = layers.ConvBN(w2, w1, 3, rngs=rngs)
     self.up2b = layers.ConvBN(w1, w1, 3, rngs=rngs)
-    self.head = layers.Conv2d(w1 + e, 1, 7, use_bias=True,
-                              kernel_init=jax.nn.initializers.normal(1e-3), rngs=rngs)
+    self.head = layers.Conv2d(
+      w1 + e, 1, 7, use_bias=True, kernel_init=jax.nn.initializers.normal(1e-3), rngs=rngs
+    )
 
   def __call__(self, x):
     b, h, w, cin = x.shape

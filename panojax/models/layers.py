@@ -52,7 +52,7 @@ def block_call(block, *args):
 
   def run(state, *args):
     inner = nnx.merge(graphdef, state)
-    return inner(*args), nnx.state(inner)     # the block's BatchNorm statistics, updated
+    return inner(*args), nnx.state(inner)  # the block's BatchNorm statistics, updated
 
   out, state = jax.checkpoint(run)(state, *args)
   nnx.update(block, state)
@@ -71,8 +71,9 @@ def he_normal(key, shape, dtype=jnp.float32):
   shape = tuple(shape)
   fan_in = math.prod(shape[:-1])
   if len(shape) < 2 or fan_in < 1 or shape[-1] < 1:
-    raise ValueError(f"he_normal: expected a kernel shape [..., Cin, Cout] with no empty axis, "
-                     f"got {shape}")
+    raise ValueError(
+      f"he_normal: expected a kernel shape [..., Cin, Cout] with no empty axis, got {shape}"
+    )
   std = math.sqrt(2.0 / fan_in) / 0.87962566103423978  # flax's correction
 
   def draw(bits):
@@ -82,8 +83,7 @@ def he_normal(key, shape, dtype=jnp.float32):
       x[out] = rng.standard_normal(int(out.sum()))
     return (x * std).astype(dtype)
 
-  return jax.pure_callback(draw, jax.ShapeDtypeStruct(shape, dtype), key,
-                           vmap_method="sequential")
+  return jax.pure_callback(draw, jax.ShapeDtypeStruct(shape, dtype), key, vmap_method="sequential")
 
 
 class BatchNorm(nnx.BatchNorm):
@@ -106,16 +106,30 @@ class BatchNorm(nnx.BatchNorm):
 class Conv2d(nnx.Module):
   """2D convolution with ERP padding ("same" output size, divided by the stride)."""
 
-  def __init__(self, cin, cout, kernel=3, *, stride=1, dilation=1, use_bias=False,
-               kernel_init=he_normal, rngs: nnx.Rngs):
+  def __init__(
+    self,
+    cin,
+    cout,
+    kernel=3,
+    *,
+    stride=1,
+    dilation=1,
+    use_bias=False,
+    kernel_init=he_normal,
+    rngs: nnx.Rngs,
+  ):
     self.kernel = nnx.Param(kernel_init(rngs.params(), (kernel, kernel, cin, cout), jnp.float32))
     self.bias = nnx.Param(jnp.zeros((cout,), jnp.float32)) if use_bias else None
     self.stride, self.dilation = stride, dilation
     self.pad = dilation * (kernel - 1) // 2
 
   def __call__(self, x):
-    y = ops.conv2d(ops.pad_erp(x, self.pad, self.pad), self.kernel[...].astype(x.dtype),
-                   stride=self.stride, dilation=self.dilation)
+    y = ops.conv2d(
+      ops.pad_erp(x, self.pad, self.pad),
+      self.kernel[...].astype(x.dtype),
+      stride=self.stride,
+      dilation=self.dilation,
+    )
     return y if self.bias is None else y + self.bias[...].astype(y.dtype)
 
 
@@ -168,8 +182,10 @@ class ASPP(nnx.Module):
   """Atrous spatial pyramid pooling: 1x1, three dilated 3x3 (6/12/18), image pooling, fuse."""
 
   def __init__(self, cin, width, cout, dilations=(6, 12, 18), *, rngs: nnx.Rngs):
-    self.branches = nnx.List([ConvBN(cin, width, 1, relu=False, rngs=rngs)] + [
-        ConvBN(cin, width, 3, dilation=d, relu=False, rngs=rngs) for d in dilations])
+    self.branches = nnx.List(
+      [ConvBN(cin, width, 1, relu=False, rngs=rngs)]
+      + [ConvBN(cin, width, 3, dilation=d, relu=False, rngs=rngs) for d in dilations]
+    )
     self.pool = ConvBN(cin, width, 1, relu=False, rngs=rngs)
     self.fuse = ConvBN(width * (len(dilations) + 2), cout, 1, relu=False, rngs=rngs)
 
@@ -195,7 +211,7 @@ class SPP(nnx.Module):
       kh, kw = max(1, min(s, h)), max(1, min(s, w))
       y = conv(ops.avg_pool(x, kh, kw))
       if h % y.shape[1] == 0 and w % y.shape[2] == 0 and h // y.shape[1] == w // y.shape[2]:
-        out.append(ops.upsample_bilinear(y, h, w))      # wraps at the seam
+        out.append(ops.upsample_bilinear(y, h, w))  # wraps at the seam
       else:
         out.append(jax.image.resize(y, (b, h, w, y.shape[-1]), "linear"))
     return out

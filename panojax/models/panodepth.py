@@ -65,10 +65,22 @@ class PanoDepth(nnx.Module):
       "none" keeps them.
   """
 
-  def __init__(self, *, mode: str, coarse: Mapping, stereo: Mapping,
-               views: Sequence[Sequence[float]], tau: float, min_splat_weight: float,
-               d_min: float, d_max: float, kernels: str = "auto", dtype: str = "float32",
-               remat: str = "none", rngs: nnx.Rngs):
+  def __init__(
+    self,
+    *,
+    mode: str,
+    coarse: Mapping,
+    stereo: Mapping,
+    views: Sequence[Sequence[float]],
+    tau: float,
+    min_splat_weight: float,
+    d_min: float,
+    d_max: float,
+    kernels: str = "auto",
+    dtype: str = "float32",
+    remat: str = "none",
+    rngs: nnx.Rngs,
+  ):
     if mode not in MODES:
       raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
     if dtype not in DTYPES:
@@ -88,11 +100,15 @@ class PanoDepth(nnx.Module):
     if mode in ("two_stage", "stereo"):
       warp = stereo.get("warp", "linear")
       if self.baselines.ndim == 2 and warp != "exact":
-        raise ValueError(f"views: non-vertical views {self.translations.tolist()} need "
-                         f"stereo.warp='exact', got {warp!r}")
+        raise ValueError(
+          f"views: non-vertical views {self.translations.tolist()} need "
+          f"stereo.warp='exact', got {warp!r}"
+        )
       if mode == "stereo" and stereo.get("level1") == "prior":
-        raise ValueError("stereo.level1='prior' centres the stereo on the coarse depth; the "
-                         "stereo-only mode has none (use level1='sweep')")
+        raise ValueError(
+          "stereo.level1='prior' centres the stereo on the coarse depth; the "
+          "stereo-only mode has none (use level1='sweep')"
+        )
       self.stereo = SphericalStereo(**stereo, d_min=d_min, d_max=d_max, rngs=rngs)
 
   @classmethod
@@ -126,8 +142,10 @@ class PanoDepth(nnx.Module):
         return out
       if self.mode == "refine":
         rel = coordnet.clamped_depth(coarse, self.d_min, self.d_max) / self.d_max
-        return {**out, "depth": self._net(self.refine,
-                                          jnp.concatenate([images, rel[..., None]], -1))}
+        return {
+          **out,
+          "depth": self._net(self.refine, jnp.concatenate([images, rel[..., None]], -1)),
+        }
       return {**out, **self._two_stage(images, coarse)}
 
   def _net(self, net, x):
@@ -137,8 +155,9 @@ class PanoDepth(nnx.Module):
   def _two_stage(self, images, coarse):
     """Novel views by DIBR from the coarse depth, then stereo on them."""
     d = coordnet.clamped_depth(coarse, self.d_min, self.d_max)
-    render = lambda im, dd: dibr.render_views(im, dd, self.translations, tau=self.tau,
-                                              min_weight=self.min_splat_weight)
+    render = lambda im, dd: dibr.render_views(
+      im, dd, self.translations, tau=self.tau, min_weight=self.min_splat_weight
+    )
     views, masks = jax.vmap(render)(images, d)
     prior = d if self.stereo.use_prior else None
     return {"synth": views, "synth_masks": masks, **self._stereo(images, views, prior)}
@@ -149,9 +168,11 @@ class PanoDepth(nnx.Module):
 
   def _given_views(self, views):
     if views is None:
-      raise ValueError("views: stereo mode needs the extra views [B, M, H, W, 3] (in "
-                       "training: config.data.with_views = True, and data.views = "
-                       "model.views)")
+      raise ValueError(
+        "views: stereo mode needs the extra views [B, M, H, W, 3] (in "
+        "training: config.data.with_views = True, and data.views = "
+        "model.views)"
+      )
     if views.shape[1] != len(self.translations):
       raise ValueError(f"views: expected {len(self.translations)} views, got {views.shape}")
     return views

@@ -35,8 +35,11 @@ class BasicBlock(nnx.Module):
   def __init__(self, cin, cout, *, stride=1, dilation=1, rngs: nnx.Rngs):
     self.a = layers.ConvBN(cin, cout, 3, stride=stride, dilation=dilation, rngs=rngs)
     self.b = layers.ConvBN(cout, cout, 3, dilation=dilation, relu=False, rngs=rngs)
-    self.proj = (layers.ConvBN(cin, cout, 1, stride=stride, relu=False, rngs=rngs)
-                 if stride != 1 or cin != cout else None)
+    self.proj = (
+      layers.ConvBN(cin, cout, 1, stride=stride, relu=False, rngs=rngs)
+      if stride != 1 or cin != cout
+      else None
+    )
 
   def __call__(self, x):
     skip = x if self.proj is None else self.proj(x)
@@ -50,16 +53,39 @@ class FeatureExtractor(nnx.Module):
   level 3 at full resolution.
   """
 
-  def __init__(self, *, width: int, blocks: Sequence[int], spp_scales: Sequence[int],
-               feature_channels: Sequence[int], num_levels: int, rngs: nnx.Rngs):
+  def __init__(
+    self,
+    *,
+    width: int,
+    blocks: Sequence[int],
+    spp_scales: Sequence[int],
+    feature_channels: Sequence[int],
+    num_levels: int,
+    rngs: nnx.Rngs,
+  ):
     w = width
     self.num_levels = num_levels
-    self.first = nnx.List([layers.ConvBN(3, w, 3, stride=2, rngs=rngs),
-                           layers.ConvBN(w, w, 3, rngs=rngs), layers.ConvBN(w, w, 3, rngs=rngs)])
+    self.first = nnx.List(
+      [
+        layers.ConvBN(3, w, 3, stride=2, rngs=rngs),
+        layers.ConvBN(w, w, 3, rngs=rngs),
+        layers.ConvBN(w, w, 3, rngs=rngs),
+      ]
+    )
 
     def stage(cin, cout, n, stride=1, dilation=1):
-      return nnx.List([BasicBlock(cin if i == 0 else cout, cout, stride=stride if i == 0 else 1,
-                                  dilation=dilation, rngs=rngs) for i in range(n)])
+      return nnx.List(
+        [
+          BasicBlock(
+            cin if i == 0 else cout,
+            cout,
+            stride=stride if i == 0 else 1,
+            dilation=dilation,
+            rngs=rngs,
+          )
+          for i in range(n)
+        ]
+      )
 
     self.layer1 = stage(w, w, blocks[0])
     self.layer2 = stage(w, 2 * w, blocks[1], stride=2)
@@ -132,29 +158,30 @@ class Aggregation(nnx.Module):
   """PSMNet stacked hourglass: cost volume [B, D, h, w, C] -> list of logits [B, D, h, w]."""
 
   def __init__(self, cin, c, num_hourglasses, *, rngs: nnx.Rngs):
-    self.dres0 = nnx.List([layers.Conv3dBN(cin, c, rngs=rngs),
-                           layers.Conv3dBN(c, c, rngs=rngs)])
-    self.dres1 = nnx.List([layers.Conv3dBN(c, c, rngs=rngs),
-                           layers.Conv3dBN(c, c, relu=False, rngs=rngs)])
-    self.hourglasses = nnx.List([Hourglass(c, rngs=rngs)
-                                 for _ in range(num_hourglasses)])
-    self.heads = nnx.List([nnx.List([layers.Conv3dBN(c, c, rngs=rngs),
-                                     layers.Conv3d(c, 1, use_bias=True, rngs=rngs)])
-                           for _ in range(num_hourglasses)])
+    self.dres0 = nnx.List([layers.Conv3dBN(cin, c, rngs=rngs), layers.Conv3dBN(c, c, rngs=rngs)])
+    self.dres1 = nnx.List(
+      [layers.Conv3dBN(c, c, rngs=rngs), layers.Conv3dBN(c, c, relu=False, rngs=rngs)]
+    )
+    self.hourglasses = nnx.List([Hourglass(c, rngs=rngs) for _ in range(num_hourglasses)])
+    self.heads = nnx.List(
+      [
+        nnx.List([layers.Conv3dBN(c, c, rngs=rngs), layers.Conv3d(c, 1, use_bias=True, rngs=rngs)])
+        for _ in range(num_hourglasses)
+      ]
+    )
 
   def __call__(self, volume):
     cost0 = self.dres0[1](self.dres0[0](volume))
     cost0 = self.dres1[1](self.dres1[0](cost0)) + cost0
     logits, out, pre, post, total = [], cost0, None, None, None
     for i, (hg, head) in enumerate(zip(self.hourglasses, self.heads, strict=True)):
-      out, pre_i, post_i = layers.block_call(hg, out, post if i else None,
-                                             pre if i else None)
+      out, pre_i, post_i = layers.block_call(hg, out, post if i else None, pre if i else None)
       out = out + cost0
       if i == 0:
         pre, post = pre_i, post_i
       else:
         post = post_i
-      cost = head[1](head[0](out).astype(jnp.float32))[..., 0]   # one channel: in float32
+      cost = head[1](head[0](out).astype(jnp.float32))[..., 0]  # one channel: in float32
       total = cost if total is None else cost + total
       logits.append(total)
     return logits
@@ -181,12 +208,26 @@ class SphericalStereo(nnx.Module):
     warp: "linear" (paper), "exact" or "disparity" (`swl.spherical_warp`).
   """
 
-  def __init__(self, *, width: int, blocks: Sequence[int], feature_channels: Sequence[int],
-               spp_scales: Sequence[int], volume_channels: Sequence[int],
-               hourglasses: Sequence[int], planes: Sequence[int],
-               interval_ratio: Sequence[float], d_min: float, d_max: float,
-               plane_mode: str = "inverse", plane_seed: int = 0, level1: str = "sweep",
-               prior_interval_ratio: float = 0.25, warp: str = "linear", rngs: nnx.Rngs):
+  def __init__(
+    self,
+    *,
+    width: int,
+    blocks: Sequence[int],
+    feature_channels: Sequence[int],
+    spp_scales: Sequence[int],
+    volume_channels: Sequence[int],
+    hourglasses: Sequence[int],
+    planes: Sequence[int],
+    interval_ratio: Sequence[float],
+    d_min: float,
+    d_max: float,
+    plane_mode: str = "inverse",
+    plane_seed: int = 0,
+    level1: str = "sweep",
+    prior_interval_ratio: float = 0.25,
+    warp: str = "linear",
+    rngs: nnx.Rngs,
+  ):
     self.planes = tuple(int(d) for d in planes)
     self.num_levels = len(self.planes)
     if not 1 <= self.num_levels <= 3:
@@ -203,12 +244,20 @@ class SphericalStereo(nnx.Module):
     self.prior_interval_ratio = float(prior_interval_ratio)
     self.warp = warp
     self.d_min, self.d_max = float(d_min), float(d_max)
-    self.features = FeatureExtractor(width=width, blocks=blocks, spp_scales=spp_scales,
-                                     feature_channels=feature_channels,
-                                     num_levels=self.num_levels, rngs=rngs)
-    self.aggregations = nnx.List([
+    self.features = FeatureExtractor(
+      width=width,
+      blocks=blocks,
+      spp_scales=spp_scales,
+      feature_channels=feature_channels,
+      num_levels=self.num_levels,
+      rngs=rngs,
+    )
+    self.aggregations = nnx.List(
+      [
         Aggregation(feature_channels[l], volume_channels[l], hourglasses[l], rngs=rngs)
-        for l in range(self.num_levels)])
+        for l in range(self.num_levels)
+      ]
+    )
     if self.use_prior:
       # Zero final cost convolutions: flat logits, so the untrained net returns the prior and
       # the corrections grow from there (their gradients are not zero).
@@ -216,8 +265,9 @@ class SphericalStereo(nnx.Module):
         for head in agg.heads:
           head[1].kernel[...] = jnp.zeros_like(head[1].kernel[...])
     key = jax.random.key(plane_seed)
-    self.level1_planes = nnx.Variable(swl.hypothesis_planes(
-        self.d_min, self.d_max, self.planes[0], plane_mode, key=key))
+    self.level1_planes = nnx.Variable(
+      swl.hypothesis_planes(self.d_min, self.d_max, self.planes[0], plane_mode, key=key)
+    )
 
   def __call__(self, images, sources, baselines, prior=None):
     b, h, w, _ = images.shape
@@ -233,8 +283,10 @@ class SphericalStereo(nnx.Module):
       raise ValueError(f"baselines: 3-vector translations need warp='exact', got {self.warp!r}")
     use_prior = self.use_prior
     if use_prior and (prior is None or prior.shape != (b, h, w)):
-      raise ValueError(f"prior: level1='prior' needs a depth map [{b}, {h}, {w}], got "
-                       f"{None if prior is None else prior.shape}")
+      raise ValueError(
+        f"prior: level1='prior' needs a depth map [{b}, {h}, {w}], got "
+        f"{None if prior is None else prior.shape}"
+      )
     feats = self.features(jnp.concatenate([images[:, None], sources], 1).reshape(-1, h, w, 3))
     spacing = (1 / self.d_min - 1 / self.d_max) / (self.planes[0] - 1)
     if use_prior:
@@ -245,34 +297,43 @@ class SphericalStereo(nnx.Module):
     levels, intermediates, prev, last = [], [], None, None
     for l in range(self.num_levels):
       f = feats[l].reshape((b, m + 1) + feats[l].shape[1:])
-      f32 = f.astype(jnp.float32)        # the cost volume's variance cancels in bfloat16
+      f32 = f.astype(jnp.float32)  # the cost volume's variance cancels in bfloat16
       fh, fw = f.shape[2:4]
       if l == 0 and not use_prior:
         planes = self.level1_planes[...]
-        cost = jax.vmap(volume, in_axes=(0, 0, None, None))(f32[:, 0], f32[:, 1:], baselines,
-                                                            planes)
-        logits = self.aggregations[l](cost.astype(f.dtype))       # float32 logits
+        cost = jax.vmap(volume, in_axes=(0, 0, None, None))(
+          f32[:, 0], f32[:, 1:], baselines, planes
+        )
+        logits = self.aggregations[l](cost.astype(f.dtype))  # float32 logits
         depths = [regress(lg, planes) for lg in logits]
       else:
-        if use_prior:       # centred on the estimate so far (its block mean, inverse depth)
+        if use_prior:  # centred on the estimate so far (its block mean, inverse depth)
           centre = 1.0 / estimate.reshape(b, fh, h // fh, fw, w // fw).mean(axis=(2, 4))
         else:
-          centre = ops.upsample_bilinear(jax.lax.stop_gradient(prev)[..., None], fh,
-                                            fw)[..., 0]
+          centre = ops.upsample_bilinear(jax.lax.stop_gradient(prev)[..., None], fh, fw)[..., 0]
         interval = spacing * (self.interval_ratio[l - 1] if l else 1.0)
-        planes = jax.vmap(lambda p, n=self.planes[l], iv=interval: swl.cascade_planes(
-            p, n, iv, self.d_min, self.d_max))(centre)                    # [B, D, fh, fw]
+        planes = jax.vmap(
+          lambda p, n=self.planes[l], iv=interval: swl.cascade_planes(
+            p, n, iv, self.d_min, self.d_max
+          )
+        )(centre)  # [B, D, fh, fw]
         cost = jax.vmap(volume, in_axes=(0, 0, None, 0))(f32[:, 0], f32[:, 1:], baselines, planes)
-        logits = self.aggregations[l](cost.astype(f.dtype))       # float32 logits
+        logits = self.aggregations[l](cost.astype(f.dtype))  # float32 logits
         depths = [jax.vmap(swl.regress_depth)(lg, planes) for lg in logits]
       prev, last = depths[-1], logits[-1]
       if use_prior:
         # The level's correction: its expected inverse depth minus that of flat logits (so
         # an untrained level changes nothing, even where the window is clipped at a bound).
         flat = jnp.mean(1.0 / planes, axis=1)
-        full = [1.0 / jnp.clip(estimate + ops.upsample_bilinear(
-            (1.0 / d - flat)[..., None], h, w)[..., 0], 1 / self.d_max, 1 / self.d_min)
-            for d in depths]
+        full = [
+          1.0
+          / jnp.clip(
+            estimate + ops.upsample_bilinear((1.0 / d - flat)[..., None], h, w)[..., 0],
+            1 / self.d_max,
+            1 / self.d_min,
+          )
+          for d in depths
+        ]
         estimate = jax.lax.stop_gradient(1.0 / full[-1])
       else:
         full = [ops.upsample_bilinear(d[..., None], h, w)[..., 0] for d in depths]

@@ -32,8 +32,15 @@ def channel_sum(a: jax.Array, kernels: str = "xla") -> jax.Array:
   return rows.sum(axis=(0, 1)).reshape(-1, c).sum(axis=0)
 
 
-def batch_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, epsilon: float = 1e-5,
-               relu: bool = False, *, kernels: str | None = None):
+def batch_norm(
+  x: jax.Array,
+  scale: jax.Array,
+  bias: jax.Array,
+  epsilon: float = 1e-5,
+  relu: bool = False,
+  *,
+  kernels: str | None = None,
+):
   """Training-mode BatchNorm over all axes but the last, optionally followed by ReLU.
 
   Args:
@@ -56,8 +63,10 @@ def _batch_norm(x, scale, bias, epsilon, relu, kernels):
 
 def _batch_norm_fwd(x, scale, bias, epsilon, relu, kernels):
   if x.ndim < 2 or scale.shape != x.shape[-1:] or bias.shape != x.shape[-1:]:
-    raise ValueError(f"batch_norm: expected x [..., W, C] with scale and bias [C], got x "
-                     f"{x.shape}, scale {scale.shape}, bias {bias.shape}")
+    raise ValueError(
+      f"batch_norm: expected x [..., W, C] with scale and bias [C], got x "
+      f"{x.shape}, scale {scale.shape}, bias {bias.shape}"
+    )
   n = x.size // x.shape[-1]
   x32 = x.astype(jnp.float32)
   mean = channel_sum(x32, kernels) / n
@@ -76,7 +85,7 @@ def _batch_norm_bwd(epsilon, relu, kernels, residuals, cotangents):
   n = x.size // x.shape[-1]
   g = g.astype(jnp.float32)
   centred = x.astype(jnp.float32) - mean
-  if relu:      # the forward's pre-activation, recomputed (same expression, same mask)
+  if relu:  # the forward's pre-activation, recomputed (same expression, same mask)
     g = jnp.where(centred * (rstd * scale) + bias > 0, g, 0.0)
   xhat = centred * rstd
   d_bias = channel_sum(g, kernels)

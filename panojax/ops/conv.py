@@ -46,8 +46,9 @@ def matmul_channels(x: jax.Array, w: jax.Array) -> jax.Array:
   return (x.reshape(-1, x.shape[-1]) @ w).reshape(x.shape[:-1] + w.shape[-1:])
 
 
-def conv2d(x: jax.Array, kernel: jax.Array, *, stride: int = 1, dilation: int = 1,
-           kernels: str | None = None) -> jax.Array:
+def conv2d(
+  x: jax.Array, kernel: jax.Array, *, stride: int = 1, dilation: int = 1, kernels: str | None = None
+) -> jax.Array:
   """VALID 2D convolution of x [B, H, W, Cin] with kernel [kh, kw, Cin, Cout].
 
   Under the "cpu" policy: a 1x1 kernel is `matmul_channels` of the strided pixels, a one-channel
@@ -65,9 +66,9 @@ def conv2d(x: jax.Array, kernel: jax.Array, *, stride: int = 1, dilation: int = 
       return winograd.conv2d(x, kernel) if dilation == 1 else winograd.conv2d_dilated2(x, kernel)
     if stride == 2 and dilation == 1:
       return conv2d_stride2_s2d(x, kernel)
-  return jax.lax.conv_general_dilated(x, kernel, (stride, stride), "VALID",
-                                      rhs_dilation=(dilation, dilation),
-                                      dimension_numbers=_DN2)
+  return jax.lax.conv_general_dilated(
+    x, kernel, (stride, stride), "VALID", rhs_dilation=(dilation, dilation), dimension_numbers=_DN2
+  )
 
 
 def conv2d_stride2_s2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
@@ -89,8 +90,9 @@ def conv2d_stride2_s2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
   return y[:, :oh, :ow]
 
 
-def conv3d_valid(x: jax.Array, kernel: jax.Array, *, stride=(1, 1, 1),
-                 kernels: str | None = None) -> jax.Array:
+def conv3d_valid(
+  x: jax.Array, kernel: jax.Array, *, stride=(1, 1, 1), kernels: str | None = None
+) -> jax.Array:
   """VALID 3D convolution of x [B, D, H, W, Cin] with kernel [kd, kh, kw, Cin, Cout].
 
   "xla": `lax.conv_general_dilated`. "cpu": one 2D convolution per depth tap, summed
@@ -106,18 +108,18 @@ def conv3d_valid(x: jax.Array, kernel: jax.Array, *, stride=(1, 1, 1),
     return conv3d_tap_outputs(x, kernel)
   total = None
   for k in range(kd):
-    sl = x[:, k: k + sd * (out_d - 1) + 1: sd].reshape(b * out_d, h, w, c)
+    sl = x[:, k : k + sd * (out_d - 1) + 1 : sd].reshape(b * out_d, h, w, c)
     if stride[1] == stride[2]:
       y = conv2d(sl, kernel[k], stride=stride[1], kernels="cpu")
     else:
-      y = jax.lax.conv_general_dilated(sl, kernel[k], stride[1:], "VALID",
-                                       dimension_numbers=_DN2)
+      y = jax.lax.conv_general_dilated(sl, kernel[k], stride[1:], "VALID", dimension_numbers=_DN2)
     total = y if total is None else total + y
   return total.reshape((b, out_d) + total.shape[1:])
 
 
-def conv3d_erp(x: jax.Array, kernel: jax.Array, *, stride: int = 1,
-               kernels: str | None = None) -> jax.Array:
+def conv3d_erp(
+  x: jax.Array, kernel: jax.Array, *, stride: int = 1, kernels: str | None = None
+) -> jax.Array:
   """3x3x3 convolution of a cost volume x [B, D, H, W, Cin] with ERP padding (zeros in D and H,
   wrap-around in W), stride 1 or 2: [B, D/s, H/s, W/s, Cout] (sizes rounded up).
 
@@ -129,8 +131,10 @@ def conv3d_erp(x: jax.Array, kernel: jax.Array, *, stride: int = 1,
   Otherwise `conv3d_valid` of the padded volume.
   """
   if x.ndim != 5 or kernel.shape[:4] != (3, 3, 3, x.shape[-1]) or stride not in (1, 2):
-    raise ValueError(f"conv3d_erp: expected x [B, D, H, W, Cin], a [3, 3, 3, Cin, Cout] kernel "
-                     f"and stride 1 or 2, got x {x.shape}, kernel {kernel.shape}, stride {stride}")
+    raise ValueError(
+      f"conv3d_erp: expected x [B, D, H, W, Cin], a [3, 3, 3, Cin, Cout] kernel "
+      f"and stride 1 or 2, got x {x.shape}, kernel {kernel.shape}, stride {stride}"
+    )
   kernels = policy.resolve(kernels)
   cout = kernel.shape[-1]
   if kernels == "cpu" and cout > 1:
@@ -143,15 +147,19 @@ def conv3d_erp(x: jax.Array, kernel: jax.Array, *, stride: int = 1,
 
     if stride == 1:
       z = conv(xp, jnp.concatenate([kernel[0], kernel[1], kernel[2]], axis=-1))
-      z0, z1, z2 = z[..., :cout], z[..., cout: 2 * cout], z[..., 2 * cout:]
+      z0, z1, z2 = z[..., :cout], z[..., cout : 2 * cout], z[..., 2 * cout :]
       return z1 + pad_depth(z0[:, :-1], 1, 0) + pad_depth(z2[:, 1:], 0, 1)
     out_d = (d + 1) // 2
     odd = conv(xp[:, 1::2], jnp.concatenate([kernel[0], kernel[2]], axis=-1))
-    z0, z2 = odd[..., :cout], odd[..., cout:]                      # d // 2 slices each
-    return (conv(xp[:, 0::2], kernel[1]) + pad_depth(z0[:, : out_d - 1], 1, 0)
-            + pad_depth(z2, 0, out_d - odd.shape[1]))
-  return conv3d_valid(pad_depth(pad_erp(x, 1, 1), 1, 1), kernel, stride=(stride,) * 3,
-                      kernels=kernels)
+    z0, z2 = odd[..., :cout], odd[..., cout:]  # d // 2 slices each
+    return (
+      conv(xp[:, 0::2], kernel[1])
+      + pad_depth(z0[:, : out_d - 1], 1, 0)
+      + pad_depth(z2, 0, out_d - odd.shape[1])
+    )
+  return conv3d_valid(
+    pad_depth(pad_erp(x, 1, 1), 1, 1), kernel, stride=(stride,) * 3, kernels=kernels
+  )
 
 
 def conv3d_tap_outputs(x: jax.Array, kernel: jax.Array) -> jax.Array:
@@ -168,13 +176,13 @@ def conv3d_tap_outputs(x: jax.Array, kernel: jax.Array) -> jax.Array:
   """
   b, d, h, w, c = x.shape
   kd, kh, kw, _, cout = kernel.shape
-  taps = jnp.transpose(kernel, (0, 1, 2, 4, 3)).reshape(-1, c)     # [kd kh kw Cout, Cin]
+  taps = jnp.transpose(kernel, (0, 1, 2, 4, 3)).reshape(-1, c)  # [kd kh kw Cout, Cin]
   z = jax.lax.dot_general(taps, x.reshape(-1, c), (((1,), (1,)), ((), ())))
   z = z.reshape(kd, kh, kw, cout, b, d, h, w)
   ow, oh, od = w - kw + 1, h - kh + 1, d - kd + 1
-  z = sum(z[:, :, j, ..., j: j + ow] for j in range(kw))           # [kd, kh, C, B, D, H, OW]
-  z = sum(z[:, i, ..., i: i + oh, :] for i in range(kh))           # [kd, C, B, D, OH, OW]
-  z = sum(z[t, :, :, t: t + od] for t in range(kd))                # [C, B, OD, OH, OW]
+  z = sum(z[:, :, j, ..., j : j + ow] for j in range(kw))  # [kd, kh, C, B, D, H, OW]
+  z = sum(z[:, i, ..., i : i + oh, :] for i in range(kh))  # [kd, C, B, D, OH, OW]
+  z = sum(z[t, :, :, t : t + od] for t in range(kd))  # [C, B, OD, OH, OW]
   return jnp.moveaxis(z, 0, -1)
 
 
@@ -190,8 +198,9 @@ def _pad_end(x):
   return jnp.pad(x, ((0, 0), (0, 1), (0, 1), (0, 0), (0, 0)))
 
 
-def conv_transpose3d_x2(x: jax.Array, kernel: jax.Array, *,
-                        kernels: str | None = None) -> jax.Array:
+def conv_transpose3d_x2(
+  x: jax.Array, kernel: jax.Array, *, kernels: str | None = None
+) -> jax.Array:
   """Stride-2 transposed 3D convolution doubling D, H and W of [B, D, H, W, Cin].
 
   Args:
@@ -207,8 +216,9 @@ def conv_transpose3d_x2(x: jax.Array, kernel: jax.Array, *,
   xp = _pad_end(x)
   if policy.resolve(kernels) == "xla":
     flipped = kernel[::-1, ::-1, ::-1]
-    y = jax.lax.conv_general_dilated(xp, flipped, (1, 1, 1), [(1, 1)] * 3,
-                                     lhs_dilation=(2, 2, 2), dimension_numbers=_DN3)
+    y = jax.lax.conv_general_dilated(
+      xp, flipped, (1, 1, 1), [(1, 1)] * 3, lhs_dilation=(2, 2, 2), dimension_numbers=_DN3
+    )
     return y[:, : 2 * d, : 2 * h, : 2 * w]
 
   def subpixel_kernel(kd):
@@ -225,10 +235,10 @@ def conv_transpose3d_x2(x: jax.Array, kernel: jax.Array, *,
     for (p, od), kd in _PHASE_TAP.items():
       if p != pd:
         continue
-      sl = xp[:, od: od + d]                                       # [B, D, H+1, W+1, Cin]
+      sl = xp[:, od : od + d]  # [B, D, H+1, W+1, Cin]
       y = conv2d(sl.reshape(b * d, h + 1, w + 1, cin), subpixel_kernel(kd), kernels="cpu")
       total = y if total is None else total + y
     phases.append(total.reshape(b, d, h, w, 2, 2, cout))
-  y = jnp.stack(phases, axis=2)                                    # [B, D, 2, H, W, 2, 2, C]
-  y = jnp.transpose(y, (0, 1, 2, 3, 5, 4, 6, 7))                   # [B, D, 2, H, 2, W, 2, C]
+  y = jnp.stack(phases, axis=2)  # [B, D, 2, H, W, 2, 2, C]
+  y = jnp.transpose(y, (0, 1, 2, 3, 5, 4, 6, 7))  # [B, D, 2, H, 2, W, 2, C]
   return y.reshape(b, 2 * d, 2 * h, 2 * w, cout)

@@ -50,7 +50,7 @@ def use(kernels):
 
 
 def resolve(kernels=None):
-  """"xla" or "cpu": `kernels` (None: the innermost `use`, else "auto") with "auto" resolved for
+  """ "xla" or "cpu": `kernels` (None: the innermost `use`, else "auto") with "auto" resolved for
   the default backend."""
   kernels = check(_current.get() if kernels is None else kernels)
   if kernels == "auto":
@@ -77,11 +77,13 @@ def for_platforms(fn, platforms):
     def branch(*args):
       with target(platform):
         return fn(*args)
+
     return branch
 
   cpu = [p for p in platforms if p == "cpu"]
   others = [p for p in platforms if p != "cpu"]
   if not (cpu and others):
     return traced_for(platforms[0])
-  return lambda *args: jax.lax.platform_dependent(*args, cpu=traced_for("cpu"),
-                                                  default=traced_for(others[0]))
+  return lambda *args: jax.lax.platform_dependent(
+    *args, cpu=traced_for("cpu"), default=traced_for(others[0])
+  )

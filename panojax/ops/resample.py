@@ -17,7 +17,7 @@ def upsample_bilinear(x: jax.Array, height: int, width: int) -> jax.Array:
   xp = pad_erp(x, 0, 1)
   pad_out = width // w
   y = jax.image.resize(xp, (b, height, width + 2 * pad_out, c), "linear")
-  return y[:, :, pad_out: pad_out + width]
+  return y[:, :, pad_out : pad_out + width]
 
 
 def avg_pool(x: jax.Array, kh: int, kw: int) -> jax.Array:
@@ -25,8 +25,10 @@ def avg_pool(x: jax.Array, kh: int, kw: int) -> jax.Array:
   window): [B, H // kh, W // kw, C], as a reshape and a mean. (The same pool as
   `lax.reduce_window` has a far slower gradient: a window sum over a dilated cotangent.)"""
   if x.ndim != 4 or not (1 <= kh <= x.shape[1] and 1 <= kw <= x.shape[2]):
-    raise ValueError(f"avg_pool: expected x [B, H, W, C] and a window of 1..H x 1..W, got x "
-                     f"{x.shape}, window {kh}x{kw}")
+    raise ValueError(
+      f"avg_pool: expected x [B, H, W, C] and a window of 1..H x 1..W, got x "
+      f"{x.shape}, window {kh}x{kw}"
+    )
   b, h, w, c = x.shape
   oh, ow = h // kh, w // kw
   return x[:, : oh * kh, : ow * kw].reshape(b, oh, kh, ow, kw, c).mean(axis=(2, 4))

@@ -26,8 +26,8 @@ import numpy as np
 
 MIN_CHANNEL_PRODUCT = 128 * 128
 MIN_TILES = 1024
-POINTS = (0.0, 1.0, -1.0, 2.0, -0.5)    # the finite interpolation points (and infinity)
-OUT, TAPS = 4, 3                        # F(OUT, TAPS); tiles of OUT + TAPS - 1 = 6
+POINTS = (0.0, 1.0, -1.0, 2.0, -0.5)  # the finite interpolation points (and infinity)
+OUT, TAPS = 4, 3  # F(OUT, TAPS); tiles of OUT + TAPS - 1 = 6
 _DN2 = ("NHWC", "HWIO", "NHWC")
 
 
@@ -48,7 +48,7 @@ def transforms(points=POINTS, out=OUT, taps=TAPS):
   at = np.zeros((out, n))
   for i, ai in enumerate(a):
     others = np.delete(a, i)
-    bt[i, : n - 1] = np.poly(others)[::-1]           # ascending coefficients of M_i
+    bt[i, : n - 1] = np.poly(others)[::-1]  # ascending coefficients of M_i
     g[i] = ai ** np.arange(taps) / np.prod(ai - others)
     at[:, i] = ai ** np.arange(out)
   bt[n - 1] = np.poly(a)[::-1]
@@ -76,20 +76,21 @@ def _conv_tiles(x, kernel):
   b, h, w, c = x.shape
   n = OUT + TAPS - 1
   th, tw = (h - TAPS + 1) // OUT, (w - TAPS + 1) // OUT
-  rows = [x[:, i: i + OUT * (th - 1) + 1: OUT] for i in range(n)]        # [B, th, W, C]
-  rows = [_combine(_BT[a], rows) for a in range(n)]                        # B^T along H
+  rows = [x[:, i : i + OUT * (th - 1) + 1 : OUT] for i in range(n)]  # [B, th, W, C]
+  rows = [_combine(_BT[a], rows) for a in range(n)]  # B^T along H
   v = []
   for r in rows:
-    cols = [r[:, :, j: j + OUT * (tw - 1) + 1: OUT] for j in range(n)]   # [B, th, tw, C]
-    v += [_combine(_BT[bb], cols) for bb in range(n)]                      # ... and along W
-  v = jnp.stack(v).reshape(n * n, -1, c)                                   # [36, tiles, C]
+    cols = [r[:, :, j : j + OUT * (tw - 1) + 1 : OUT] for j in range(n)]  # [B, th, tw, C]
+    v += [_combine(_BT[bb], cols) for bb in range(n)]  # ... and along W
+  v = jnp.stack(v).reshape(n * n, -1, c)  # [36, tiles, C]
   g = jnp.asarray(_G, kernel.dtype)
   u = jnp.einsum("ai,ijco,bj->abco", g, kernel, g).reshape(n * n, c, -1)  # [36, C, O]
-  m = jax.lax.dot_general(v, u, (((2,), (1,)), ((0,), (0,))))              # [36, tiles, O]
+  m = jax.lax.dot_general(v, u, (((2,), (1,)), ((0,), (0,))))  # [36, tiles, O]
   m = m.reshape(n, n, b, th, tw, -1)
-  rows = [_combine(_AT[p], list(m)) for p in range(OUT)]                   # A^T along H
-  y = jnp.stack([jnp.stack([_combine(_AT[q], list(r)) for q in range(OUT)], axis=3)
-                 for r in rows], axis=2)                                   # [B, th, 4, tw, 4, O]
+  rows = [_combine(_AT[p], list(m)) for p in range(OUT)]  # A^T along H
+  y = jnp.stack(
+    [jnp.stack([_combine(_AT[q], list(r)) for q in range(OUT)], axis=3) for r in rows], axis=2
+  )  # [B, th, 4, tw, 4, O]
   return y.reshape(b, th * OUT, tw * OUT, -1)
 
 
@@ -97,7 +98,7 @@ def _conv_valid(x, kernel):
   b, h, w, c = x.shape
   oh, ow = h - TAPS + 1, w - TAPS + 1
   ph, pw = -oh % OUT, -ow % OUT
-  if ph or pw:     # whole tiles: pad the bottom and the right, crop the extra outputs
+  if ph or pw:  # whole tiles: pad the bottom and the right, crop the extra outputs
     x = jnp.pad(x, ((0, 0), (0, ph), (0, pw), (0, 0)))
   return _conv_tiles(x, kernel)[:, :oh, :ow]
 
@@ -107,8 +108,10 @@ def conv2d(x, kernel):
   """VALID 3x3 stride-1 convolution of x [B, H, W, Cin] (H, W >= 3) with kernel
   [3, 3, Cin, Cout]: [B, H - 2, W - 2, Cout]."""
   if x.ndim != 4 or kernel.shape[:3] != (TAPS, TAPS, x.shape[-1]) or min(x.shape[1:3]) < TAPS:
-    raise ValueError(f"winograd.conv2d: expected x [B, H >= 3, W >= 3, Cin] and a [3, 3, Cin, "
-                     f"Cout] kernel, got x {x.shape}, kernel {kernel.shape}")
+    raise ValueError(
+      f"winograd.conv2d: expected x [B, H >= 3, W >= 3, Cin] and a [3, 3, Cin, "
+      f"Cout] kernel, got x {x.shape}, kernel {kernel.shape}"
+    )
   return _conv_valid(x, kernel)
 
 
@@ -118,10 +121,11 @@ def _conv2d_fwd(x, kernel):
 
 def _conv2d_bwd(residuals, g):
   x, kernel = residuals
-  flipped = jnp.transpose(kernel[::-1, ::-1], (0, 1, 3, 2))               # [3, 3, Cout, Cin]
+  flipped = jnp.transpose(kernel[::-1, ::-1], (0, 1, 3, 2))  # [3, 3, Cout, Cin]
   dx = _conv_valid(jnp.pad(g, ((0, 0), (2, 2), (2, 2), (0, 0))), flipped)
-  _, kernel_vjp = jax.vjp(lambda k: jax.lax.conv_general_dilated(
-      x, k, (1, 1), "VALID", dimension_numbers=_DN2), kernel)
+  _, kernel_vjp = jax.vjp(
+    lambda k: jax.lax.conv_general_dilated(x, k, (1, 1), "VALID", dimension_numbers=_DN2), kernel
+  )
   return dx, kernel_vjp(g)[0]
 
 
@@ -136,7 +140,7 @@ def conv2d_dilated2(x, kernel):
   x = jnp.pad(x, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)))
   hs, ws = x.shape[1] // 2, x.shape[2] // 2
   phases = x.reshape(b, hs, 2, ws, 2, c).transpose(2, 4, 0, 1, 3, 5).reshape(4 * b, hs, ws, c)
-  y = conv2d(phases, kernel)                                               # [4B, hs-2, ws-2, O]
+  y = conv2d(phases, kernel)  # [4B, hs-2, ws-2, O]
   y = y.reshape(2, 2, b, hs - 2, ws - 2, -1).transpose(2, 3, 0, 4, 1, 5)
   return y.reshape(b, 2 * (hs - 2), 2 * (ws - 2), -1)[:, :oh, :ow]
 
@@ -147,6 +151,11 @@ def applies(x_shape, kernel_shape, stride, dilation):
   b, h, w, _ = x_shape
   kh, kw, cin, cout = kernel_shape
   oh, ow = h - 2 * dilation, w - 2 * dilation
-  return (stride == 1 and dilation in (1, 2) and (kh, kw) == (TAPS, TAPS)
-          and cin * cout >= MIN_CHANNEL_PRODUCT and min(oh, ow) >= 2 * OUT
-          and b * -(-oh // OUT) * -(-ow // OUT) >= MIN_TILES)
+  return (
+    stride == 1
+    and dilation in (1, 2)
+    and (kh, kw) == (TAPS, TAPS)
+    and cin * cout >= MIN_CHANNEL_PRODUCT
+    and min(oh, ow) >= 2 * OUT
+    and b * -(-oh // OUT) * -(-ow // OUT) >= MIN_TILES
+  )

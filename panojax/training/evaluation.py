@@ -50,14 +50,16 @@ def eval_batches(eval_step, variables, source_ds, mesh, batch_size, *, max_batch
     yield inputs, functools.partial(rows, out), rows(per_image)
 
 
-def evaluate(eval_step, variables, source_ds, mesh, batch_size, *, max_batches=None,
-             keep_first=False):
+def evaluate(
+  eval_step, variables, source_ds, mesh, batch_size, *, max_batches=None, keep_first=False
+):
   """One pass of `eval_batches`; returns (averaged metrics, (outputs, inputs) of the first
   batch, or None)."""
   acc = metrics.Accumulator()
   first = None
-  for inputs, out, per_image in eval_batches(eval_step, variables, source_ds, mesh, batch_size,
-                                             max_batches=max_batches):
+  for inputs, out, per_image in eval_batches(
+    eval_step, variables, source_ds, mesh, batch_size, max_batches=max_batches
+  ):
     acc.add(per_image)
     if keep_first and first is None:
       first = (out(), inputs)
@@ -67,9 +69,11 @@ def evaluate(eval_step, variables, source_ds, mesh, batch_size, *, max_batches=N
 def summary_line(res):
   """One line of an evaluation's results (`evaluate`'s dict with "step"): both protocols."""
   v = lambda k: res.get(k, float("nan"))
-  line = (f"eval step {res['step']} ({res.get('num_images', 0)} images): Abs Rel "
-          f"{v('metric/abs_rel'):.4f} (median protocol {v('median/abs_rel'):.4f}), RMSE "
-          f"{v('metric/rmse'):.4f}, δ<1.25 {v('metric/delta1'):.4f}")
+  line = (
+    f"eval step {res['step']} ({res.get('num_images', 0)} images): Abs Rel "
+    f"{v('metric/abs_rel'):.4f} (median protocol {v('median/abs_rel'):.4f}), RMSE "
+    f"{v('metric/rmse'):.4f}, δ<1.25 {v('metric/delta1'):.4f}"
+  )
   if "coarse/metric/abs_rel" in res:
     line += f"; coarse Abs Rel {res['coarse/metric/abs_rel']:.4f}"
   return line
@@ -88,21 +92,34 @@ def constant_metrics(source, value, ev, max_images=None):
     ex = source[i]
     pred = np.full_like(ex["depth"], value)
     for protocol in metrics.PROTOCOLS:
-      m = metrics.image_metrics(pred, ex["depth"], d_min=ev.d_min, d_max=ev.d_max,
-                                mask=ex["mask"], protocol=protocol)
+      m = metrics.image_metrics(
+        pred, ex["depth"], d_min=ev.d_min, d_max=ev.d_max, mask=ex["mask"], protocol=protocol
+      )
       acc.add({f"{protocol}/{k}": v for k, v in m.items()})
   return acc.result()
 
 
 @functools.partial(jax.jit, static_argnames=("d_min", "d_max", "protocol"))
 def _lat_weighted_metrics(pred, gt, mask, *, d_min, d_max, protocol):
-  return metrics.batch_metrics(pred, gt, mask, d_min=d_min, d_max=d_max, protocol=protocol,
-                               lat_weighted=True)
+  return metrics.batch_metrics(
+    pred, gt, mask, d_min=d_min, d_max=d_max, protocol=protocol, lat_weighted=True
+  )
 
 
-def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, batch_size=None,
-                     max_images=None, save_predictions=False, lat_weighted=False, baseline=None,
-                     out=None, overwrite=False):
+def evaluate_workdir(
+  workdir,
+  *,
+  split="val",
+  step=None,
+  data_overrides=None,
+  batch_size=None,
+  max_images=None,
+  save_predictions=False,
+  lat_weighted=False,
+  baseline=None,
+  out=None,
+  overwrite=False,
+):
   """Evaluates a checkpoint of `workdir` on `split` under both protocols (`bin/evaluate.py`).
 
   step: None (latest), "best" or a step number. data_overrides: keys of the run's config.data
@@ -116,17 +133,21 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
   """
   workdir = checkpoint.find_workdir(workdir)
   out = pathlib.Path(out) if out else workdir
-  existing = [p for p in (out / f"eval_{split}.json", out / "predictions")
-              if p.exists() and (save_predictions or p.suffix == ".json")]
+  existing = [
+    p
+    for p in (out / f"eval_{split}.json", out / "predictions")
+    if p.exists() and (save_predictions or p.suffix == ".json")
+  ]
   if existing and not overwrite:
-    raise FileExistsError(f"{existing[0]} exists (from an earlier evaluation); pass "
-                          "overwrite=True (--overwrite) to replace it, or choose another out")
-  if data_overrides:    # checked before the checkpoint is restored
+    raise FileExistsError(
+      f"{existing[0]} exists (from an earlier evaluation); pass "
+      "overwrite=True (--overwrite) to replace it, or choose another out"
+    )
+  if data_overrides:  # checked before the checkpoint is restored
     known = checkpoint.load_config(workdir).data.keys()
     unknown = sorted(set(data_overrides) - set(known))
-    if unknown:       # ConfigDict.update would add them, and a misspelt key would do nothing
-      raise ValueError(f"data overrides: unknown keys {unknown}; config.data has "
-                       f"{sorted(known)}")
+    if unknown:  # ConfigDict.update would add them, and a misspelt key would do nothing
+      raise ValueError(f"data overrides: unknown keys {unknown}; config.data has {sorted(known)}")
   config, graphdef, variables, step = inference.load_model(workdir, step)
   if data_overrides:
     config.data.update(data_overrides)
@@ -135,7 +156,7 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
   mesh = parallel.make_mesh()
   variables = parallel.replicate(variables, mesh)
   source = sources.make_source(config.data, split)
-  eval_step = step_lib.eval_step(graphdef, config)    # the training run's, if in this process
+  eval_step = step_lib.eval_step(graphdef, config)  # the training run's, if in this process
   ds = pipeline.eval_dataset(source, batch_size=bs, max_images=max_images)
   acc = metrics.Accumulator()
   pred_dir = out / "predictions"
@@ -149,16 +170,26 @@ def evaluate_workdir(workdir, *, split="val", step=None, data_overrides=None, ba
       outputs = outputs()
     if lat_weighted:
       for protocol in metrics.PROTOCOLS:
-        acc.add(_lat_weighted_metrics(outputs["depth"], inputs["depth"], inputs.get("mask"),
-                                      d_min=config.eval.d_min, d_max=config.eval.d_max,
-                                      protocol=protocol), prefix=f"lat/{protocol}/")
+        acc.add(
+          _lat_weighted_metrics(
+            outputs["depth"],
+            inputs["depth"],
+            inputs.get("mask"),
+            d_min=config.eval.d_min,
+            d_max=config.eval.d_max,
+            protocol=protocol,
+          ),
+          prefix=f"lat/{protocol}/",
+        )
     if save_predictions:
       for i in range(n):
         io.write_npy(pred_dir / f"{count + i:05d}_depth.npy", outputs["depth"][i])
-        single_in = {k: v[i:i + 1] for k, v in inputs.items()}
-        single_out = {k: v[i:i + 1] for k, v in outputs.items()}
-        io.write_image(pred_dir / f"{count + i:05d}_panel.png",
-                       viz.training_panel(single_in, single_out, d_max=config.model.d_max))
+        single_in = {k: v[i : i + 1] for k, v in inputs.items()}
+        single_out = {k: v[i : i + 1] for k, v in outputs.items()}
+        io.write_image(
+          pred_dir / f"{count + i:05d}_panel.png",
+          viz.training_panel(single_in, single_out, d_max=config.model.d_max),
+        )
     count += n
   res = {"step": step, "split": split, "dataset": config.data.name, **acc.result()}
   num = res["num_images"]

@@ -48,16 +48,23 @@ class RunResult:
 def _train_data(config, proc, nproc):
   """(train iterator, validation source), checked before the run's first step."""
   src = sources.make_source(config.data, "train")
-  if config.model.mode == "stereo" and "views" not in src[0]:   # else: when traced
-    raise ValueError(f"model.mode='stereo' takes real extra views, and data {config.data.name!r}"
-                     " gives none: data.with_views=True for synthetic scenes, "
-                     "data.extra_views=('Up',) for 3D60")
-  ds = pipeline.train_dataset(src, batch_size=config.train.batch_size // nproc,
-                              seed=config.seed,
-                              augment=pipeline.augment_from_config(config.data.augment),
-                              shard_index=proc, shard_count=nproc)
-  return pipeline.to_iterator(ds, num_workers=config.data.num_workers), \
-      sources.make_source(config.data, "val")
+  if config.model.mode == "stereo" and "views" not in src[0]:  # else: when traced
+    raise ValueError(
+      f"model.mode='stereo' takes real extra views, and data {config.data.name!r}"
+      " gives none: data.with_views=True for synthetic scenes, "
+      "data.extra_views=('Up',) for 3D60"
+    )
+  ds = pipeline.train_dataset(
+    src,
+    batch_size=config.train.batch_size // nproc,
+    seed=config.seed,
+    augment=pipeline.augment_from_config(config.data.augment),
+    shard_index=proc,
+    shard_count=nproc,
+  )
+  return pipeline.to_iterator(ds, num_workers=config.data.num_workers), sources.make_source(
+    config.data, "val"
+  )
 
 
 def _initial_state(config, ckpt, it, resume):
@@ -72,13 +79,16 @@ def _initial_state(config, ckpt, it, resume):
   if config.train.init_from:
     _, _, source, source_step = state_lib.load_state(config.train.init_from)
     state, copied, n = state_lib.warm_start(state, source)
-    print(f"init_from: {copied} of {n} state arrays from {config.train.init_from} (step "
-          f"{source_step})", flush=True)
+    print(
+      f"init_from: {copied} of {n} state arrays from {config.train.init_from} (step {source_step})",
+      flush=True,
+    )
   return graphdef, state, 0
 
 
-def train(config, workdir, *, resume=None, max_steps=None, progress=True,
-          callback=None) -> RunResult:
+def train(
+  config, workdir, *, resume=None, max_steps=None, progress=True, callback=None
+) -> RunResult:
   """Trains `config` in `workdir` (created); resumes from its latest checkpoint by default.
 
   resume: None resumes where there are checkpoints; False refuses a workdir that has some (a
@@ -93,20 +103,25 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True,
   waits for the save (at most `train.save_on_signal_timeout` seconds, if set) and raises
   `preemption.Preempted`; running `train` again resumes from that step.
   """
-  wd.check_config(config)           # nothing is written before the config and data are checked
+  wd.check_config(config)  # nothing is written before the config and data are checked
   tc = config.train
   if tc.batch_size % jax.device_count():
-    raise ValueError(f"train.batch_size {tc.batch_size} must be divisible by the "
-                     f"{jax.device_count()} devices")
+    raise ValueError(
+      f"train.batch_size {tc.batch_size} must be divisible by the {jax.device_count()} devices"
+    )
   proc, nproc = jax.process_index(), jax.process_count()
   it, val_src = _train_data(config, proc, nproc)
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   resume = wd.claim(workdir, config, resume, write=proc == 0)
   mesh = parallel.make_mesh()
-  ckpt = checkpoint.Checkpoints(workdir / "checkpoints", save_every=tc.checkpoint_every,
-                                keep_latest=tc.keep_latest, keep_best=tc.keep_best,
-                                writer=True)
+  ckpt = checkpoint.Checkpoints(
+    workdir / "checkpoints",
+    save_every=tc.checkpoint_every,
+    keep_latest=tc.keep_latest,
+    keep_best=tc.keep_best,
+    writer=True,
+  )
   graphdef, state, start = _initial_state(config, ckpt, it, resume)
   state = parallel.replicate(state, mesh)
   steps = step_lib.train_steps(graphdef, config)
@@ -127,8 +142,15 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True,
     notify("eval", step)
     ds = pipeline.eval_dataset(val_src, batch_size=config.eval.batch_size)
     t0 = time.perf_counter()
-    res, first = evaluation.evaluate(eval_step, state[0], ds, mesh, config.eval.batch_size,
-                                     max_batches=config.eval.max_batches, keep_first=True)
+    res, first = evaluation.evaluate(
+      eval_step,
+      state[0],
+      ds,
+      mesh,
+      config.eval.batch_size,
+      max_batches=config.eval.max_batches,
+      keep_first=True,
+    )
     res = {"kind": "eval", "step": step, "seconds": time.perf_counter() - t0, **res}
     log.write(json.dumps(wd.jsonable(res)) + "\n")
     log.flush()
@@ -136,16 +158,19 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True,
       say(evaluation.summary_line(res))
     if first is not None and proc == 0:
       out, inp = first
-      io.write_image(workdir / "samples" / f"step_{step:07d}.png",
-                     viz.training_panel(inp, out, d_max=config.model.d_max))
+      io.write_image(
+        workdir / "samples" / f"step_{step:07d}.png",
+        viz.training_panel(inp, out, d_max=config.model.d_max),
+      )
     return res
 
   bar = None
   if progress and proc == 0:
     from tqdm import tqdm
+
     bar = tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True)
   t_last, n_last = time.perf_counter(), start
-  pending = []        # the steps' metrics still on the device, read at the next flush
+  pending = []  # the steps' metrics still on the device, read at the next flush
 
   def flush(done):
     """Reads the pending steps' metrics (one transfer); stops at the first non-finite step
@@ -160,22 +185,23 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True,
         skipped += 1
         if tc.on_nonfinite == "stop":
           raise NonFiniteLossError(
-              f"non-finite loss or gradient at step {first + i} (loss={float(m['loss'])}); "
-              f"the state was not updated and the run stops. Last good checkpoint: step "
-              f"{ckpt.latest_step()} in {ckpt.directory}. Set train.on_nonfinite='skip' to "
-              "skip such steps instead.")
+            f"non-finite loss or gradient at step {first + i} (loss={float(m['loss'])}); "
+            f"the state was not updated and the run stops. Last good checkpoint: step "
+            f"{ckpt.latest_step()} in {ckpt.directory}. Set train.on_nonfinite='skip' to "
+            "skip such steps instead."
+          )
     return host[-1] if host else None
 
   stop = preemption.StopSignals()
-  abandoned = False      # a save on a signal that outlived save_on_signal_timeout
+  abandoned = False  # a save on a signal that outlived save_on_signal_timeout
 
   def stop_after(done, saved):
     """Saves the state after step `done` (unless this step saved it), waits, raises."""
     nonlocal abandoned
-    flush(done)          # a non-finite step still stops the run as a non-finite step
+    flush(done)  # a non-finite step still stops the run as a non-finite step
     stop.stopping = True
     if not saved:
-      ckpt.save(done, state, it.get_state(), force=True)    # no metrics: never a "best"
+      ckpt.save(done, state, it.get_state(), force=True)  # no metrics: never a "best"
       notify("save", done)
     finished = preemption.wait_with_timeout(ckpt.wait, tc.get("save_on_signal_timeout"))
     abandoned = not finished
@@ -198,23 +224,28 @@ def train(config, workdir, *, resume=None, max_steps=None, progress=True,
             now = time.perf_counter()
             rate = (done - n_last) / max(now - t_last, 1e-9)
             t_last, n_last = now, done
-            rec = {"kind": "train", "step": done, "steps_per_s": rate,
-                   "skipped_total": skipped, "stage": "coarse" if step < coarse_steps else "full",
-                   **{k: float(v) for k, v in m.items()}}
+            rec = {
+              "kind": "train",
+              "step": done,
+              "steps_per_s": rate,
+              "skipped_total": skipped,
+              "stage": "coarse" if step < coarse_steps else "full",
+              **{k: float(v) for k, v in m.items()},
+            }
             history.append(rec)
             log.write(json.dumps(rec) + "\n")
             log.flush()
             if bar is not None:
               bar.set_postfix(loss=f"{rec['loss']:.4f}", sps=f"{rate:.2f}")
             elif proc == 0:
-              print(f"step {done}/{total}: loss {rec['loss']:.4f}, {rate:.2f} steps/s",
-                    flush=True)
+              print(f"step {done}/{total}: loss {rec['loss']:.4f}, {rate:.2f} steps/s", flush=True)
           metrics_for_ckpt = None
           if eval_now:
             last_eval = run_eval(done)
             metrics_for_ckpt = {"abs_rel": float(last_eval.get("metric/abs_rel", math.inf))}
-          saved = ckpt.save(done, state, it.get_state(), metrics=metrics_for_ckpt,
-                            force=done == total)
+          saved = ckpt.save(
+            done, state, it.get_state(), metrics=metrics_for_ckpt, force=done == total
+          )
           if saved:
             notify("save", done)
         if bar is not None:

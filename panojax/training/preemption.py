@@ -26,7 +26,7 @@ import threading
 import jax
 from jax.experimental import multihost_utils
 
-EXIT_PREEMPTED = 75        # EX_TEMPFAIL (sysexits.h): interrupted, resume to continue
+EXIT_PREEMPTED = 75  # EX_TEMPFAIL (sysexits.h): interrupted, resume to continue
 
 
 class Preempted(KeyboardInterrupt):
@@ -35,8 +35,11 @@ class Preempted(KeyboardInterrupt):
   def __init__(self, signum, step, directory):
     self.signum, self.step, self.directory = signum, step, directory
     name = signal.Signals(signum).name
-    saved = (f"saved a checkpoint at step {step}" if step is not None else
-             "did not finish saving in time; the previous checkpoint stands")
+    saved = (
+      f"saved a checkpoint at step {step}"
+      if step is not None
+      else "did not finish saving in time; the previous checkpoint stands"
+    )
     super().__init__(f"{name}: {saved} in {directory}; run the same command again to resume")
 
 
@@ -53,36 +56,44 @@ class StopSignals:
 
   def __init__(self, signals=(signal.SIGTERM, signal.SIGINT)):
     self.signals = tuple(signals)
-    self.signum = None         # the first signal received
-    self.stopping = False      # set once the loop has started its final save
+    self.signum = None  # the first signal received
+    self.stopping = False  # set once the loop has started its final save
     self._previous = {}
 
   def _handle(self, signum, frame):
     del frame
     if self.stopping:
-      print(f"{signal.Signals(signum).name} again while saving: exiting now; the checkpoint "
-            "on disk is the one being saved, whole, or the previous one", file=sys.stderr,
-            flush=True)
+      print(
+        f"{signal.Signals(signum).name} again while saving: exiting now; the checkpoint "
+        "on disk is the one being saved, whole, or the previous one",
+        file=sys.stderr,
+        flush=True,
+      )
       os._exit(EXIT_PREEMPTED)
     if self.signum is None:
       self.signum = signum
-      print(f"{signal.Signals(signum).name}: finishing the step in flight, then saving "
-            "(a second signal exits at once)", file=sys.stderr, flush=True)
+      print(
+        f"{signal.Signals(signum).name}: finishing the step in flight, then saving "
+        "(a second signal exits at once)",
+        file=sys.stderr,
+        flush=True,
+      )
 
   def _handle_distributed_sigint(self, signum, frame):
     del frame
     if self.signum is None:
       self.signum = signum
-    os.kill(os.getpid(), signal.SIGTERM)     # to JAX's handler: every process stops together
+    os.kill(os.getpid(), signal.SIGTERM)  # to JAX's handler: every process stops together
 
   def __enter__(self):
     if threading.current_thread() is not threading.main_thread():
       return self
     for s in self.signals:
       if _distributed() and s == signal.SIGTERM:
-        continue                         # JAX's preemption notice handles it
-      handler = (self._handle_distributed_sigint if _distributed() and s == signal.SIGINT
-                 else self._handle)
+        continue  # JAX's preemption notice handles it
+      handler = (
+        self._handle_distributed_sigint if _distributed() and s == signal.SIGINT else self._handle
+      )
       self._previous[s] = signal.signal(s, handler)
     return self
 

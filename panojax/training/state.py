@@ -31,13 +31,16 @@ def in_group(path, group):
 
 def make_optimizer(optim) -> optax.GradientTransformation:
   """Adam (beta 0.9/0.999) with two parameter groups, each halved every `decay_every` steps."""
+
   def adam(lr):
-    schedule = optax.exponential_decay(lr, transition_steps=optim.decay_every, decay_rate=0.5,
-                                       staircase=True)
+    schedule = optax.exponential_decay(
+      lr, transition_steps=optim.decay_every, decay_rate=0.5, staircase=True
+    )
     return optax.adam(schedule, b1=0.9, b2=0.999)
 
-  tx = optax.partition({"coarse": adam(optim.lr_coarse), "stereo": adam(optim.lr_stereo)},
-                       param_labels)
+  tx = optax.partition(
+    {"coarse": adam(optim.lr_coarse), "stereo": adam(optim.lr_stereo)}, param_labels
+  )
   if optim.clip_norm:
     tx = optax.chain(optax.clip_by_global_norm(optim.clip_norm), tx)
   return tx
@@ -58,8 +61,9 @@ def abstract_batch(config, sharding=None):
   """The train step's batch as ShapeDtypeStructs (config.train.batch_size at data.height), for
   lowering it without data: rgb (uint8, as the pipeline gives it), depth and mask."""
   b, h = config.train.batch_size, config.data.height
-  spec = lambda *shape, dtype=jnp.float32: jax.ShapeDtypeStruct((b, h, 2 * h) + shape, dtype,
-                                                                 sharding=sharding)
+  spec = lambda *shape, dtype=jnp.float32: jax.ShapeDtypeStruct(
+    (b, h, 2 * h) + shape, dtype, sharding=sharding
+  )
   return {"rgb": spec(3, dtype=jnp.uint8), "depth": spec(), "mask": spec(dtype=jnp.bool_)}
 
 
@@ -73,26 +77,27 @@ def warm_start(state, source):
   src = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(source)[0]}
   flat, treedef = jax.tree_util.tree_flatten_with_path(state)
 
-  def matching(path, leaf):          # the source's array for this leaf, or None
+  def matching(path, leaf):  # the source's array for this leaf, or None
     other = src.get(jax.tree_util.keystr(path))
     ok = other is not None and other.shape == leaf.shape and other.dtype == leaf.dtype
     return other if ok else None
 
-  def model_variable(path):          # [0][module]...value: a Variable, not a plain attribute
+  def model_variable(path):  # [0][module]...value: a Variable, not a plain attribute
     return getattr(path[0], "key", None) == 0 and getattr(path[-1], "name", None) == "value"
 
   found = [(path, leaf, matching(path, leaf)) for path, leaf in flat]
-  groups = {param_group(path[1]) for path, _, other in found
-            if other is not None and model_variable(path)}
+  groups = {
+    param_group(path[1]) for path, _, other in found if other is not None and model_variable(path)
+  }
   leaves, copied = [], 0
   for path, leaf, other in found:
-    take = other is not None and (model_variable(path) or any(in_group(path, g)
-                                                              for g in groups))
+    take = other is not None and (model_variable(path) or any(in_group(path, g) for g in groups))
     leaves.append(other if take else leaf)
     copied += take
   if not copied:
-    raise ValueError("init_from: the source checkpoint shares no parameter (same path and "
-                     "shape) with this model")
+    raise ValueError(
+      "init_from: the source checkpoint shares no parameter (same path and shape) with this model"
+    )
   return jax.tree_util.tree_unflatten(treedef, leaves), copied, len(leaves)
 
 

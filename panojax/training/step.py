@@ -21,9 +21,12 @@ from panojax.training.state import in_group
 
 def loss_kwargs(config):
   lc = config.loss
-  return dict(coarse_weight=lc.coarse_weight, stereo_weight=lc.stereo_weight,
-              level_weights=tuple(lc.level_weights),
-              intermediate_weights=tuple(lc.intermediate_weights))
+  return dict(
+    coarse_weight=lc.coarse_weight,
+    stereo_weight=lc.stereo_weight,
+    level_weights=tuple(lc.level_weights),
+    intermediate_weights=tuple(lc.intermediate_weights),
+  )
 
 
 def _finite(tree):
@@ -59,18 +62,29 @@ def make_train_step(graphdef, config, *, coarse_only=False):
     ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & _finite(new_state)
     if coarse_only:
       new_state = jax.tree_util.tree_map_with_path(
-          lambda p, new, prev: prev if in_group(p, "stereo") else new, new_state,
-          jax.tree.unflatten(jax.tree.structure(new_state), old))
+        lambda p, new, prev: prev if in_group(p, "stereo") else new,
+        new_state,
+        jax.tree.unflatten(jax.tree.structure(new_state), old),
+      )
     leaves, treedef = jax.tree.flatten(new_state)
     # A conditional, not a per-leaf select: XLA fused selects into their producers and the
     # compile time exploded (minutes) on CPU.
     leaves = jax.lax.cond(ok, lambda: leaves, lambda: old)
     new_state = jax.tree.unflatten(treedef, leaves)
-    return new_state, {"loss": loss, "grad_norm": grad_norm,
-                       "skipped": (~ok).astype(jnp.int32), **terms}
+    return new_state, {
+      "loss": loss,
+      "grad_norm": grad_norm,
+      "skipped": (~ok).astype(jnp.int32),
+      **terms,
+    }
 
-  return jax.jit(train_step, donate_argnums=0, compiler_options=layers.remat_compiler_options(
-      config.model.get("remat", "none"), jax.default_backend()))
+  return jax.jit(
+    train_step,
+    donate_argnums=0,
+    compiler_options=layers.remat_compiler_options(
+      config.model.get("remat", "none"), jax.default_backend()
+    ),
+  )
 
 
 def make_eval_step(model_graphdef, config):
@@ -83,12 +97,17 @@ def make_eval_step(model_graphdef, config):
     model = nnx.view(nnx.merge(model_graphdef, variables), use_running_average=True)
     out = model(batch["rgb"], batch.get("views"))
     per_image = {}
-    keys = ["depth"] + (["coarse"] if "coarse" in out and out["coarse"] is not out["depth"]
-                        else [])
+    keys = ["depth"] + (["coarse"] if "coarse" in out and out["coarse"] is not out["depth"] else [])
     for key in keys:
       for protocol in metrics.PROTOCOLS:
-        m = metrics.batch_metrics(out[key], batch["depth"], batch.get("mask"), d_min=ev.d_min,
-                                  d_max=ev.d_max, protocol=protocol)
+        m = metrics.batch_metrics(
+          out[key],
+          batch["depth"],
+          batch.get("mask"),
+          d_min=ev.d_min,
+          d_max=ev.d_max,
+          protocol=protocol,
+        )
         prefix = "" if key == "depth" else "coarse/"
         per_image.update({f"{prefix}{protocol}/{k}": v for k, v in m.items()})
     keep = {k: out[k] for k in ("depth", "coarse", "synth", "synth_masks") if k in out}
@@ -97,7 +116,7 @@ def make_eval_step(model_graphdef, config):
   return jax.jit(eval_step)
 
 
-_CACHE = {}      # what the steps compile from (JSON) -> the jitted step
+_CACHE = {}  # what the steps compile from (JSON) -> the jitted step
 _CACHE_KEPT = 12
 
 
@@ -121,10 +140,16 @@ def _cached(kind, fields, make):
 def train_steps(graphdef, config):
   """{coarse_only: train_step} for `config` (`graphdef` from its `create_state`), shared by
   every call in this process with the same model, optimizer and loss."""
-  fields = {"model": config.model.to_dict(), "optim": config.optim.to_dict(),
-            "loss": config.loss.to_dict()}
-  return _cached("train", fields, lambda: {
-      only: make_train_step(graphdef, config, coarse_only=only) for only in (False, True)})
+  fields = {
+    "model": config.model.to_dict(),
+    "optim": config.optim.to_dict(),
+    "loss": config.loss.to_dict(),
+  }
+  return _cached(
+    "train",
+    fields,
+    lambda: {only: make_train_step(graphdef, config, coarse_only=only) for only in (False, True)},
+  )
 
 
 def eval_step(model_graphdef, config):

@@ -19,8 +19,14 @@ from panojax.data import sources
 
 
 def jsonable(d):
-  return {k: (float(v) if isinstance(v, (np.floating, np.integer, float, int, jnp.ndarray,
-                                         np.ndarray)) else v) for k, v in d.items()}
+  return {
+    k: (
+      float(v)
+      if isinstance(v, (np.floating, np.integer, float, int, jnp.ndarray, np.ndarray))
+      else v
+    )
+    for k, v in d.items()
+  }
 
 
 def check_loop_config(config):
@@ -31,25 +37,29 @@ def check_loop_config(config):
   ZeroDivisionError after its first step, and a misspelt on_nonfinite would skip bad steps.
   """
   tc, ev = config.train, config.eval
-  fields = (("train.batch_size", tc.batch_size, 1), ("train.num_steps", tc.num_steps, 0),
-            ("train.coarse_only_steps", tc.coarse_only_steps, 0),
-            ("train.log_every", tc.log_every, 1),
-            ("train.checkpoint_every", tc.checkpoint_every, 1),
-            ("eval.every", ev.every, 1), ("eval.batch_size", ev.batch_size, 1))
+  fields = (
+    ("train.batch_size", tc.batch_size, 1),
+    ("train.num_steps", tc.num_steps, 0),
+    ("train.coarse_only_steps", tc.coarse_only_steps, 0),
+    ("train.log_every", tc.log_every, 1),
+    ("train.checkpoint_every", tc.checkpoint_every, 1),
+    ("eval.every", ev.every, 1),
+    ("eval.batch_size", ev.batch_size, 1),
+  )
   if ev.max_batches is not None:
     fields += (("eval.max_batches", ev.max_batches, 1),)
   for name, value, least in fields:
     if isinstance(value, bool) or not isinstance(value, int) or value < least:
       raise ValueError(f"{name}: need an integer >= {least}, got {value!r}")
   timeout = tc.get("save_on_signal_timeout")
-  if timeout is not None and (isinstance(timeout, bool) or not isinstance(timeout, (int, float))
-                              or not timeout > 0):
+  if timeout is not None and (
+    isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not timeout > 0
+  ):
     raise ValueError(f"train.save_on_signal_timeout: need seconds > 0 or None, got {timeout!r}")
   if tc.on_nonfinite not in ("stop", "skip"):
     raise ValueError(f"train.on_nonfinite: expected 'stop' or 'skip', got {tc.on_nonfinite!r}")
   if not 0 <= ev.d_min < ev.d_max:
-    raise ValueError(f"eval.d_min, eval.d_max: need 0 <= d_min < d_max, got {ev.d_min}, "
-                     f"{ev.d_max}")
+    raise ValueError(f"eval.d_min, eval.d_max: need 0 <= d_min < d_max, got {ev.d_min}, {ev.d_max}")
 
 
 def check_config(config):
@@ -70,15 +80,19 @@ def check_config(config):
   if m.mode != "stereo":
     if h % 4:
       raise ValueError(f"data.height: CoordNet needs a multiple of 4, got {h}")
-    if max(m.coarse.aspp_dilations) > h // 2:    # wider than the 1/4-resolution map's width
-      raise ValueError(f"model.coarse.aspp_dilations: {tuple(m.coarse.aspp_dilations)} need a "
-                       f"1/4-resolution map at least {max(m.coarse.aspp_dilations)} pixels "
-                       f"wide; data.height {h} gives {h // 2} (use a larger height or smaller "
-                       "dilations)")
+    if max(m.coarse.aspp_dilations) > h // 2:  # wider than the 1/4-resolution map's width
+      raise ValueError(
+        f"model.coarse.aspp_dilations: {tuple(m.coarse.aspp_dilations)} need a "
+        f"1/4-resolution map at least {max(m.coarse.aspp_dilations)} pixels "
+        f"wide; data.height {h} gives {h // 2} (use a larger height or smaller "
+        "dilations)"
+      )
   if m.mode in ("two_stage", "refine") and 0 < tc.num_steps <= tc.coarse_only_steps:
-    raise ValueError(f"train.coarse_only_steps ({tc.coarse_only_steps}) >= train.num_steps "
-                     f"({tc.num_steps}): the run would train the coarse stage only; lower "
-                     "train.coarse_only_steps, or train model.mode='coarse'")
+    raise ValueError(
+      f"train.coarse_only_steps ({tc.coarse_only_steps}) >= train.num_steps "
+      f"({tc.num_steps}): the run would train the coarse stage only; lower "
+      "train.coarse_only_steps, or train model.mode='coarse'"
+    )
 
 
 def _flat(d, prefix=""):
@@ -99,13 +113,16 @@ def resume_changes(saved, config):
   model from it). Other settings (the number of steps, learning rates, evaluation) may change.
   """
   old, new = _flat(saved), _flat(json.loads(config.to_json_best_effort()))
-  changed = [(k, old.get(k), new.get(k)) for k in sorted(old.keys() | new.keys())
-             if old.get(k) != new.get(k)]
+  changed = [
+    (k, old.get(k), new.get(k)) for k in sorted(old.keys() | new.keys()) if old.get(k) != new.get(k)
+  ]
   model = [c for c in changed if c[0].startswith("model.")]
   if model:
     listed = "; ".join(f"{k}: {a!r} in config.json, {b!r} now" for k, a, b in model[:5])
-    raise ValueError(f"resume: the workdir's checkpoints are of another model ({listed}). Use "
-                     "a new workdir (train.init_from copies the parameters that match)")
+    raise ValueError(
+      f"resume: the workdir's checkpoints are of another model ({listed}). Use "
+      "a new workdir (train.init_from copies the parameters that match)"
+    )
   return changed
 
 
@@ -117,22 +134,30 @@ def claim(workdir, config, resume, *, write):
   if resume is None:
     resume = bool(steps_there)
   if steps_there and not resume:
-    raise ValueError(f"resume=False, but {workdir / 'checkpoints'} holds checkpoints at steps "
-                     f"{steps_there}: a new run there would mix with them (and stop at the "
-                     "first step that exists). Use a new workdir, or delete that folder to "
-                     "start over")
+    raise ValueError(
+      f"resume=False, but {workdir / 'checkpoints'} holds checkpoints at steps "
+      f"{steps_there}: a new run there would mix with them (and stop at the "
+      "first step that exists). Use a new workdir, or delete that folder to "
+      "start over"
+    )
   if resume and steps_there and steps_there[-1] > config.train.num_steps:
-    raise ValueError(f"train.num_steps: {config.train.num_steps}, but {workdir / 'checkpoints'} "
-                     f"already holds step {steps_there[-1]}: the run is past it. Give "
-                     "num_steps beyond it to train on, or evaluate that checkpoint")
+    raise ValueError(
+      f"train.num_steps: {config.train.num_steps}, but {workdir / 'checkpoints'} "
+      f"already holds step {steps_there[-1]}: the run is past it. Give "
+      "num_steps beyond it to train on, or evaluate that checkpoint"
+    )
   saved = workdir / "config.json"
-  changed = (resume_changes(json.loads(saved.read_text()), config)
-             if steps_there and saved.is_file() else [])
+  changed = (
+    resume_changes(json.loads(saved.read_text()), config) if steps_there and saved.is_file() else []
+  )
   if write:
     if changed:
-      print("resuming with changed settings: " + "; ".join(
-          f"{k} {a!r} -> {b!r}" for k, a, b in changed), flush=True)
-    tmp = saved.with_name("config.json.tmp")    # replaced whole: other processes read it
+      print(
+        "resuming with changed settings: "
+        + "; ".join(f"{k} {a!r} -> {b!r}" for k, a, b in changed),
+        flush=True,
+      )
+    tmp = saved.with_name("config.json.tmp")  # replaced whole: other processes read it
     tmp.write_text(config.to_json_best_effort(indent=2))
     tmp.replace(saved)
   return resume
@@ -148,7 +173,7 @@ def open_log(path, start):
       try:
         if json.loads(line)["step"] <= start:
           kept.append(line + "\n")
-      except (ValueError, KeyError, TypeError):    # a line cut off by the interruption
+      except (ValueError, KeyError, TypeError):  # a line cut off by the interruption
         continue
   log = path.open("w")
   log.writelines(kept)
@@ -157,19 +182,32 @@ def open_log(path, start):
 
 
 def write_summary(workdir, config, final_eval, history, skipped):
-  lines = [f"# Run summary: {workdir}", "",
-           f"mode `{config.model.mode}`, data `{config.data.name}`, "
-           f"{config.train.num_steps} steps, batch {config.train.batch_size}, "
-           f"skipped steps {skipped}", ""]
-  lines += [f"Checkpoints are chosen (`best`) on the validation split: "
-            f"{sources.describe_validation(config.data)}.", ""]
+  lines = [
+    f"# Run summary: {workdir}",
+    "",
+    f"mode `{config.model.mode}`, data `{config.data.name}`, "
+    f"{config.train.num_steps} steps, batch {config.train.batch_size}, "
+    f"skipped steps {skipped}",
+    "",
+  ]
+  lines += [
+    f"Checkpoints are chosen (`best`) on the validation split: "
+    f"{sources.describe_validation(config.data)}.",
+    "",
+  ]
   if final_eval:
-    lines += [f"Validation at step {final_eval.get('step')} "
-              f"({final_eval.get('num_images')} images):", "",
-              "Final depth:", "", metrics.table(final_eval), ""]
+    lines += [
+      f"Validation at step {final_eval.get('step')} ({final_eval.get('num_images')} images):",
+      "",
+      "Final depth:",
+      "",
+      metrics.table(final_eval),
+      "",
+    ]
     if "coarse/metric/abs_rel" in final_eval:
       lines += ["Coarse depth:", "", metrics.table(final_eval, prefix="coarse/"), ""]
   if history:
-    lines += [f"Last training loss: {history[-1]['loss']:.4f} "
-              f"({history[-1]['steps_per_s']:.2f} steps/s)"]
+    lines += [
+      f"Last training loss: {history[-1]['loss']:.4f} ({history[-1]['steps_per_s']:.2f} steps/s)"
+    ]
   (pathlib.Path(workdir) / "summary.md").write_text("\n".join(lines) + "\n")
