@@ -3,7 +3,7 @@
 
   python bin/evaluate.py runs/quickstart                       # its val split, latest ckpt
   python bin/evaluate.py runs/quickstart --split test --step best --save-predictions
-  python bin/evaluate.py runs/x --data '{"name": "stanford2d3d", "root": "/data/s2d3d"}'
+  python bin/evaluate.py runs/x --config.data.name stanford2d3d --config.data.root /data/s2d3d
   python bin/evaluate.py runs/quickstart --baseline constant  # the constant-depth predictor
   python bin/evaluate.py runs/quickstart --lat-weighted       # also pixels weighted by cos(lat)
 
@@ -21,6 +21,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 from panojax import cpu_setup  # noqa: E402
 
 cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
+
+import configs  # noqa: E402
 
 
 def json_object(text):
@@ -42,7 +44,10 @@ def main():
   p.add_argument("--split", default="val", choices=["train", "val", "test"])
   p.add_argument("--step", default=None, help="latest (default), best, or a step number")
   p.add_argument(
-    "--data", type=json_object, default=None, help="JSON overrides of config.data (another dataset)"
+    "--data",
+    type=json_object,
+    default=None,
+    help="JSON overrides of config.data (the same as --config.data.FIELD=VALUE)",
   )
   p.add_argument("--batch-size", type=int, default=None)
   p.add_argument("--max-images", type=int, default=None)
@@ -64,7 +69,25 @@ def main():
     action="store_true",
     help="replace an earlier evaluation's eval_SPLIT.json and predictions/",
   )
-  args = p.parse_args()
+  try:
+    pairs, argv = configs.split_overrides(sys.argv[1:])
+  except ValueError as e:
+    p.error(str(e))
+  args = p.parse_args(argv)
+  data = dict(args.data or {})
+  if pairs:
+    other = [name for name, _ in pairs if not name.startswith("data.")]
+    if other:
+      p.error(f"--config.{other[0]}: evaluate takes --config.data.FIELD overrides only")
+    from panojax import checkpoint
+
+    try:
+      config = checkpoint.load_config(checkpoint.find_workdir(args.workdir))
+      configs.apply_overrides(config, pairs)
+    except (OSError, ValueError) as e:
+      print(f"bin/evaluate.py: {e}", file=sys.stderr)
+      return 1
+    data.update({name[len("data.") :]: config.data[name[len("data.") :]] for name, _ in pairs})
 
   from absl import logging
 
@@ -76,7 +99,7 @@ def main():
       args.workdir,
       split=args.split,
       step=args.step,
-      data_overrides=args.data,
+      data_overrides=data or None,
       batch_size=args.batch_size,
       max_images=args.max_images,
       save_predictions=args.save_predictions,

@@ -63,14 +63,18 @@ def parse_args(argv=None):
     help="plain log lines every train.log_every steps instead of a progress bar "
     "(for batch-job logs)",
   )
-  args, rest = p.parse_known_args(argv)
+  p.add_argument(
+    "--print-config", action="store_true", help="print the resolved config (JSON) and exit"
+  )
   try:
-    config = configs.load(args.config)
-    for item in rest:
-      name, eq, value = item.partition("=")
-      if not (name.startswith("--config.") and eq):
-        p.error(f"unrecognized argument {item!r} (fields are set as --config.FIELD=VALUE)")
-      configs.override(config, name[len("--config.") :], value)
+    pairs, argv = configs.split_overrides(sys.argv[1:] if argv is None else list(argv))
+  except ValueError as e:
+    p.error(str(e))
+  args, rest = p.parse_known_args(argv)
+  if rest:
+    p.error(f"unrecognized arguments {rest} (fields are set as --config.FIELD=VALUE)")
+  try:
+    config = configs.apply_overrides(configs.load(args.config), pairs)
   except (FileNotFoundError, ValueError, TypeError) as e:
     p.error(str(e))
   return args, config
@@ -78,6 +82,9 @@ def parse_args(argv=None):
 
 def main():
   args, config = parse_args()
+  if args.print_config:
+    print(config.to_json_best_effort(indent=2))
+    return 0
   import jax
   from absl import logging
 

@@ -64,3 +64,29 @@ def override(config, name, text):
     raise ValueError(f"--config.{name}: no such field (fields there: {sorted(node.keys())})")
   node[leaf] = _parse(text, node[leaf], name)
   return config
+
+
+def split_overrides(args):
+  """([(field, text)], [other arguments]) of a command line's `--config.FIELD=VALUE` and
+  `--config.FIELD VALUE` items, as ml_collections' config_flags takes them."""
+  pairs, rest, i = [], [], 0
+  while i < len(args):
+    item = args[i]
+    if item.startswith("--config."):
+      name, eq, value = item[len("--config.") :].partition("=")
+      if not eq:
+        if i + 1 >= len(args):
+          raise ValueError(f"{item}: no value (--config.FIELD=VALUE or --config.FIELD VALUE)")
+        i, value = i + 1, args[i + 1]
+      pairs.append((name, value))
+    else:
+      rest.append(item)
+    i += 1
+  return pairs, rest
+
+
+def apply_overrides(config, pairs):
+  """`config` with each (field, text) of `split_overrides` set; an unknown field is an error."""
+  for name, text in pairs:
+    override(config, name, text)
+  return config

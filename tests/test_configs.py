@@ -1,6 +1,7 @@
 """Every shipped config (and variant) builds its model; the data fields are consistent."""
 
 import importlib
+import json
 import subprocess
 import sys
 
@@ -91,3 +92,31 @@ def test_train_cli_refuses_a_bad_field_before_training(tmp_path):
   )
   assert res.returncode == 2 and "no such field" in res.stderr, res.stderr[-2000:]
   assert not (tmp_path / "run").exists()
+
+
+def test_overrides_take_both_config_flags_forms_and_print_config_shows_them():
+  pairs, rest = configs.split_overrides(
+    ["--config.train.num_steps=7", "--workdir", "w", "--config.optim.lr_stereo", "5e-4", "-x"]
+  )
+  assert pairs == [("train.num_steps", "7"), ("optim.lr_stereo", "5e-4")]
+  assert rest == ["--workdir", "w", "-x"]
+  with pytest.raises(ValueError, match="no value"):
+    configs.split_overrides(["--config.seed"])
+  res = subprocess.run(
+    [
+      sys.executable,
+      "bin/train.py",
+      "--config",
+      "configs/tiny.py",
+      "--print-config",
+      "--config.train.num_steps",
+      "7",
+      "--config.seed=3",
+    ],
+    capture_output=True,
+    text=True,
+    timeout=120,
+  )
+  assert res.returncode == 0, res.stderr[-2000:]
+  printed = json.loads(res.stdout)
+  assert printed["train"]["num_steps"] == 7 and printed["seed"] == 3

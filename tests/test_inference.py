@@ -184,6 +184,41 @@ def test_evaluate_cli_rejects_bad_data_overrides_before_loading(workdir):
       timeout=60,
     )
     assert res.returncode == 2 and msg in res.stderr, res.stderr[-2000:]
+  for args, code, msg in (
+    (["--config.data.nmae", "x"], 1, "no such field"),
+    (["--config.train.num_steps=3"], 2, "evaluate takes --config.data.FIELD overrides only"),
+    (["--config.data.num_test=-"], 1, "expected an integer"),
+  ):
+    res = subprocess.run(
+      [sys.executable, "bin/evaluate.py", str(workdir), *args],
+      capture_output=True,
+      text=True,
+      timeout=60,
+    )
+    assert res.returncode == code and msg in res.stderr, res.stderr[-2000:]
+
+
+def test_evaluate_cli_takes_config_data_overrides(workdir, tmp_path):
+  res = subprocess.run(
+    [
+      sys.executable,
+      "bin/evaluate.py",
+      str(workdir),
+      "--split",
+      "test",
+      "--out",
+      str(tmp_path),
+      "--config.data.num_test",
+      "2",
+      "--max-images",
+      "2",
+    ],
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
+  assert res.returncode == 0, res.stderr[-2000:]
+  assert json.loads((tmp_path / "eval_test.json").read_text())["num_images"] == 2
 
 
 def test_ply_and_depth_file_round_trips(tmp_path):
