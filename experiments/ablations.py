@@ -18,6 +18,7 @@ from configs.base import base_config
 
 STEREO_STEPS = 160
 STAGES_STEPS = 240
+LONG_PRETRAIN_STEPS, LONG_STEPS = 1000, 3000  # the long end-to-end phase, from a trained CoordNet
 STEREO_SEEDS = (0, 1, 2, 3, 4)  # the stereo rows are cheap: 5 seeds
 STAGES_SEEDS = (0, 1, 2)
 VERTICAL = ((0.0, -0.24, 0.0), (0.0, 0.24, 0.0))
@@ -104,7 +105,24 @@ STAGES_ROWS = {
     {"mode": "stereo", "views_from": "dibr"},
   ),
 }
-ROWS = {**STEREO_ROWS, **STAGES_ROWS}
+# A trained CoordNet, then a long phase from it (each `from` row starts from that row's latest
+# checkpoint at the same seed: the runner sets train.init_from).
+LONG_ROWS = {
+  "long_pretrain": ("CoordNet alone, the long rows' starting point", {"mode": "coarse"}),
+  "long_coarse": (
+    "CoordNet continued alone",
+    {"mode": "coarse", "from": "long_pretrain"},
+  ),
+  "long_panodepth": (
+    "PanoDepth end to end from the trained CoordNet (full-range sweep)",
+    {"mode": "two_stage", "from": "long_pretrain"},
+  ),
+  "long_prior": (
+    "PanoDepth end to end from the trained CoordNet, level1='prior'",
+    {"mode": "two_stage", "level1": "prior", "from": "long_pretrain"},
+  ),
+}
+ROWS = {**STEREO_ROWS, **STAGES_ROWS, **LONG_ROWS}
 
 
 def _paper(abs_rel, sq_rel, rmse, rmse_log, d1, d2, d3, params=None, label=""):
@@ -335,6 +353,17 @@ SUITES |= {
 }
 
 
+SUITES["long"] = dict(
+  title="Does a long end-to-end phase let the second stage help? 3000 steps from a CoordNet "
+  "trained for 1000, against the CoordNet continued alone (validation curves against steps "
+  "and wall time; one seed)",
+  paper_table=None,
+  seeds=(0,),
+  rows={"long_pretrain": None, "long_coarse": None, "long_panodepth": None, "long_prior": None},
+  claims=[("long_panodepth", "long_coarse"), ("long_prior", "long_coarse")],
+)
+
+
 def _cpu_base(steps):
   c = base_config()
   m = c.model
@@ -364,6 +393,17 @@ def row_config(row):
   if row not in ROWS:
     raise ValueError(f"experiments/ablations.py: unknown row {row!r}; rows: {', '.join(ROWS)}")
   _, overrides = ROWS[row]
+  if row in LONG_ROWS:
+    steps = LONG_PRETRAIN_STEPS if row == "long_pretrain" else LONG_STEPS
+    c = _cpu_base(steps)
+    c.model.mode = overrides["mode"]
+    if "level1" in overrides:
+      c.model.stereo.level1 = overrides["level1"]
+    c.train.coarse_only_steps = 0
+    c.eval.every = 250  # the curves: validation every 250 steps
+    c.train.checkpoint_every = 500
+    c.ablation_from = overrides.get("from", "")
+    return c
   if row in STAGES_ROWS:
     c = _cpu_base(STAGES_STEPS)
     c.model.mode = overrides["mode"]

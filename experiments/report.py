@@ -225,6 +225,43 @@ def draw_curves(path, name, suite, results):
   return True
 
 
+def draw_validation(path, name, suite, results):
+  """Validation Abs Rel of each row against steps and against training seconds (seed 0's
+  curve, for suites whose rows evaluate during training); False where there is none."""
+  curves = {}
+  for row in suite["rows"]:
+    rec = results.get(row, {}).get(suite["seeds"][0])
+    if rec and len(rec["curve"]["val"]) >= 3:
+      train_steps = np.array([p[0] for p in rec["curve"]["train"]])
+      train_seconds = np.array([p[2] for p in rec["curve"]["train"]])
+      steps = np.array([p[0] for p in rec["curve"]["val"]])
+      abs_rel = np.array([p[1] for p in rec["curve"]["val"]])
+      curves[row] = steps, np.interp(steps, train_steps, train_seconds), abs_rel
+  if not curves:
+    return False
+  try:
+    import matplotlib
+  except ImportError:
+    return False
+  matplotlib.use("Agg")
+  from matplotlib import pyplot as plt
+
+  fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=110, sharey=True)
+  for row, (steps, seconds, abs_rel) in curves.items():
+    axes[0].plot(steps, abs_rel, marker=".", label=row)
+    axes[1].plot(seconds / 60, abs_rel, marker=".", label=row)
+  axes[0].set(xlabel="step", ylabel="validation Abs Rel (metric protocol)")
+  axes[1].set(xlabel="training minutes (this machine)")
+  for ax in axes:
+    ax.grid(True, alpha=0.3)
+  axes[0].legend(fontsize=8)
+  fig.suptitle(f"{name}: validation Abs Rel, seed {suite['seeds'][0]}")
+  fig.tight_layout()
+  fig.savefig(path)
+  plt.close(fig)
+  return True
+
+
 INTRO = """# panojax ablations: the paper's claims at CPU scale
 
 Every row is trained on the embedded synthetic scenes at 64x128 (`experiments/ablations.py`)
@@ -311,6 +348,9 @@ def write_report(results, suites, rows, *, out=None, command="python bin/report.
     draw_curves(out / figure, name, suite, results)
     if (out / figure).is_file():
       body += [f"![{name}: training loss]({figure})", ""]
+    figure = f"{name}_val.png"
+    if draw_validation(out / figure, name, suite, results) or (out / figure).is_file():
+      body += [f"![{name}: validation Abs Rel]({figure})", ""]
   body += ["## Machines", "", *machines(results), ""]
   path = out / "REPORT.md"
   path.write_text("\n".join(body))

@@ -132,6 +132,9 @@ def run_row(row, seed, config, workdir, results, *, progress=True):
   config = config.copy_and_resolve_references()
   config.seed = seed  # the initialisation and the data order
   d = pathlib.Path(workdir) / "rows" / row / f"seed{seed}"
+  start = config.get("ablation_from")
+  if start:  # a row that continues another row's run at the same seed
+    config.train.init_from = str(pathlib.Path(workdir) / "rows" / start / f"seed{seed}")
   t0 = time.perf_counter()
   training.train(config, d, progress=progress)
   t1 = time.perf_counter()

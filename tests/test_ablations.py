@@ -51,6 +51,8 @@ def test_every_row_builds(row):
 def test_rows_of_a_table_share_budget_data_and_seed():
   for name, suite in ablations.SUITES.items():
     cs = [ablations.row_config(r) for r in suite["rows"]]
+    starts = {c.get("ablation_from") for c in cs} - {"", None}  # a long run's starting point
+    cs = [c for r, c in zip(suite["rows"], cs, strict=True) if r not in starts]
     for key in (
       "train.num_steps",
       "train.batch_size",
