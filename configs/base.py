@@ -55,6 +55,7 @@ def base_config():
   c.train.keep_latest = 2
   c.train.keep_best = 3
   c.train.on_nonfinite = "stop"  # stop | skip
+  c.train.tensorboard = False  # also TensorBoard event files in workdir/tensorboard/
   # Seconds a SIGTERM/SIGINT's checkpoint save may take before the run exits without it (the
   # previous checkpoint then stands); None waits for it.
   c.train.save_on_signal_timeout = None

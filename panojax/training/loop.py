@@ -26,7 +26,7 @@ from flax import nnx
 
 from panojax import checkpoint, io, parallel, viz
 from panojax.data import pipeline, sources
-from panojax.training import evaluation, preemption
+from panojax.training import evaluation, preemption, writers
 from panojax.training import state as state_lib
 from panojax.training import step as step_lib
 from panojax.training import workdir as wd
@@ -130,6 +130,8 @@ def train(
   total = tc.num_steps if max_steps is None else min(tc.num_steps, max_steps)
   history, skipped, last_eval = [], 0, {}
   log = wd.open_log(workdir / "metrics.jsonl", start) if proc == 0 else open(os.devnull, "w")
+  writer = writers.make_writer(config, workdir, write=proc == 0)
+  writer.hparams(config.to_dict())
 
   def say(line):
     (bar.write if bar is not None else print)(line)
@@ -156,12 +158,12 @@ def train(
     log.flush()
     if proc == 0:
       say(evaluation.summary_line(res))
+    writer.scalars(step, {f"val/{k}": v for k, v in res.items() if "/" in k})
     if first is not None and proc == 0:
       out, inp = first
-      io.write_image(
-        workdir / "samples" / f"step_{step:07d}.png",
-        viz.training_panel(inp, out, d_max=config.model.d_max),
-      )
+      panel = viz.training_panel(inp, out, d_max=config.model.d_max)
+      io.write_image(workdir / "samples" / f"step_{step:07d}.png", panel)
+      writer.image(step, "val/sample", panel)
     return res
 
   bar = None
@@ -235,6 +237,12 @@ def train(
             history.append(rec)
             log.write(json.dumps(rec) + "\n")
             log.flush()
+            rates = state_lib.learning_rates(config.optim, step, coarse_steps)
+            writer.scalars(
+              done,
+              {**{f"train/{k}": v for k, v in m.items()}, "train/steps_per_s": rate}
+              | {f"train/lr_{k}": v for k, v in rates.items()},
+            )
             if bar is not None:
               bar.set_postfix(loss=f"{rec['loss']:.4f}", sps=f"{rate:.2f}")
             elif proc == 0:
@@ -253,14 +261,15 @@ def train(
         if done < total and stop.requested(done):
           stop_after(done, saved)
         # else nothing was read from the device: the next batch loads while this step runs
+    if not last_eval and start >= total:  # a finished run, resumed: evaluated again
+      last_eval = run_eval(total)
   finally:
     if bar is not None:
       bar.close()
     if not abandoned:
       ckpt.close()
     log.close()
-  if not last_eval and start >= total:
-    last_eval = run_eval(total)
+    writer.close()
   if proc == 0:
     wd.write_summary(workdir, config, last_eval, history, skipped)
   return RunResult(total, last_eval, history, workdir, skipped)

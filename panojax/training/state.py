@@ -46,6 +46,16 @@ def make_optimizer(optim) -> optax.GradientTransformation:
   return tx
 
 
+def learning_rates(optim, step, coarse_steps=0):
+  """{"coarse": lr, "stereo": lr} of the update at step `step` (0-based): each group's schedule
+  counts its own updates, and the stereo group is not updated in the first `coarse_steps`."""
+  stereo_updates = max(step - coarse_steps, 0)
+  return {
+    "coarse": optim.lr_coarse * 0.5 ** (step // optim.decay_every),
+    "stereo": optim.lr_stereo * 0.5 ** (stereo_updates // optim.decay_every),
+  }
+
+
 def create_state(config):
   """(graphdef, state) of the model and its optimizer."""
   model = panodepth.PanoDepth.from_config(config.model, rngs=nnx.Rngs(config.seed))
