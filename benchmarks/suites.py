@@ -314,9 +314,8 @@ def models_suite(configs=("reference-equivalent", "paper")):
   return out
 
 
-# The targets against the public PyTorch code (3.2 s per forward and 14.9 s per training step,
-# on the machine they were set on), as ratios of panojax's time to PyTorch's: <= 2.1 / 3.2 and
-# <= 10 / 14.9.
+# The targets against the public PyTorch code, as ratios of panojax's time to PyTorch's (their
+# origin is in docs/benchmarks.md).
 TORCH_TARGET_RATIOS = {"forward": 2.1 / 3.2, "inference": 2.1 / 3.2, "step": 10.0 / 14.9}
 
 

@@ -1,17 +1,17 @@
 #!/usr/bin/env python
 """The reference-equivalent PanoDepth in eager PyTorch: the baseline of `--suite torch`.
 
-panojax's speed targets compare it with the public PyTorch code (3.2 s per forward and 14.9 s
-per training step at 256x512 on the machine the targets were set on). Machines differ, so this
-script computes the same thing in PyTorch on the machine at hand: the layers, widths and shapes
-of panojax's reference-equivalent configuration (`benchmarks.suites._model_config`; the
-parameter counts are checked against it), written as conventional PyTorch code does it, as the
-public code is: NCHW, nn.Conv2d / Conv3d / ConvTranspose3d with their own zero padding (no
-seam wrap-around, which only makes it cheaper), F.grid_sample for the warps, a scatter for
-DIBR, BatchNorm in training mode. It is panojax's model, not the public code: that one builds
-its level-1 volume from concatenated features (64 channels where this variance volume has 32)
-and widens its hourglasses to 4C, but its eval mode runs only the last of the classifier
-heads. Not part of the package, and torch is not a dependency:
+panojax's speed targets are ratios to the public PyTorch code's times (docs/benchmarks.md).
+Machines differ, so this script computes the same thing in PyTorch on the machine at hand: the
+layers, widths and shapes of panojax's reference-equivalent configuration
+(`benchmarks.suites._model_config`; the parameter counts are checked against it), written as
+conventional PyTorch code does it, as the public code is: NCHW, nn.Conv2d / Conv3d /
+ConvTranspose3d with their own zero padding (no seam wrap-around, which only makes it cheaper),
+F.grid_sample for the warps, a scatter for DIBR, BatchNorm in training mode. It is panojax's
+model, not the public code: that one builds its level-1 volume from concatenated features (64
+channels where this variance volume has 32) and widens its hourglasses to 4C, but its eval mode
+runs only the last of the classifier heads. Not part of the package, and torch is not a
+dependency:
 
   pip install torch                      # a CPU build
   python benchmarks/torch_reference.py   # its own timings

@@ -6,12 +6,12 @@
 
 64x128 panoramas, a narrow CoordNet (width 8) and stereo net (width 8, D = 24 / 12 planes,
 one hourglass per level), batch 4, the paper's two training stages (coarse alone for the first
-900 steps, then 180 steps end to end), 1080 steps: about 11 minutes on 2 CPU cores. The
+900 steps, then 180 steps end to end), 1080 steps (its time: docs/results.md). The
 stereo's level 1 searches around the coarse depth (`stereo.level1 = "prior"`, a panojax option;
 `:sweep` is the paper's full-range level 1): a stereo stage that has had only a few hundred
 steps then refines the coarse depth instead of replacing it with a worse one. The
 `coarse_only` variant trains the one-stage baseline (same CoordNet) for about the same
-wall-clock time (it runs more, cheaper steps). What each reached here is in README.md.
+wall-clock time (it runs more, cheaper steps). What each reached is in docs/results.md.
 """
 
 from configs.base import base_config

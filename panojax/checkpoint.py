@@ -10,8 +10,8 @@ waits for them. A save that fails (a full disk) surfaces at the next save, `wait
 folder and renames it when complete, so the earlier ones stay restorable.
 
 Each state item is saved packed: one flat array per dtype and, in the item "layout" (JSON),
-each leaf's path, shape and dtype in order. orbax and tensorstore spend about a millisecond
-per array they write, whatever its size, and the paper model's state has ~1800 arrays
+each leaf's path, shape and dtype in order: orbax and tensorstore pay a fixed cost per array
+they write, whatever its size, and the paper model's state has some 1800 arrays
 (`bin/bench.py --suite training` times both forms). Restoring checks the layout against the
 model's and names the first leaf that differs. The state is replicated (data parallelism), so
 every process holds all of it.

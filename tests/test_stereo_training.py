@@ -7,13 +7,10 @@ latitude-independent shift is wrong away from the equator. (Overfitting a single
 not separate them: the net memorises the scene whatever the warp — seen here, AbsRel 0.040 vs
 0.042 after 60 steps — so the check is on held-out scenes.)
 
-One short run is chaotic: a change of float rounding alone (a fused BatchNorm) moved the
-exact/disparity ratio of held-out AbsRel from 0.72 to 0.85, and initialisation seeds 0-2 gave
-0.78-0.93 on 4 held-out scenes; on 8 held-out scenes, seeds 0-2 gave 0.81, 0.84 and 0.76. So
-the check averages two seeds on 8 held-out scenes and asks for a 10% lower error. About ten
-minutes on 2 cores: `slow`. The training runs in a child process compiled with XLA's full
-optimisation (the test process compiles at level 0, see conftest.py, which would make these
-1440 steps take half as long again).
+One short run is chaotic (float rounding and the initial draw move the ratio of held-out
+AbsRel a lot), so the check averages two seeds on 8 held-out scenes and asks for a 10% lower
+error. It is heavy, hence `slow`. The training runs in a child process compiled with XLA's full
+optimisation (the test process compiles at level 0, see conftest.py, which is slower to run).
 """
 
 import json

@@ -175,7 +175,7 @@ def to_iterator(ds, *, num_workers=0, prefetch=2):
 
   Each process decodes `prefetch` batches ahead, in as many threads, so the next batch loads
   while a step runs. grain's default (16 threads, 500 elements, here batches) kept decoding
-  while the step was slower: 8 GB of paper-scale batches per process within seconds."""
+  while the step was slower, until paper-scale batches filled gigabytes per process."""
   if prefetch < 1:
     raise ValueError(f"prefetch: need >= 1, got {prefetch}")
   it = ds.to_iter_dataset(grain.ReadOptions(num_threads=prefetch, prefetch_buffer_size=prefetch))

@@ -13,9 +13,9 @@ Every example: rgb [H, W, 3] float32 in [0, 1], depth [H, W] float32 metres (0 =
 mask [H, W] bool; with extra views also views [M, H, W, 3], view_depths [M, H, W],
 translations [M, 3].
 
-With `cache_dir`, each example is also kept there at the training size (one .npz, ~2 MB at
-256x512) and read from it next time: Stanford2D3D's 4096x2048 PNGs decode several times slower
-than a GPU step consumes them. An entry is keyed by the reader's settings and its files' paths,
+With `cache_dir`, each example is also kept there at the training size (one .npz) and read
+from it next time: Stanford2D3D's 4096x2048 PNGs decode slower than a GPU step consumes them
+(docs/benchmarks.md). An entry is keyed by the reader's settings and its files' paths,
 sizes and modification times, so a changed file is read again; a cached example is the same
 arrays as a decoded one, so a resumed run sees the same data either way.
 """
