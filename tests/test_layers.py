@@ -390,8 +390,10 @@ def test_rematerialised_blocks_keep_one_map_each_and_the_same_gradient():
     )
     temp[mode] = compiled.memory_analysis().temp_size_in_bytes
     grads[mode] = compiled(params, x)
-  # 24 maps of 1 MB kept without remat; the 6 blocks' inputs and one block's maps with it
-  assert temp["blocks"] < 0.5 * temp["none"], temp
+  # 24 maps of 1 MB kept without remat; the 6 blocks' inputs and one block's maps with it.
+  # XLA's scheduling moves the ratio with the jaxlib (0.42 on 0.12.1, 0.53 on 0.10.0 with
+  # cpu_setup's flag); the recomputation merged back by CSE gives more than 1.2.
+  assert temp["blocks"] < 0.6 * temp["none"], temp
   for a, b in zip(jax.tree.leaves(grads["none"]), jax.tree.leaves(grads["blocks"]), strict=True):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
   with pytest.raises(ValueError, match="remat: expected one of"):
