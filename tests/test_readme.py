@@ -23,7 +23,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 COMMANDS = {
   'pip install -e ".[test]"': None,  # .ci/run
   "python bin/train.py": [],  # the main job, as it is
-  "python -m pytest -q": None,  # .ci/run
+  "python -m pytest -q -n 2": None,  # .ci/run
   "python bin/train.py --config configs/tiny.py --workdir /tmp/tiny": [],
   "python bin/train.py --config configs/quickstart.py:coarse_only --workdir runs/qs_coarse": [
     "--config.train.num_steps=20"
@@ -61,7 +61,7 @@ def test_the_readme_and_the_command_list_agree():
   assert [c for c in listed if c not in COMMANDS] == [], "add them to COMMANDS"
   assert [c for c in COMMANDS if c not in listed] == [], "gone from the README"
   ci = (ROOT / ".ci" / "run").read_text()
-  assert 'pip install -e ".[test]"' in ci and "python -m pytest -q" in ci
+  assert 'pip install -e ".[test]"' in ci and "python -m pytest -q -n 2" in ci
 
 
 def _fresh_copy(dest):
