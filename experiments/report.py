@@ -168,6 +168,27 @@ def claims_table(claims):
   return "\n".join(lines)
 
 
+def findings(suite, results, claims):
+  """The suite's rows ranked by mean test Abs Rel (metric protocol), and its claims' verdicts,
+  in one paragraph: what the tables say, stated no stronger than the intervals."""
+  means = {}
+  for row in suite["rows"]:
+    recs = {s: r for s, r in results.get(row, {}).items() if s in suite["seeds"]}
+    values = list(seed_means(recs, "metric/abs_rel").values())
+    if values:
+      means[row] = (float(np.mean(values)), len(values))
+  ranked = sorted(means.items(), key=lambda kv: kv[1][0])
+  text = "Ranked by mean test Abs Rel: " + ", ".join(
+    f"`{row}` {m:.4f} ({n} seed{'s' * (n != 1)})" for row, (m, n) in ranked
+  )
+  mine = [c for c in claims if suite["claims"] and (c["better"], c["worse"]) in suite["claims"]]
+  if mine:
+    text += ". Verdicts: " + "; ".join(
+      f"`{c['better']}` < `{c['worse']}` {c['verdict']}" for c in mine
+    )
+  return text + "."
+
+
 def suite_cost(suite, results):
   recs = [
     r for row in suite["rows"] for s, r in results.get(row, {}).items() if s in suite["seeds"]
@@ -341,6 +362,7 @@ def write_report(results, suites, rows, *, out=None, command="python bin/report.
           "",
         ]
     body += ["Abs Rel under the two median protocols:", "", pair_table(suite, results), ""]
+    body += [findings(suite, results, claims), ""]
     paper = paper_table(suite)
     if paper:
       body += [f"The paper's {suite['paper_table']} (other data, for orientation):", "", paper, ""]
