@@ -39,35 +39,46 @@ def _flat(d, prefix=""):
 
 
 class TensorBoardWriter(Writer):
-  """TensorBoard event files in `logdir` (tensorboardX)."""
+  """TensorBoard event files in `logdir`: tensorboardX's FileWriter and summary protos; images
+  are PNGs encoded by OpenCV (tensorboardX's own image path needs Pillow)."""
 
   def __init__(self, logdir):
     try:
-      from tensorboardX import SummaryWriter
+      from tensorboardX import FileWriter, summary
+      from tensorboardX.proto.summary_pb2 import Summary
     except ImportError:
       raise ImportError(
         "train.tensorboard=True needs tensorboardX: pip install 'panojax[tensorboard]'"
       ) from None
-    self._writer = SummaryWriter(str(logdir))
+    self._files, self._summary, self._proto = FileWriter(str(logdir)), summary, Summary
 
   def scalars(self, step, values):
     for name, value in values.items():
-      self._writer.add_scalar(name, float(value), int(step))
-    self._writer.flush()
+      self._files.add_summary(self._summary.scalar(name, float(value)), int(step))
+    self._files.flush()
 
   def image(self, step, name, image):
+    import cv2
+
     image = np.asarray(image)
     if image.dtype != np.uint8:
       image = (np.clip(image, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
-    self._writer.add_image(name, image, int(step), dataformats="HWC")
-    self._writer.flush()
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))  # RGB -> BGR
+    if not ok:
+      raise ValueError(f"TensorBoard image {name}: cannot encode an array {image.shape}")
+    h, w, c = image.shape
+    encoded = self._proto.Image(height=h, width=w, colorspace=c, encoded_image_string=png.tobytes())
+    self._files.add_summary(
+      self._proto(value=[self._proto.Value(tag=name, image=encoded)]), int(step)
+    )
+    self._files.flush()
 
   def hparams(self, config):
     text = "\n".join(f"    {k} = {v!r}" for k, v in sorted(_flat(config).items()))
-    self._writer.add_text("config", text, 0)
+    self._files.add_summary(self._summary.text("config", text), 0)
 
   def close(self):
-    self._writer.close()
+    self._files.close()
 
 
 def make_writer(config, workdir, *, write: bool) -> Writer:
