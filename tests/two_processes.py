@@ -2,6 +2,7 @@
 as both processes and returns what each printed; the script calls `join` first."""
 
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -13,12 +14,18 @@ def run(script, *args, timeout, returncode=0):
   with socket.socket() as s:
     s.bind(("localhost", 0))
     port = str(s.getsockname()[1])
+  # No persistent compilation cache: a process that loads the executable the other one compiled
+  # and cached waits in its collectives for good (seen: both processes stuck at the first
+  # step's result, with the tests' cache directory in the environment).
+  env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+  env["JAX_ENABLE_COMPILATION_CACHE"] = "false"
   procs = [
     subprocess.Popen(
       [sys.executable, str(script), str(i), port, *map(str, args)],
       stdout=subprocess.PIPE,
       stderr=subprocess.PIPE,
       text=True,
+      env=env,
     )
     for i in range(2)
   ]
