@@ -95,11 +95,12 @@ def check_config(config):
     )
 
 
-def _flat(d, prefix=""):
+def flat_keys(d, prefix=""):
+  """{"a.b": value} of a nested dict."""
   out = {}
   for k, v in d.items():
     if isinstance(v, dict):
-      out.update(_flat(v, f"{prefix}{k}."))
+      out.update(flat_keys(v, f"{prefix}{k}."))
     else:
       out[f"{prefix}{k}"] = v
   return out
@@ -112,7 +113,7 @@ def resume_changes(saved, config):
   the run's config.json must go on describing them (the predictor and the evaluation build the
   model from it). Other settings (the number of steps, learning rates, evaluation) may change.
   """
-  old, new = _flat(saved), _flat(json.loads(config.to_json_best_effort()))
+  old, new = flat_keys(saved), flat_keys(json.loads(config.to_json_best_effort()))
   changed = [
     (k, old.get(k), new.get(k)) for k in sorted(old.keys() | new.keys()) if old.get(k) != new.get(k)
   ]

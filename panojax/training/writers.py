@@ -10,6 +10,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from panojax.training.workdir import flat_keys
+
 
 class Writer:
   """The interface: scalars per step, images [H, W, 3] (uint8 or float in [0, 1]), and the
@@ -26,16 +28,6 @@ class Writer:
 
   def close(self) -> None:
     pass
-
-
-def _flat(d, prefix=""):
-  out = {}
-  for k, v in d.items():
-    if isinstance(v, Mapping):
-      out.update(_flat(v, f"{prefix}{k}."))
-    else:
-      out[f"{prefix}{k}"] = v
-  return out
 
 
 class TensorBoardWriter(Writer):
@@ -74,7 +66,7 @@ class TensorBoardWriter(Writer):
     self._files.flush()
 
   def hparams(self, config):
-    text = "\n".join(f"    {k} = {v!r}" for k, v in sorted(_flat(config).items()))
+    text = "\n".join(f"    {k} = {v!r}" for k, v in sorted(flat_keys(config).items()))
     self._files.add_summary(self._summary.text("config", text), 0)
 
   def close(self):
