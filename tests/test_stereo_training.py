@@ -8,8 +8,10 @@ not separate them: the net memorises the scene whatever the warp — seen here, 
 0.042 after 60 steps — so the check is on held-out scenes.)
 
 One short run is chaotic (float rounding and the initial draw move the ratio of held-out
-AbsRel a lot), so the check averages two seeds on 8 held-out scenes and asks for a 10% lower
-error. It is heavy, hence `slow`. The training runs in a child process compiled with XLA's full
+AbsRel a lot), so the check runs two seeds on 8 held-out scenes. Both spherical warps must beat
+the baseline on every seed, and the exact warp by 10% on average. The linear SWL is held to no
+margin: the seeded ablation (docs/ablations/REPORT.md, five seeds) puts its gain over disparity
+sampling near 7%, too close to a 10% bar for two short runs. It is heavy, hence `slow`. The training runs in a child process compiled with XLA's full
 optimisation (the test process compiles at level 0, see conftest.py, which is slower to run).
 """
 
@@ -97,9 +99,9 @@ def test_spherical_warp_beats_disparity_sampling():
     f"\nheld-out AbsRel after {STEPS} steps, seeds {SEEDS}:",
     {k: [round(v, 4) for v in vs] for k, vs in per_seed.items()},
   )
-  results = {w: float(np.mean(vs)) for w, vs in per_seed.items()}
   for w in ("exact", "linear"):
-    assert results[w] < 0.9 * results["disparity"], per_seed
+    assert all(e < d for e, d in zip(per_seed[w], per_seed["disparity"])), per_seed
+  assert np.mean(per_seed["exact"]) < 0.9 * np.mean(per_seed["disparity"]), per_seed
 
 
 if __name__ == "__main__":
