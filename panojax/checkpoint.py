@@ -9,28 +9,26 @@ waits for them. A save that fails (a full disk) surfaces at the next save, `wait
 `CheckpointError` naming the last complete checkpoint: orbax writes each one into a temporary
 folder and renames it when complete, so the earlier ones stay restorable.
 
-Each state item is saved packed: one flat array per dtype and, in the item "layout" (JSON),
-each leaf's path, shape and dtype in order: orbax and tensorstore pay a fixed cost per array
-they write, whatever its size, and the paper model's state has some 1800 arrays
-(`bin/bench.py --suite training` times both forms). Restoring checks the layout against the
-model's and names the first leaf that differs. The state is replicated (data parallelism), so
-every process holds all of it.
+Each state item is saved packed (`panojax.packing`): one flat array per dtype, and the item
+"layout" (JSON). Restoring checks the layout against the model's and names the first leaf that
+differs. The state is replicated (data parallelism), so every process holds all of it.
 
-A workdir (`bin/train.py`'s output) is config.json + checkpoints/ + the run's logs.
+A workdir (panojax-train's output) is config.json + checkpoints/ + the run's logs; the readers
+here (`find_workdir`, `load_config`, `eval_record`) are what inference and evaluation use.
 """
 
 import contextlib
 import json
-import math
 import pathlib
 import shutil
 import threading
 
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
+
+from panojax import packing
 
 PARTS = ("model", "optimizer")  # the train state's top-level entries 0 and 1, in order
 _TMP_SUFFIX = ".orbax-checkpoint-tmp"  # a save in progress, renamed to its step when complete
@@ -41,71 +39,6 @@ class CheckpointError(RuntimeError):
   """A checkpoint that exists but cannot be restored (corrupt, partial or incompatible)."""
 
 
-def pack(state):
-  """({dtype name: 1-D numpy array}, layout) of a pytree of arrays: the leaves in tree order,
-  flattened and concatenated per dtype (dtypes with no values left out); layout lists
-  [path, shape, dtype name] per leaf."""
-  flat = jax.tree_util.tree_flatten_with_path(state)[0]
-  local = []
-  for path, leaf in flat:
-    dtype = getattr(leaf, "dtype", None)
-    if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
-      raise TypeError(
-        f"checkpoint: {jax.tree_util.keystr(path)} is a typed PRNG key array; "
-        "store its jax.random.key_data instead"
-      )
-    if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
-      if not leaf.is_fully_replicated:
-        raise ValueError(
-          f"checkpoint: {jax.tree_util.keystr(path)} is sharded across "
-          "processes; the train state is expected replicated"
-        )
-      leaf = leaf.addressable_data(0)  # this process's copy
-    local.append(leaf)
-  groups, layout = {}, []
-  for (path, _), value in zip(flat, jax.device_get(local), strict=True):
-    value = np.asarray(value)
-    groups.setdefault(value.dtype.name, []).append(value.ravel())
-    layout.append([jax.tree_util.keystr(path), list(value.shape), value.dtype.name])
-  packed = {k: np.concatenate(v) for k, v in groups.items()}
-  return {k: v for k, v in packed.items() if v.size}, layout  # orbax refuses empty arrays
-
-
-def unpack(packed, layout, abstract_state):
-  """The pytree of `abstract_state` (arrays or ShapeDtypeStructs) from `pack`'s output; raises
-  ValueError naming the first leaf whose path, shape or dtype differs from the layout's."""
-  packed = {k: np.asarray(v) for k, v in packed.items()}
-  flat, treedef = jax.tree_util.tree_flatten_with_path(abstract_state)
-  want = [[jax.tree_util.keystr(p), list(x.shape), np.dtype(x.dtype).name] for p, x in flat]
-  for i, (w, have) in enumerate(zip(want, layout, strict=False)):
-    if list(have) != w:
-      raise ValueError(
-        f"leaf {i}: the model has {w[0]} {tuple(w[1])} {w[2]}, the checkpoint "
-        f"{have[0]} {tuple(have[1])} {have[2]}"
-      )
-  if len(want) != len(layout):
-    raise ValueError(f"the model has {len(want)} state arrays, the checkpoint {len(layout)}")
-  need = {}
-  for _, shape, dtype in layout:
-    need[dtype] = need.get(dtype, 0) + math.prod(shape)
-  have = {k: int(np.size(v)) for k, v in packed.items()}
-  if {k: n for k, n in need.items() if n} != {k: n for k, n in have.items() if n}:
-    raise ValueError(f"the packed arrays hold {have} values, the layout {need}")
-  offsets = dict.fromkeys(need, 0)
-  values = []
-  for _, shape, dtype in layout:
-    start, n = offsets[dtype], math.prod(shape)
-    flat_values = packed[dtype] if n else np.zeros((0,), dtype)
-    values.append(flat_values[start : start + n].reshape(shape))
-    offsets[dtype] = start + n
-  shardings = [getattr(x, "sharding", None) for _, x in flat]
-  leaves = [
-    jax.device_put(v, s) if s is not None else jnp.asarray(v)
-    for v, s in zip(values, shardings, strict=True)
-  ]
-  return jax.tree_util.tree_unflatten(treedef, leaves)
-
-
 def find_workdir(path) -> pathlib.Path:
   """The workdir holding config.json, given it or its checkpoints/ folder."""
   path = pathlib.Path(path)
@@ -113,12 +46,28 @@ def find_workdir(path) -> pathlib.Path:
     if (cand / "config.json").is_file() and (cand / "checkpoints").is_dir():
       return cand
   raise FileNotFoundError(
-    f"{path}: not a panojax workdir (expected config.json and checkpoints/ from bin/train.py)"
+    f"{path}: not a panojax workdir (expected config.json and checkpoints/ from panojax-train)"
   )
 
 
 def load_config(workdir) -> ml_collections.ConfigDict:
   return ml_collections.ConfigDict(json.loads((pathlib.Path(workdir) / "config.json").read_text()))
+
+
+def eval_record(workdir, step) -> dict:
+  """The validation metrics ("metric/..." and the other protocols' keys) that the run logged
+  at `step` in metrics.jsonl; {} if it logged none there."""
+  path = find_workdir(workdir) / "metrics.jsonl"
+  found = {}
+  if path.is_file():
+    for line in path.read_text().splitlines():
+      try:
+        rec = json.loads(line)
+      except json.JSONDecodeError:  # a line cut by a kill
+        continue
+      if rec.get("kind") == "eval" and rec.get("step") == step:
+        found = {k: v for k, v in rec.items() if "/" in k}
+  return found
 
 
 def step_choice(step):
@@ -241,7 +190,7 @@ class Checkpoints:
     (or `force`) says so; returns whether it saved."""
     if not self.should_save(step, force=force):
       return False
-    packed = {name: pack(state[i]) for i, name in enumerate(PARTS)}
+    packed = {name: packing.pack(state[i]) for i, name in enumerate(PARTS)}
     args = ocp.args.Composite(
       data=ocp.args.JsonSave(data_state),
       layout=ocp.args.JsonSave({name: layout for name, (_, layout) in packed.items()}),
@@ -277,7 +226,8 @@ class Checkpoints:
         ),
       )
       return [
-        unpack(out[name], out["layout"][name], a) for name, a in zip(parts, abstract, strict=True)
+        packing.unpack(out[name], out["layout"][name], a)
+        for name, a in zip(parts, abstract, strict=True)
       ], out["data"]
     except Exception as e:  # noqa: BLE001 - orbax raises many types; all mean "unusable"
       others = [s for s in self.steps() if s != step]

@@ -9,7 +9,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from panojax import checkpoint
+from panojax import checkpoint, packing
 from tests import two_processes
 
 
@@ -40,41 +40,41 @@ def assert_same(a, b):
 
 def test_pack_unpack_round_trip():
   tree = state_tree()
-  packed, layout = checkpoint.pack(tree)
+  packed, layout = packing.pack(tree)
   assert sorted(packed) == ["float32", "int32", "uint32"]
   assert packed["float32"].size == 12 + 4 + 0 + 5 + 3
   assert [row[0] for row in layout] == [
     jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(tree)[0]
   ]
-  back = checkpoint.unpack(packed, layout, abstract(tree))
+  back = packing.unpack(packed, layout, abstract(tree))
   assert_same(back, tree)
   assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(back))
   # A dtype with only empty leaves has no packed array (orbax refuses empty ones).
   only_empty = {"e": jnp.zeros((0,), jnp.int32), "x": jnp.ones((2,), jnp.float32)}
-  packed_e, layout_e = checkpoint.pack(only_empty)
+  packed_e, layout_e = packing.pack(only_empty)
   assert sorted(packed_e) == ["float32"]
-  assert_same(checkpoint.unpack(packed_e, layout_e, abstract(only_empty)), only_empty)
+  assert_same(packing.unpack(packed_e, layout_e, abstract(only_empty)), only_empty)
 
 
 def test_unpack_names_the_leaf_that_differs():
   tree = state_tree()
-  packed, layout = checkpoint.pack(tree)
+  packed, layout = packing.pack(tree)
   other = dict(tree, params=dict(tree["params"], w=jnp.zeros((3, 5), jnp.float32)))
   with pytest.raises(ValueError, match=r"\['params'\]\['w'\] \(3, 5\) float32.*\(3, 4\)"):
-    checkpoint.unpack(packed, layout, abstract(other))
+    packing.unpack(packed, layout, abstract(other))
   with pytest.raises(ValueError, match="int32.*float32|float32.*int32"):
-    checkpoint.unpack(packed, layout, abstract(dict(tree, opt=[tree["opt"][1], tree["opt"][1]])))
+    packing.unpack(packed, layout, abstract(dict(tree, opt=[tree["opt"][1], tree["opt"][1]])))
   fewer = {k: v for k, v in tree.items() if k != "step"}
   with pytest.raises(ValueError, match="the model has 6 state arrays, the checkpoint 7"):
-    checkpoint.unpack(packed, layout, abstract(fewer))
+    packing.unpack(packed, layout, abstract(fewer))
   short = dict(packed, float32=packed["float32"][:-1])
   with pytest.raises(ValueError, match="packed arrays hold"):
-    checkpoint.unpack(short, layout, abstract(tree))
+    packing.unpack(short, layout, abstract(tree))
 
 
 def test_pack_rejects_typed_prng_keys():
   with pytest.raises(TypeError, match=r"\['rng'\] is a typed PRNG key"):
-    checkpoint.pack({"rng": jax.random.key(0)})
+    packing.pack({"rng": jax.random.key(0)})
 
 
 def train_state():
