@@ -125,15 +125,6 @@ def points_to_pixel(points: ArrayLike, height: int, width: int) -> tuple[jax.Arr
   return i, j, jnp.sqrt(jnp.sum(points * points, axis=-1))
 
 
-def yaw_roll(image, pixels):
-  """Rotates a panorama [H, W, ...] about the vertical axis by a whole number of columns.
-
-  Exact for ERP: a positive shift moves content to the right (increasing longitude),
-  the same as `rotate_panorama(image, yaw_matrix(2 pi pixels / W))`.
-  """
-  return jnp.roll(image, pixels, axis=1)
-
-
 def yaw_matrix(angle):
   """Rotation about +y that maps longitude lon to lon + angle. [3, 3]."""
   c, s = jnp.cos(angle), jnp.sin(angle)

@@ -230,12 +230,6 @@ def _shifted_exp(cost_logits):
   return jnp.exp(cost_logits - peak)
 
 
-def plane_probabilities(cost_logits: ArrayLike) -> jax.Array:
-  """Softmax over the plane axis of [D, H, W] logits."""
-  e = _shifted_exp(cost_logits)
-  return e / _reduce_planes(jnp.add, e)
-
-
 def peak_probability(cost_logits: ArrayLike) -> jax.Array:
   """[H, W]: the largest plane probability of [D, H, W] logits (the softmax's max)."""
   return 1.0 / _reduce_planes(jnp.add, _shifted_exp(cost_logits))

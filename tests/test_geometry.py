@@ -86,7 +86,7 @@ def test_yaw_roll_equals_rotation_by_whole_columns():
   rng = np.random.default_rng(2)
   image = rng.uniform(size=(H, W, 3)).astype(np.float32)
   for k in (1, 5, -3):
-    rolled = geometry.yaw_roll(image, k)
+    rolled = np.roll(image, k, axis=1)  # content moves right: increasing longitude
     rotated = geometry.rotate_panorama(image, geometry.yaw_matrix(2 * np.pi * k / W))
     np.testing.assert_allclose(rotated, rolled, atol=1e-3)
     nearest = geometry.rotate_panorama(

@@ -160,7 +160,6 @@ def test_regress_depth_matches_reference(num):
     with ops.use(kernels):
       got = jax.jit(lambda lg, pl: swl.regress_depth(lg, pl))(logits, planes)
     np.testing.assert_allclose(got, expect, rtol=1e-5)
-  np.testing.assert_allclose(jax.jit(swl.plane_probabilities)(logits), p, rtol=1e-5, atol=1e-7)
   np.testing.assert_allclose(jax.jit(swl.peak_probability)(logits), p.max(0), rtol=1e-5)
   # Per-pixel planes (level 2's windows).
   pix = planes[:, None, None] * RNG.uniform(0.8, 1.2, (1, H, W)).astype(np.float32)
