@@ -192,7 +192,7 @@ def foundation_suite():
 
 
 def _model_config(name):
-  from configs import models
+  from panojax.configs import models
 
   # The reference-equivalent model has the table's widths, as benchmarks/torch_reference.py.
   c = models.panodepth("table" if name == "reference-equivalent" else "paper")
@@ -477,7 +477,7 @@ def components_suite():
   feature extractor on the 4 views, and DIBR + the level-1 cost volume at the paper's sizes."""
   from flax import nnx
 
-  from configs import models
+  from panojax.configs import models
   from panojax.models import coordnet, stereo
 
   c = models.panodepth()
@@ -516,7 +516,7 @@ def time_train_step(step, state, batch, *, repeat):
 def training_suite():
   """Training throughput (examples/s) of the quickstart config, the input pipeline, and
   checkpoint saves (the quickstart and the paper models' train states)."""
-  from configs import panodepth_3d60, quickstart
+  from panojax.configs import panodepth_3d60, quickstart
   from panojax.data import pipeline, sources
   from panojax.training import state as state_lib
   from panojax.training import step as step_lib
@@ -660,8 +660,8 @@ def _data_parallel_child():
   from panojax import cpu_setup
 
   cpu_setup.apply()
-  from configs import quickstart
   from panojax import parallel
+  from panojax.configs import quickstart
   from panojax.data import synthetic
   from panojax.training import state as state_lib
   from panojax.training import step as step_lib
@@ -688,8 +688,8 @@ def inference_suite():
   the quickstart model (freshly initialised weights: the timing does not depend on them)."""
   from flax import nnx
 
-  from configs import quickstart
   from panojax import inference
+  from panojax.configs import quickstart
   from panojax.models import panodepth
 
   qs = quickstart.get_config()
@@ -823,7 +823,7 @@ def memory_suite(
   `train_step`: model, loss, gradients, Adam) per batch size, compute dtype and
   rematerialisation: compiled, not run. The estimate is the backend's (on a CPU, XLA:CPU's
   buffer assignment; a GPU's differs). The ms column is the compile time."""
-  from configs import panodepth_3d60
+  from panojax.configs import panodepth_3d60
   from panojax.training import state as state_lib
   from panojax.training import step as step_lib
 

@@ -1,77 +1,9 @@
 #!/usr/bin/env python
-"""Depth for your own panoramas from a trained checkpoint.
+"""`panojax-predict` from a checkout (panojax/cli/predict.py; `--help` for its usage)."""
 
-  python bin/predict.py photos/ more/*.jpg --checkpoint runs/quickstart --out depth_out
-  python bin/predict.py pano.png --checkpoint runs/quickstart --out o --formats npy png16 exr \
-      color ply views panel --ply-stride 1 --ply-max-depth 6
-
-Inputs are files, globs or folders (with their subfolders; hidden ones and --out are skipped);
-the outputs mirror the inputs' tree under --out. Formats: npy (float32 metres), png16 (16-bit
-millimetres), exr (float metres), color (colour-mapped PNG with a colour bar in metres), ply
-(binary coloured point cloud), views (the synthesised novel views), panel (side by side).
-Images that are not 2:1 are refused unless --allow-resize (pads to 2:1). Existing outputs are
-kept unless --overwrite.
-Exit code 1 if any input failed (an unreadable or non-2:1 image, a missing file, a folder or a
-glob with no image); the others are still predicted.
-"""
-
-import argparse
-import pathlib
 import sys
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-
-from panojax import cpu_setup  # noqa: E402
-
-cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
-
-
-def main():
-  p = argparse.ArgumentParser(
-    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-  )
-  p.add_argument("inputs", nargs="+")
-  p.add_argument("--checkpoint", required=True, help="a bin/train.py workdir")
-  p.add_argument("--out", required=True)
-  p.add_argument("--step", default=None, help="latest (default), best, or a step number")
-  p.add_argument("--resolution", type=int, default=None, help="model input height")
-  p.add_argument("--formats", nargs="+", default=["npy", "color"])
-  p.add_argument("--ply-stride", type=int, default=2)
-  p.add_argument("--ply-max-depth", type=float, default=None)
-  p.add_argument("--allow-resize", action="store_true")
-  p.add_argument("--overwrite", action="store_true")
-  p.add_argument("--no-progress", action="store_true")
-  args = p.parse_args()
-
-  from absl import logging
-
-  logging.set_verbosity(logging.WARNING)
-  from panojax import inference, predict
-
-  try:  # checked before the checkpoint is loaded
-    opts = predict.Options(
-      formats=tuple(args.formats),
-      overwrite=args.overwrite,
-      allow_resize=args.allow_resize,
-      ply_stride=args.ply_stride,
-      ply_max_depth=args.ply_max_depth,
-    )
-  except ValueError as e:
-    p.error(str(e))
-  predictor = inference.load_predictor(args.checkpoint, step=args.step, resolution=args.resolution)
-  report = predict.predict_files(
-    predictor, args.inputs, args.out, opts, progress=not args.no_progress
-  )
-  print(f"written {len(report['written'])} files to {args.out}")
-  if report["skipped_existing"]:
-    print(
-      f"kept existing outputs of {len(report['skipped_existing'])} images (--overwrite to replace)"
-    )
-  for path, reason in report["failed"]:
-    print(f"FAILED {path}: {reason}", file=sys.stderr)
-  print(f"{len(report['failed'])} failed")
-  return 1 if report["failed"] else 0
-
+from panojax.cli import predict
 
 if __name__ == "__main__":
-  sys.exit(main())
+  sys.exit(predict.main())

@@ -1,26 +1,52 @@
-"""Experiment configs: each file has get_config(arg=None) -> ml_collections.ConfigDict.
+"""Experiment configs, `panojax.configs` (the checkout's top-level `configs/`, shipped in the
+wheel under this one name): each module has get_config(arg=None) -> ml_collections.ConfigDict.
 
-`load("configs/quickstart.py:coarse_only")` runs a file's get_config with the text after the
-colon; `override(config, "train.num_steps", "200")` sets one field from command-line text,
-parsed as the field's current type (what `bin/train.py --config.train.num_steps=200` does).
+`load("tiny")` is a packaged config by name, `load("path/to/config.py:coarse_only")` runs a
+file's get_config with the text after the colon (a name takes one too). A config file of your
+own builds on ours with `from panojax.configs.base import base_config`.
+`override(config, "train.num_steps", "200")` sets one field from command-line text, parsed as
+the field's current type (what `panojax-train --config.train.num_steps=200` does).
 """
 
 import ast
+import importlib
 import importlib.util
 import pathlib
+import pkgutil
+
+_HELPERS = ("base", "models")  # building blocks, not configs to train
+
+
+def names():
+  """The packaged configs' names (what `load` takes without a path)."""
+  found = (m.name for m in pkgutil.iter_modules(__path__) if not m.name.startswith("_"))
+  return sorted(n for n in found if n not in _HELPERS)
+
+
+def stem(spec):
+  """The name of a config spec without its argument: "tiny", or a file's stem."""
+  return pathlib.Path(str(spec).partition(":")[0]).stem
 
 
 def load(spec):
-  """The ConfigDict of "path/to/config.py[:arg]"."""
-  path, _, arg = str(spec).partition(":")
-  path = pathlib.Path(path)
-  if not path.is_file():
-    raise FileNotFoundError(f"--config: no config file {path}")
-  module_spec = importlib.util.spec_from_file_location(f"_config_{path.stem}", path)
-  module = importlib.util.module_from_spec(module_spec)
-  module_spec.loader.exec_module(module)
+  """The ConfigDict of "name[:arg]" (a packaged config) or "path/to/config.py[:arg]"."""
+  where, _, arg = str(spec).partition(":")
+  if where.endswith(".py") or "/" in where or "\\" in where:
+    path = pathlib.Path(where)
+    if not path.is_file():
+      raise FileNotFoundError(f"--config: no config file {path}")
+    module_spec = importlib.util.spec_from_file_location(f"_config_{path.stem}", path)
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+  elif where in names():
+    module = importlib.import_module(f"{__name__}.{where}")
+  else:
+    raise FileNotFoundError(
+      f"--config: no packaged config {where!r} (choose from {', '.join(names())}, "
+      "or give a path to a .py file)"
+    )
   if not hasattr(module, "get_config"):
-    raise ValueError(f"--config: {path} has no get_config()")
+    raise ValueError(f"--config: {where} has no get_config()")
   return module.get_config(arg or None)
 
 

@@ -2,7 +2,7 @@
 
 import ml_collections
 
-from configs import models
+from panojax.configs import models
 
 
 def base_config():

@@ -1,9 +1,13 @@
 """PanoDepth on Stanford2D3D (official fold 1), the paper's setting, for GPUs.
 
-  python bin/train.py --config configs/panodepth_stanford2d3d.py --workdir runs/s2d3d \
-      --config.data.root=/data/stanford2d3d --config.data.cache_dir=/fast/disk/s2d3d-256
+  panojax-train --config panodepth_stanford2d3d --workdir runs/s2d3d \
+      --config.data.root /data/stanford2d3d --config.data.cache_dir /fast/disk/s2d3d-256
 
-(`data.cache_dir`, optional: the 4096x2048 PNGs are decoded once, then read at 256x512.)
+(`data.cache_dir`, optional: the 4096x2048 PNGs are decoded once, then read at 256x512.) The
+area folders give the split; UniFuse's lists (`UniFuse/datasets/stanford2d3d_{train,test}.txt`
+in github.com/alibaba/UniFuse-Unidirectional-Fusion, not shipped here) work too, with
+--config.data.train_list and --config.data.test_list: validation is then every 10th panorama
+of the training list.
 
 Areas 1-4 and 6 train (1,040 panoramas), 5a + 5b test (373); 256x512 (resized, nearest for
 depth); the settings of configs/panodepth_3d60.py otherwise. The paper reports (Table 1,
@@ -12,7 +16,7 @@ appendix table "one-stage vs two-stage" gives Abs Rel 0.1030 for PanoDepth (D1 =
 and 0.1264 for CoordNet alone.
 """
 
-from configs.base import base_config, paper_schedule
+from panojax.configs.base import base_config, paper_schedule
 
 STEPS_PER_EPOCH = 1040 // 8
 

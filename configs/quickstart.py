@@ -1,8 +1,8 @@
 """The default run: full two-stage PanoDepth on the embedded synthetic scenes, CPU-sized.
 
-  python bin/train.py                                   # = --config configs/quickstart.py
-  python bin/train.py --config configs/quickstart.py:coarse_only --workdir runs/qs_coarse
-  python bin/train.py --config configs/quickstart.py:sweep --workdir runs/qs_sweep
+  panojax-train                                         # = --config quickstart
+  panojax-train --config quickstart:coarse_only --workdir runs/qs_coarse
+  panojax-train --config quickstart:sweep --workdir runs/qs_sweep
 
 64x128 panoramas, a narrow CoordNet (width 8) and stereo net (width 8, D = 24 / 12 planes,
 one hourglass per level), batch 4, the paper's two training stages (coarse alone for the first
@@ -14,7 +14,7 @@ steps then refines the coarse depth instead of replacing it with a worse one. Th
 wall-clock time (it runs more, cheaper steps). What each reached is in docs/results.md.
 """
 
-from configs.base import base_config
+from panojax.configs.base import base_config
 
 
 def get_config(arg=None):

@@ -1,6 +1,6 @@
 """The stereo network alone on 3D60 up-down pairs (the paper's Table 2), for GPUs.
 
-  python bin/train.py --config configs/stereo_3d60.py --workdir runs/stereo \
+  panojax-train --config stereo_3d60 --workdir runs/stereo \
       --config.data.root=/data/3d60 --config.data.train_list=... --config.data.val_list=...
 
 Stereo-only mode: the reference is Left_Down, the source the real Up view 0.26 m above it (no
@@ -9,7 +9,7 @@ Sq Rel 0.0064, RMSE 0.1415, RMSElog 0.0519, delta1 0.9928. Variants: `one_level`
 row 4: Abs Rel 0.0229) and `disparity` (PSMNet-style sampling on disparity, row 1: 0.0433).
 """
 
-from configs.base import base_config
+from panojax.configs.base import base_config
 
 STEPS_PER_EPOCH = 7_964 // 8
 

@@ -1,10 +1,11 @@
 """A tiny, seconds-per-step configuration for tests and smoke runs (64x128, ~10k params).
 
-python bin/train.py --config configs/tiny.py --workdir /tmp/tiny
+panojax-train --config tiny --workdir /tmp/tiny
+panojax-train --config tiny:stereo --workdir /tmp/tiny_stereo   # or coarse, refine
 """
 
-from configs import models
-from configs.base import base_config
+from panojax.configs import models
+from panojax.configs.base import base_config
 
 
 def get_config(arg=None):

@@ -14,7 +14,7 @@ orderings the paper claims, and the seeds it runs (each seed sets the initialisa
 data order; the scenes are the same). Each suite's time is in docs/ablations/REPORT.md.
 """
 
-from configs.base import base_config
+from panojax.configs.base import base_config
 
 STEREO_STEPS = 160
 STAGES_STEPS = 240

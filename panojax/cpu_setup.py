@@ -1,6 +1,6 @@
 """Process settings that make XLA:CPU fast, applied by panojax's `bin/` entry points.
 
-`import panojax` changes nothing in the process. A notebook that wants what `bin/train.py`
+`import panojax` changes nothing in the process. A notebook that wants what `panojax-train`
 gets calls, before its first jax computation,
 
   import panojax.cpu_setup; panojax.cpu_setup.apply()

@@ -1,30 +1,34 @@
-"""Depth for users: a jitted predictor from a training workdir, and a serialized export.
+"""Depth for users: a jitted predictor from a training workdir, a model file or an export.
 
   predictor = load_predictor("runs/quickstart")        # latest checkpoint; step="best" or int
-  depth = predictor(image)                        # [H, W, 3] or [B, H, W, 3]: uint8, or float 0-1
+  predictor = load_predictor("model.safetensors")      # panojax-export's one-file model
+  depth = predictor(image)               # [H, W, 3] or [B, H, W, 3]: uint8, or float 0-1
+  depth = predictor("pano.jpg")          # a path; a list of paths or arrays gives a list
+  depths = predictor(paths, batch_size=8)     # a long list runs in jitted batches of 8
   out = predictor(image, outputs=("depth", "coarse", "levels", "synth", "confidence"))
   depth = predictor.fn(predictor.variables, images)    # the pure jitted function (model size)
-  predictor.export("model.jaxexport"); f = load_exported("model.jaxexport"); f(images)
+  predictor.export("model.jaxexport"); load_predictor("model.jaxexport")(image)
 
-Images of any ERP size are resized to the model's resolution (area), predicted in one jitted
-call (compiled once per input shape), and the depth maps are resized back (bilinear, in
-metres, wrapping around the seam: `io.resize`). Only the model's variables are restored: no
-optimizer state is read, and no training code is imported.
+Images of any ERP size are resized to the model's resolution (area), predicted in jitted
+batches (compiled once per batch shape: a short last batch is padded), and the depth maps are
+resized back (bilinear, in metres, wrapping around the seam: `io.resize`). Only the model's
+variables are restored: no optimizer state is read, and no training code is imported.
 """
 
+import os
 import pathlib
-from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from panojax import checkpoint, io, ops
+from panojax import checkpoint, io, model_file, ops
 from panojax.models import panodepth
 
 OUTPUTS = ("depth", "coarse", "levels", "synth", "confidence")
 PLATFORMS = ("cpu", "cuda", "tpu")  # what `Predictor.export` lowers for by default
+LIST_BATCH_SIZE = 8  # images per jitted call for a list input, unless batch_size= says
 
 
 def _as_float_images(images):
@@ -52,6 +56,41 @@ def _as_float_images(images):
   return a
 
 
+def _gather(images):
+  """(form, [float32 [H, W, 3] images]) of a predictor's input: "single" (an array [H, W, 3]
+  or a path), "batch" (an array [B, H, W, 3]) or "list" (of paths and arrays, any sizes)."""
+  if isinstance(images, (str, os.PathLike)):
+    return "single", [_read(images)]
+  if isinstance(images, (list, tuple)):
+    if not images:
+      raise ValueError("images: an empty list")
+    out = []
+    for i, x in enumerate(images):
+      x = _read(x) if isinstance(x, (str, os.PathLike)) else _as_float_images(x)
+      if x.ndim != 3:
+        raise ValueError(f"images[{i}]: a list holds single images [H, W, 3], got {x.shape}")
+      out.append(x)
+    return "list", out
+  a = _as_float_images(images)
+  return ("single", [a]) if a.ndim == 3 else ("batch", list(a))
+
+
+def _read(path):
+  try:
+    return _as_float_images(io.read_image(path))
+  except ValueError as e:
+    raise ValueError(f"{path}: {e}") from None
+
+
+def _resize_back(key, v, h, w):
+  """One image's output `v` at the input size h x w (levels: a list; synth: [V, ...])."""
+  if isinstance(v, list):
+    return [_resize_back(key, x, h, w) for x in v]
+  if key == "synth":
+    return np.stack([_resize_back("view", x, h, w) for x in v])
+  return v if v.shape[0] == h else io.resize(v, h, w)
+
+
 def abstract_model(model_config):
   """(graphdef, abstract variables) of `PanoDepth.from_config(model_config)`, built without
   computing anything."""
@@ -62,7 +101,7 @@ def abstract_model(model_config):
 def load_model(path, step: int | str | None = None):
   """(config, graphdef, variables, step): a workdir's model at a checkpoint.
 
-  path: a bin/train.py workdir or its checkpoints/ folder. step: None or "latest", "best"
+  path: a panojax-train workdir or its checkpoints/ folder. step: None or "latest", "best"
   (best validation AbsRel; the latest when none was recorded), or a step number (an int, or its
   digits as a string, as a command line gives it).
   """
@@ -73,19 +112,24 @@ def load_model(path, step: int | str | None = None):
 
 
 class Predictor:
-  """Callable depth predictor bound to trained model variables (see the module docstring)."""
+  """Callable depth predictor bound to trained model variables (see the module docstring).
 
-  def __init__(self, config, graphdef, variables, step, *, resolution=None):
-    self.config, self.step = config, step
+  config: the run's config (model, data.height); step: the training step of the weights;
+  metrics: the validation metrics at that step, where known ({} otherwise).
+  """
+
+  fixed_batch = None  # a batch size the compiled function requires (an export's)
+  supported = OUTPUTS
+
+  def __init__(self, config, graphdef, variables, step, *, resolution=None, metrics=None):
+    self.config, self.step, self.metrics = config, step, dict(metrics or {})
     self.graphdef = graphdef
     self.variables = variables
     self.height = int(resolution or config.data.height)
     if self.height % 16:
       raise ValueError(f"resolution: need a height divisible by 16, got {self.height}")
     self.d_min, self.d_max = float(config.model.d_min), float(config.model.d_max)
-    self.translations = np.asarray(config.model.views, np.float32).reshape(-1, 3)
-    self.mode = config.model.mode
-    if self.mode == "stereo":
+    if config.model.mode == "stereo":
       raise ValueError(
         "load_predictor: a stereo-only checkpoint needs real extra views; "
         "monocular prediction needs a two_stage, coarse or refine model"
@@ -112,41 +156,48 @@ class Predictor:
 
     return predict
 
-  def __call__(self, images, *, outputs=("depth",)):
-    """Depth in metres at the input size ([H, W] or [B, H, W]); a dict if several outputs."""
-    outputs = tuple(outputs)
-    bad = set(outputs) - set(OUTPUTS)
-    if bad:
-      raise ValueError(f"outputs: unknown {sorted(bad)}; choose from {OUTPUTS}")
-    a = _as_float_images(images)
-    single = a.ndim == 3
-    if single:
-      a = a[None]
-    h, w = a.shape[1:3]
-    model_in = (
-      a if h == self.height else np.stack([io.resize(x, self.height, 2 * self.height) for x in a])
-    )
-    key = outputs
-    if key not in self._fns:
-      self._fns[key] = self.fn if outputs == ("depth",) else jax.jit(self._predict(outputs))
-    res = self._fns[key](self.variables, jnp.asarray(model_in))
-    res = {"depth": res} if outputs == ("depth",) else res
-    res = jax.tree.map(np.asarray, res)
-    back = {}
-    for k, v in res.items():
-      back[k] = self._resize_back(k, v, h, w)
-      if single:
-        back[k] = back[k][0] if not isinstance(back[k], list) else [x[0] for x in back[k]]
-    return back["depth"] if outputs == ("depth",) else back
+  def _run(self, outputs, images):
+    """{output: numpy array [B, ...]} of model-size float32 images [B, h, 2h, 3]."""
+    if outputs not in self._fns:
+      self._fns[outputs] = self.fn if outputs == ("depth",) else jax.jit(self._predict(outputs))
+    res = self._fns[outputs](self.variables, jnp.asarray(images))
+    return jax.tree.map(np.asarray, {"depth": res} if outputs == ("depth",) else res)
 
-  def _resize_back(self, key, v, h, w):
-    if isinstance(v, list):
-      return [self._resize_back(key, x, h, w) for x in v]
-    if v.shape[1] == h:
-      return v
-    if key == "synth":
-      return np.stack([[io.resize(x, h, w) for x in views] for views in v])
-    return np.stack([io.resize(x, h, w) for x in v])
+  def __call__(self, images, *, outputs=("depth",), batch_size=None):
+    """Depth in metres at each input's size: [H, W] for one image (an array or a path),
+    [B, H, W] for an array batch, a list for a list; a dict (or a list of dicts) if several
+    outputs. batch_size: images per jitted call (default: an array batch whole, a list in
+    batches of LIST_BATCH_SIZE)."""
+    outputs = tuple(outputs)
+    bad = set(outputs) - set(self.supported)
+    if bad:
+      raise ValueError(f"outputs: {sorted(bad)} not available; choose from {self.supported}")
+    form, items = _gather(images)
+    if self.fixed_batch and batch_size not in (None, self.fixed_batch):
+      raise ValueError(f"batch_size: this export runs batches of {self.fixed_batch} only")
+    size = self.fixed_batch or batch_size or (LIST_BATCH_SIZE if form == "list" else len(items))
+    if size < 1:
+      raise ValueError(f"batch_size: need at least 1, got {size}")
+    results = []
+    for i in range(0, len(items), size):
+      chunk = items[i : i + size]
+      model_in = [
+        x if x.shape[0] == self.height else io.resize(x, self.height, 2 * self.height)
+        for x in chunk
+      ]
+      # Every call of one __call__ has one shape (one compile): the last batch is padded.
+      pad = (size if self.fixed_batch or len(items) > size else len(chunk)) - len(chunk)
+      res = self._run(outputs, np.stack(model_in + model_in[-1:] * pad))
+      for j, x in enumerate(chunk):
+        one = jax.tree.map(lambda v, j=j: v[j], res)
+        results.append({k: _resize_back(k, v, *x.shape[:2]) for k, v in one.items()})
+    if outputs == ("depth",):
+      results = [r["depth"] for r in results]
+    if form == "single":
+      return results[0]
+    if form == "list":
+      return results
+    return jax.tree.map(lambda *xs: np.stack(xs), *results)
 
   def export(self, path, *, batch_size=1, platforms=PLATFORMS):
     """Serializes the depth function with its weights (jax.export) for `load_exported`: one
@@ -165,9 +216,28 @@ class Predictor:
     return path
 
 
-def load_exported(path) -> Callable[[jax.Array], jax.Array]:
-  """A callable images [B, H, W, 3] float32 (the exported size) -> depth [B, H, W], on the
-  platform at hand (one of those it was exported for)."""
+class ExportedPredictor(Predictor):
+  """A `Predictor` over a `Predictor.export` file: the same resizing and batching, depth only
+  (the export's one output), in batches of the exported size."""
+
+  supported = ("depth",)
+
+  def __init__(self, exported, path):
+    (aval,) = exported.in_avals
+    self.fixed_batch, self.height = int(aval.shape[0]), int(aval.shape[1])
+    self.config, self.step, self.metrics, self.path = None, None, {}, path
+    self.fn = exported.call
+
+  def _run(self, outputs, images):
+    return {"depth": np.asarray(self.fn(jnp.asarray(images)))}
+
+  def export(self, path, **kwargs):
+    raise ValueError(f"{self.path} is an export already; export from the workdir or model file")
+
+
+def load_exported(path) -> ExportedPredictor:
+  """The `ExportedPredictor` of a `Predictor.export` file, on the platform at hand (one of
+  those it was exported for)."""
   from jax import export
 
   path = pathlib.Path(path)
@@ -180,16 +250,28 @@ def load_exported(path) -> Callable[[jax.Array], jax.Array]:
       f"{path}: not a model written by Predictor.export (jax.export), or a "
       f"damaged one ({type(e).__name__}: {str(e)[:200]})"
     ) from e
-  return exported.call
+  return ExportedPredictor(exported, path)
 
 
 def load_predictor(
-  checkpoint_dir, *, step: int | str | None = None, resolution: int | None = None
-) -> "Predictor":
-  """A `Predictor` from a bin/train.py workdir (or its checkpoints/ folder).
+  source, *, step: int | str | None = None, resolution: int | None = None
+) -> Predictor:
+  """A `Predictor` from a panojax-train workdir (or its checkpoints/ folder), a model file
+  (`panojax-export`'s .safetensors) or a `Predictor.export` file (.jaxexport).
 
-  step: None (latest), "best" (best validation AbsRel) or a step number.
-  resolution: the model's input height (default: the training height).
+  step: None (latest), "best" (best validation AbsRel) or a step number: workdirs only.
+  resolution: the model's input height (default: the training height; not for an export).
   """
-  config, graphdef, variables, step = load_model(checkpoint_dir, step)
-  return Predictor(config, graphdef, variables, step, resolution=resolution)
+  path = pathlib.Path(source)
+  if path.suffix == ".jaxexport":
+    if step is not None or resolution is not None:
+      raise ValueError(f"{path}: an export has one step and one resolution")
+    return load_exported(path)
+  if path.is_file():
+    if step is not None:
+      raise ValueError(f"{path}: a model file holds one step; step= is for workdirs")
+    config, graphdef, variables, step, metrics = model_file.read(path, abstract_model)
+    return Predictor(config, graphdef, variables, step, resolution=resolution, metrics=metrics)
+  config, graphdef, variables, step = load_model(path, step)
+  metrics = checkpoint.eval_record(path, step)
+  return Predictor(config, graphdef, variables, step, resolution=resolution, metrics=metrics)

@@ -169,22 +169,24 @@ def put_text(image_u8, text, origin, scale=0.45, colour=(255, 255, 255), *, outl
   cv2.putText(image_u8, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
 
 
-def draw_polyline(image_u8, xy, colour, thickness=1):
-  """Draws a polyline through pixel points xy [N, 2] (x, y) on an RGB uint8 image in place."""
-  pts = np.round(np.asarray(xy, np.float64)).astype(np.int32).reshape(-1, 1, 2)
-  cv2.polylines(image_u8, [pts], False, tuple(int(c) for c in colour), thickness, cv2.LINE_AA)
+COLORMAPS = {
+  "turbo": cv2.COLORMAP_TURBO,
+  "inferno": cv2.COLORMAP_INFERNO,
+  "magma": cv2.COLORMAP_MAGMA,
+  "viridis": cv2.COLORMAP_VIRIDIS,
+  "plasma": cv2.COLORMAP_PLASMA,
+  "jet": cv2.COLORMAP_JET,
+  "gray": None,
+}
 
 
 def apply_colormap(gray_u8, name):
-  maps = {
-    "turbo": cv2.COLORMAP_TURBO,
-    "inferno": cv2.COLORMAP_INFERNO,
-    "magma": cv2.COLORMAP_MAGMA,
-    "viridis": cv2.COLORMAP_VIRIDIS,
-  }
-  if name not in maps:
-    raise ValueError(f"cmap: expected one of {sorted(maps)}, got {name!r}")
-  return cv2.applyColorMap(gray_u8, maps[name])[..., ::-1]
+  """RGB uint8 [H, W, 3] of gray_u8 [H, W] through the colour map `name` (COLORMAPS)."""
+  if name not in COLORMAPS:
+    raise ValueError(f"cmap: expected one of {sorted(COLORMAPS)}, got {name!r}")
+  if COLORMAPS[name] is None:
+    return np.repeat(np.asarray(gray_u8)[..., None], 3, axis=-1)
+  return cv2.applyColorMap(gray_u8, COLORMAPS[name])[..., ::-1]
 
 
 def write_ply(path, points, colours=None):
@@ -215,24 +217,6 @@ def write_ply(path, points, colours=None):
   with atomic_path(path) as tmp, tmp.open("wb") as f:
     f.write(("\n".join(header) + "\n").encode("ascii"))
     f.write(data.tobytes())
-
-
-def read_ply(path):
-  """(points [N, 3] float32, colours [N, 3] uint8 or None) of a PLY written by `write_ply`."""
-  raw = _check_exists(path).read_bytes()
-  end = raw.index(b"end_header\n") + len(b"end_header\n")
-  header = raw[:end].decode("ascii").splitlines()
-  if "format binary_little_endian 1.0" not in header:
-    raise ImageReadError(f"{path}: only binary little-endian PLY is supported")
-  n = int(next(h for h in header if h.startswith("element vertex")).split()[-1])
-  has_colour = "property uchar red" in header
-  fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
-  if has_colour:
-    fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-  data = np.frombuffer(raw[end:], dtype=fields, count=n)
-  pts = np.stack([data["x"], data["y"], data["z"]], -1)
-  cols = np.stack([data["red"], data["green"], data["blue"]], -1) if has_colour else None
-  return pts, cols
 
 
 def read_depth(path):

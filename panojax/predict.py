@@ -1,4 +1,4 @@
-"""Batch prediction on image files: what bin/predict.py runs (usable from Python too)."""
+"""Batch prediction on image files: what panojax-predict runs (usable from Python too)."""
 
 import dataclasses
 import glob
@@ -11,6 +11,9 @@ from panojax import geometry, io, viz
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 FORMATS = ("npy", "png16", "exr", "color", "ply", "views", "panel")
+# 16-bit PNG depth units: millimetres (panojax's default), Stanford2D3D's 1/512 m, and
+# Matterport3D's 1/4000 m, so predictions sit beside the datasets' own files.
+PNG16_SCALES = (1000, 512, 4000)
 
 
 def collect_inputs(inputs, exclude=None):
@@ -93,9 +96,17 @@ class Options:
   ply_stride: int = 2
   ply_max_depth: float | None = None
   cmap: str = "turbo"
+  png16_scale: int = 1000
+  batch_size: int = 1
 
   def __post_init__(self):
     self.formats = tuple(self.formats)
+    if self.cmap not in io.COLORMAPS:
+      raise ValueError(f"cmap: expected one of {sorted(io.COLORMAPS)}, got {self.cmap!r}")
+    if self.png16_scale not in PNG16_SCALES:
+      raise ValueError(f"png16_scale: expected one of {PNG16_SCALES}, got {self.png16_scale}")
+    if self.batch_size < 1:
+      raise ValueError(f"batch_size: need >= 1, got {self.batch_size}")
     if not self.formats:
       raise ValueError(f"formats: none given; choose from {FORMATS}")
     bad = set(self.formats) - set(FORMATS)
@@ -130,7 +141,18 @@ def write_prediction(stem, image, result, out_dir, opts):
   if "npy" in paths:
     io.write_npy(paths["npy"], depth.astype(np.float32))
   if "png16" in paths:
-    io.write_depth_png(paths["png16"], depth)
+    io.write_depth_png(paths["png16"], depth, scale=opts.png16_scale)
+    sidecar = paths["png16"].with_suffix(".json")
+    io.write_json(
+      sidecar,
+      {
+        "depth_png_scale": opts.png16_scale,
+        "metres": f"value / {opts.png16_scale}",
+        "invalid": 0,
+        "saturates_at_m": 65535 / opts.png16_scale,
+      },
+    )
+    written.append(sidecar)
   if "exr" in paths:
     io.write_exr_depth(paths["exr"], depth)
   if "color" in paths:
@@ -183,28 +205,40 @@ def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
     want += ["coarse", "confidence"]
   outputs = tuple(want)
   report = {"written": [], "failed": list(unmatched), "skipped_existing": []}
-  it = paths
+  bar = None
   if progress:
     from tqdm import tqdm
 
-    it = tqdm(paths, desc="predict", unit="image")
-  for path in it:
-    try:
-      if not path.is_file():
-        raise FileNotFoundError("no such file")
-      targets = outputs_for(stems[path], out_dir, opts.formats)
-      todo = tuple(f for f, p in targets.items() if opts.overwrite or not p.exists())
-      if not todo:
-        report["skipped_existing"].append(str(path))
-        continue
-      image = fit_to_erp(io.read_image(path), opts.allow_resize)
-      result = predictor(image, outputs=outputs)
-      if outputs == ("depth",):  # the predictor gives the depth map itself for depth alone
-        result = {"depth": result}
-      written = write_prediction(
-        stems[path], image, result, out_dir, dataclasses.replace(opts, formats=todo)
-      )
-      report["written"] += [str(p) for p in written]
-    except (OSError, ValueError) as e:
-      report["failed"].append((str(path), str(e)))
+    bar = tqdm(total=len(paths), desc="predict", unit="image")
+  for start in range(0, len(paths), opts.batch_size):
+    batch = []  # (path, image, formats to write) of this batch's readable inputs
+    for path in paths[start : start + opts.batch_size]:
+      try:
+        if not path.is_file():
+          raise FileNotFoundError("no such file")
+        targets = outputs_for(stems[path], out_dir, opts.formats)
+        todo = tuple(f for f, p in targets.items() if opts.overwrite or not p.exists())
+        if not todo:
+          report["skipped_existing"].append(str(path))
+          continue
+        batch.append((path, fit_to_erp(io.read_image(path), opts.allow_resize), todo))
+      except (OSError, ValueError) as e:
+        report["failed"].append((str(path), str(e)))
+    if batch:
+      size = predictor.fixed_batch or opts.batch_size  # an export runs its own batch size
+      results = predictor([im for _, im, _ in batch], outputs=outputs, batch_size=size)
+      for (path, image, todo), result in zip(batch, results, strict=True):
+        if outputs == ("depth",):  # the predictor gives the depth map itself for depth alone
+          result = {"depth": result}
+        try:
+          written = write_prediction(
+            stems[path], image, result, out_dir, dataclasses.replace(opts, formats=todo)
+          )
+          report["written"] += [str(p) for p in written]
+        except (OSError, ValueError) as e:
+          report["failed"].append((str(path), str(e)))
+    if bar is not None:
+      bar.update(len(paths[start : start + opts.batch_size]))
+  if bar is not None:
+    bar.close()
   return report

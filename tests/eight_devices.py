@@ -15,8 +15,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 
-from configs.tiny import get_config  # noqa: E402
 from panojax import parallel  # noqa: E402
+from panojax.configs.tiny import get_config  # noqa: E402
 from panojax.training import state as state_lib  # noqa: E402
 from panojax.training import step as step_lib  # noqa: E402
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from configs import models
 from experiments import ablations, runner, stats
+from panojax.configs import models
 from panojax.data import sources
 from panojax.models import panodepth
 from panojax.training import state as state_lib

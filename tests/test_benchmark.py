@@ -45,7 +45,7 @@ def test_slow_rows_time_the_matmul_between_their_calls_fast_rows_after_them(monk
 
 
 def test_checkpoint_rows_time_packed_and_per_leaf_saves():
-  from configs.tiny import get_config
+  from panojax.configs.tiny import get_config
 
   rows = benchmark.checkpoint_rows({"tiny": get_config()}, repeat=1)
   assert [r.name for r in rows] == [

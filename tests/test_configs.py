@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-import configs
+from panojax import configs
 from panojax.models import panodepth
 from panojax.training import workdir as wd
 
@@ -21,6 +21,7 @@ CONFIGS = [
   ("tiny", "stereo"),
   ("panodepth_3d60", None),
   ("panodepth_stanford2d3d", None),
+  ("panodepth_matterport3d", None),
   ("stereo_3d60", None),
   ("stereo_3d60", "one_level"),
   ("stereo_3d60", "disparity"),
@@ -29,7 +30,7 @@ CONFIGS = [
 
 @pytest.mark.parametrize("name,arg", CONFIGS)
 def test_config_builds(name, arg):
-  c = importlib.import_module(f"configs.{name}").get_config(arg)
+  c = importlib.import_module(f"panojax.configs.{name}").get_config(arg)
   model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(c.model, rngs=nnx.Rngs(0)))
   assert panodepth.num_params(model) > 0
   np.testing.assert_allclose(
@@ -40,9 +41,17 @@ def test_config_builds(name, arg):
   assert c.train.num_steps > 0
 
 
+def test_every_packaged_config_is_listed_and_loads_by_name_or_path():
+  assert sorted({name for name, _ in CONFIGS}) == configs.names()
+  assert configs.load("tiny:stereo").to_dict() == configs.load("configs/tiny.py:stereo").to_dict()
+  with pytest.raises(FileNotFoundError, match=r"no packaged config 'tinny' \(choose from"):
+    configs.load("tinny")
+  assert configs.stem("configs/tiny.py:stereo") == configs.stem("tiny") == "tiny"
+
+
 def test_unknown_variant_is_refused():
   with pytest.raises(ValueError, match="unknown variant"):
-    importlib.import_module("configs.quickstart").get_config("bogus")
+    importlib.import_module("panojax.configs.quickstart").get_config("bogus")
 
 
 def test_load_and_override_parse_fields_as_their_types():

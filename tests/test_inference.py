@@ -1,4 +1,6 @@
 import json
+import os
+import pathlib
 import subprocess
 import sys
 
@@ -6,8 +8,8 @@ import jax
 import numpy as np
 import pytest
 
-from configs.tiny import get_config
 from panojax import inference, io, predict, training
+from panojax.configs.tiny import get_config
 from panojax.data import sources
 from panojax.training import evaluation
 from panojax.training import state as state_lib
@@ -25,6 +27,24 @@ def workdir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def predictor(workdir):
   return inference.load_predictor(workdir)
+
+
+def read_ply(path):
+  """(points [N, 3] float32, colours [N, 3] uint8 or None) of a PLY written by `write_ply`."""
+  raw = pathlib.Path(path).read_bytes()
+  end = raw.index(b"end_header\n") + len(b"end_header\n")
+  header = raw[:end].decode("ascii").splitlines()
+  if "format binary_little_endian 1.0" not in header:
+    raise ValueError(f"{path}: only binary little-endian PLY is supported")
+  n = int(next(h for h in header if h.startswith("element vertex")).split()[-1])
+  has_colour = "property uchar red" in header
+  fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+  if has_colour:
+    fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+  data = np.frombuffer(raw[end:], dtype=fields, count=n)
+  pts = np.stack([data["x"], data["y"], data["z"]], -1)
+  cols = np.stack([data["red"], data["green"], data["blue"]], -1) if has_colour else None
+  return pts, cols
 
 
 def _images(n=2, h=64):
@@ -125,9 +145,17 @@ def test_pure_function_and_export_round_trip(predictor, tmp_path):
   lowered = jax.export.deserialize(bytearray(path.read_bytes()))
   assert lowered.platforms == ("cpu", "cuda", "tpu")
   assert "stablehlo.case" in lowered.mlir_module()  # the CPU's kernels and the others'
-  exported = inference.load_exported(path)
+  exported = inference.load_predictor(path)
+  assert isinstance(exported, inference.Predictor) and exported.fixed_batch == 1
   # Weights become constants of the exported program, so XLA fuses differently: float noise.
-  np.testing.assert_allclose(np.asarray(exported(images)), direct, rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(exported(images), direct, rtol=1e-4, atol=1e-4)
+  # The same resizing and batching as the workdir's predictor: any size, any count.
+  big = _images(3, 128)
+  np.testing.assert_allclose(exported(big), predictor(big), rtol=1e-4, atol=1e-4)
+  with pytest.raises(ValueError, match=r"outputs: \['coarse'\] not available"):
+    exported(images, outputs=("depth", "coarse"))
+  with pytest.raises(ValueError, match="batches of 1 only"):
+    exported(big, batch_size=2)
   (tmp_path / "cut.jaxexport").write_bytes(path.read_bytes()[:100])
   with pytest.raises(ValueError, match="cut.jaxexport: not a model written by Predictor.export"):
     inference.load_exported(tmp_path / "cut.jaxexport")
@@ -226,7 +254,7 @@ def test_ply_and_depth_file_round_trips(tmp_path):
   pts = rng.normal(size=(50, 3)).astype(np.float32)
   cols = rng.integers(0, 256, (50, 3)).astype(np.uint8)
   io.write_ply(tmp_path / "a.ply", pts, cols)
-  p2, c2 = io.read_ply(tmp_path / "a.ply")
+  p2, c2 = read_ply(tmp_path / "a.ply")
   np.testing.assert_array_equal(p2, pts)
   np.testing.assert_array_equal(c2, cols)
   d = rng.uniform(0.3, 9, (8, 16)).astype(np.float32)
@@ -372,6 +400,9 @@ def test_predict_options_are_checked_before_the_checkpoint_is_loaded(tmp_path):
     ({"formats": ()}, "formats: none given"),
     ({"ply_stride": 0}, "ply_stride: need >= 1"),
     ({"ply_max_depth": -1.0}, "ply_max_depth: need > 0"),
+    ({"cmap": "rainbow"}, "cmap: expected one of"),
+    ({"png16_scale": 100}, r"png16_scale: expected one of \(1000, 512, 4000\)"),
+    ({"batch_size": 0}, "batch_size: need >= 1"),
   ):
     with pytest.raises(ValueError, match=match):
       predict.Options(**bad)
@@ -393,6 +424,28 @@ def test_predict_options_are_checked_before_the_checkpoint_is_loaded(tmp_path):
     timeout=120,
   )
   assert res.returncode == 2 and "formats: unknown ['jpg']" in res.stderr, res.stderr[-2000:]
+  # A model that cannot be loaded is one line naming the file, not a traceback.
+  (tmp_path / "bad.safetensors").write_bytes(b"not a model")
+  res = subprocess.run(
+    [
+      sys.executable,
+      "bin/predict.py",
+      "x.png",
+      "--checkpoint",
+      str(tmp_path / "bad.safetensors"),
+      "--out",
+      str(tmp_path / "o"),
+    ],
+    capture_output=True,
+    text=True,
+    timeout=120,
+  )
+  assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr[-2000:]
+  (line,) = res.stderr.strip().splitlines()
+  assert line.startswith(
+    f"predict.py: cannot load the model: {tmp_path / 'bad.safetensors'}: not a safetensors "
+    "model file, or a damaged one (a header of"
+  ), line
 
 
 def test_predict_cli_end_to_end(workdir, tmp_path):
@@ -420,6 +473,12 @@ def test_predict_cli_end_to_end(workdir, tmp_path):
     "views",
     "panel",
     "--no-progress",
+    "--batch-size",
+    "2",
+    "--png16-scale",
+    "512",
+    "--cmap",
+    "viridis",
   ]
   res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
   assert res.returncode == 1, res.stderr[-2000:]
@@ -437,7 +496,11 @@ def test_predict_cli_end_to_end(workdir, tmp_path):
     assert (out / f"good0{suffix}").exists(), suffix
   depth = np.load(out / "good0_depth.npy")
   assert depth.shape == (64, 128)
-  pts, cols = io.read_ply(out / "good0.ply")
+  # png16 in Stanford2D3D's units (1/512 m), named by its sidecar.
+  png = io.read_depth_png(out / "good0_depth.png", scale=512)
+  np.testing.assert_allclose(png, depth, atol=0.5 / 512 + 1e-6)
+  assert json.loads((out / "good0_depth.json").read_text())["depth_png_scale"] == 512
+  pts, cols = read_ply(out / "good0.ply")
   assert len(pts) > 0 and cols.shape == pts.shape
   # A second run keeps existing outputs; --allow-resize pads the square image.
   before = (out / "good0_depth.npy").stat().st_mtime_ns
@@ -527,10 +590,87 @@ def test_render_cli_and_example_script(workdir, tmp_path):
   assert res.returncode == 2 and "m.png exists; --overwrite replaces it" in res.stderr
   assert (tmp_path / "m.png").read_bytes() == before
   res = subprocess.run(
-    [sys.executable, "examples/quickstart.py", str(workdir)],
+    [sys.executable, "examples/quickstart.py"],
+    env={**os.environ, "PANOJAX_WORKDIR": str(workdir)},
     capture_output=True,
     text=True,
     timeout=600,
   )
   assert res.returncode == 0, res.stderr[-2000:]
   assert "AbsRel" in res.stdout and "novel view" in res.stdout
+  assert (
+    "same depth: True" in res.stdout
+    and "from a file and an array: [(64, 128), (64, 128)]" in res.stdout
+  )
+
+
+def test_paths_lists_and_batches(predictor, tmp_path):
+  sizes = [(64, 128), (128, 256), (32, 64)]
+  rng = np.random.default_rng(1)
+  arrays = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for h, w in sizes]
+  paths = [tmp_path / f"{i}.png" for i in range(3)]
+  for path, a in zip(paths, arrays, strict=True):
+    io.write_image(path, a)
+  one = predictor(str(paths[1]))
+  assert one.shape == (128, 256)
+  np.testing.assert_allclose(one, predictor(arrays[1]), rtol=1e-5, atol=1e-5)
+  traces = predictor.fn._cache_size()
+  mixed = predictor([paths[0], arrays[1], str(paths[2])], batch_size=2)  # 2 + 1, padded
+  assert [d.shape for d in mixed] == sizes
+  assert predictor.fn._cache_size() <= traces + 1  # both calls in one batch shape
+  for d, a in zip(mixed, arrays, strict=True):
+    np.testing.assert_allclose(d, predictor(a), rtol=1e-4, atol=1e-4)
+  batch = _images(3)
+  np.testing.assert_allclose(predictor(batch, batch_size=2), predictor(batch), rtol=1e-4, atol=1e-4)
+  dicts = predictor(paths[:2], outputs=("depth", "confidence"))
+  assert [sorted(d) for d in dicts] == [["confidence", "depth"]] * 2
+  assert dicts[1]["confidence"].shape == (128, 256)
+  io.write_image(tmp_path / "wide.png", np.zeros((32, 100, 3), np.uint8))
+  with pytest.raises(ValueError, match=r"wide.png: .*W == 2H"):
+    predictor([paths[0], tmp_path / "wide.png"])
+  with pytest.raises(FileNotFoundError, match="nope.png"):
+    predictor(tmp_path / "nope.png")
+  with pytest.raises(ValueError, match="an empty list"):
+    predictor([])
+
+
+def test_model_file_round_trip_and_refusals(workdir, predictor, tmp_path):
+  import safetensors.numpy
+
+  from panojax import model_file
+  from panojax.cli import export
+
+  out = tmp_path / "model.safetensors"
+  assert export.main([str(workdir), "--out", str(out)]) == 0
+  loaded = inference.load_predictor(out)
+  assert loaded.step == predictor.step and loaded.height == predictor.height
+  assert loaded.metrics == predictor.metrics and "metric/abs_rel" in loaded.metrics
+  images = _images(2)
+  np.testing.assert_array_equal(loaded(images), predictor(images))
+  # The reference reader sees the same arrays, named by their place in the model.
+  tensors = safetensors.numpy.load_file(out)
+  flat = jax.tree_util.tree_flatten_with_path(predictor.variables)[0]
+  assert sorted(tensors) == sorted(model_file.variable_name(p) for p, _ in flat)
+  for path, value in flat:
+    np.testing.assert_array_equal(tensors[model_file.variable_name(path)], np.asarray(value))
+  with pytest.raises(SystemExit):  # an existing file is kept
+    export.main([str(workdir), "--out", str(out)])
+
+  tensors, meta = model_file.read_safetensors(out)
+  model_file.write_safetensors(
+    tmp_path / "old.safetensors", tensors, meta | {"panojax_version": "0.0.1"}
+  )
+  with pytest.raises(model_file.ModelFileError, match=r"written by panojax 0.0.1, this is panojax"):
+    inference.load_predictor(tmp_path / "old.safetensors")
+  safetensors.numpy.save_file(tensors, tmp_path / "foreign.safetensors")
+  with pytest.raises(model_file.ModelFileError, match="not a panojax model"):
+    inference.load_predictor(tmp_path / "foreign.safetensors")
+  raw = out.read_bytes()
+  for name, data in {"cut": raw[: len(raw) // 2], "junk": b"\x10" * 64, "empty": b""}.items():
+    (tmp_path / f"{name}.safetensors").write_bytes(data)
+    with pytest.raises(model_file.ModelFileError, match=f"{name}.safetensors: not a safetensors"):
+      inference.load_predictor(tmp_path / f"{name}.safetensors")
+  del tensors[next(iter(tensors))]
+  model_file.write_safetensors(tmp_path / "short.safetensors", tensors, meta)
+  with pytest.raises(model_file.ModelFileError, match="do not match the model"):
+    inference.load_predictor(tmp_path / "short.safetensors")

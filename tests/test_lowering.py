@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import pytest
 from jax import export
 
-from configs import models
-from configs.tiny import get_config
 from panojax import ops
+from panojax.configs import models
+from panojax.configs.tiny import get_config
 from panojax.ops import winograd
 from panojax.training import state as state_lib
 from panojax.training import step as step_lib

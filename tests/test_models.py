@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from configs import models
 from panojax import dibr, losses, metrics
+from panojax.configs import models
 from panojax.models import coordnet, panodepth, stereo
 
 H, W = 64, 128
@@ -35,7 +35,7 @@ def _counts(model_config):
 
 def test_parameter_counts():
   from benchmarks import suites
-  from configs import quickstart
+  from panojax.configs import quickstart
 
   counts = {
     "paper": _counts(models.panodepth()),
@@ -126,7 +126,7 @@ def test_kernel_policies_and_bfloat16_give_the_same_model(batch):
 
 @pytest.mark.slow
 def test_bfloat16_quickstart_model_stays_close_to_float32():
-  from configs import quickstart
+  from panojax.configs import quickstart
 
   c = quickstart.get_config()
   images = jnp.asarray(np.random.default_rng(1).uniform(size=(2, 128, 256, 3)), jnp.float32)

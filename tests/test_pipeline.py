@@ -202,8 +202,8 @@ def _parent(pid):
 
 
 def test_views_from_dibr_are_dibr_renders_of_the_ground_truth_depth():
-  from configs.base import base_config
   from panojax import dibr
+  from panojax.configs.base import base_config
   from panojax.data import sources
 
   c = base_config().data

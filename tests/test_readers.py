@@ -247,6 +247,42 @@ def test_a_validation_list_that_is_the_test_list_is_refused(tmp_path):
   assert "the list list.txt" in sources.describe_validation(cfg)
 
 
+def test_stanford_reads_unifuse_split_lists_and_holds_out_validation(tmp_path):
+  # UniFuse's lists name "area_5a/rgb_/X_rgb.png area_5a/depth/X_depth.png", their own layout.
+  truth = make_stanford(tmp_path, areas=("area_1", "area_5a"), size=(8, 16), per_area=12)
+  lines = {}
+  for a in ("area_1", "area_5a"):
+    for rgb in sorted((tmp_path / a / "pano" / "rgb").glob("*_rgb.png")):
+      depth = rgb.parent.parent / "depth" / rgb.name.replace("_rgb.png", "_depth.png")
+      lines.setdefault(a, []).append(f"{rgb.relative_to(tmp_path)} {depth.relative_to(tmp_path)}")
+  (tmp_path / "train.txt").write_text("\n".join(lines["area_1"]) + "\n")
+  (tmp_path / "test.txt").write_text("\n".join(lines["area_5a"]) + "\n")
+  import ml_collections
+
+  cfg = ml_collections.ConfigDict(
+    dict(
+      name="stanford2d3d",
+      root=str(tmp_path),
+      train_list=str(tmp_path / "train.txt"),
+      val_list="",
+      test_list=str(tmp_path / "test.txt"),
+      height=8,
+      extra_views=(),
+      on_error="raise",
+    )
+  )
+  split = {s: sources.make_source(cfg, s) for s in ("train", "val", "test")}
+  assert [len(split[s]) for s in ("train", "val", "test")] == [11, 1, 12]
+  assert "office_09" in split["val"].entries[0][0]  # the 10th row is held out of training
+  assert not {e[0] for e in split["val"].entries} & {e[0] for e in split["train"].entries}
+  rgb, raw = truth["area_5a"]
+  np.testing.assert_allclose(split["test"][0]["depth"][2:], raw[2:] / 512.0, rtol=1e-6)
+  assert "every 10th panorama of the list" in sources.describe_validation(cfg)
+  cfg.test_list = ""
+  with pytest.raises(ValueError, match="data.test_list: not set, and the other Stanford2D3D"):
+    sources.make_source(cfg, "test")
+
+
 def test_stanford_missing_areas(tmp_path):
   make_stanford(tmp_path, areas=("area_1",))
   with pytest.raises(readers.DataError, match="area_2/pano/rgb"):
@@ -390,3 +426,24 @@ def test_the_config_names_the_cache(tmp_path):
   cfg.cache_dir = str(tmp_path / "a_file" / "cache")
   with pytest.raises(readers.DataError, match="data.cache_dir: cannot create the folder"):
     sources.make_source(cfg, "test")
+
+
+def test_check_data_lists_every_problem_by_file(tmp_path, capsys):
+  from panojax.cli import check_data
+
+  areas = (*stanford2d3d.TRAIN_AREAS, "area_5a", "area_5b")
+  make_stanford(tmp_path, areas=areas, size=(8, 16), per_area=2)
+  gone = next((tmp_path / "area_5a" / "pano" / "depth").glob("*_depth.png"))
+  gone.unlink()  # a missing file
+  bad = next((tmp_path / "area_5b" / "pano" / "rgb").glob("*_rgb.png"))
+  bad.write_bytes(b"\x89PNG cut")  # an undecodable one: the second test entry left
+  args = ["--config", "panodepth_stanford2d3d", f"--config.data.root={tmp_path}"]
+  assert check_data.main([*args, "--config.data.height", "8", "--splits", "train", "test"]) == 1
+  out = capsys.readouterr().out
+  assert "train: 10 examples\n" in out
+  assert "first: rgb (8, 16, 3) float32, depth (8, 16) float32, mask (8, 16) bool" in out
+  assert "test: 3 examples, 1 missing files" in out and f"missing: {gone}" in out
+  assert f"problem: Stanford2D3D: cannot read example 1 (('{bad}'" in out
+  assert "read 3 of 3 examples: 1 problems" in out and out.rstrip().endswith("2 problems")
+  clean = ["--config", "panodepth_stanford2d3d", f"--config.data.root={tmp_path}"]
+  assert check_data.main([*clean, "--config.data.height=8", "--splits", "train"]) == 0

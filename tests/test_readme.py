@@ -22,22 +22,23 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 COMMANDS = {
   'pip install -e ".[test]"': None,  # .ci/run
-  "python bin/train.py": [],  # the main job, as it is
+  "panojax-train": [],  # the main job, as it is
   "python -m pytest -q -n 2": None,  # .ci/run
-  "python bin/train.py --config configs/tiny.py --workdir /tmp/tiny": [],
-  "python bin/train.py --config configs/quickstart.py:coarse_only --workdir runs/qs_coarse": [
+  "panojax-train --config tiny --workdir /tmp/tiny": [],
+  "panojax-train --config quickstart:coarse_only --workdir runs/qs_coarse": [
     "--config.train.num_steps=20"
   ],
-  "python bin/train.py --workdir runs/lr --config.optim.lr_stereo=5e-4": [
+  "panojax-train --workdir runs/lr --config.optim.lr_stereo=5e-4": [
     "--config.train.num_steps=6",
     "--config.train.coarse_only_steps=4",
   ],
-  "python bin/train.py --workdir runs/two_stage --config.train.init_from=runs/qs_coarse "
+  "panojax-train --workdir runs/two_stage --config.train.init_from=runs/qs_coarse "
   "--config.train.coarse_only_steps=0": ["--config.train.num_steps=2"],
-  "python bin/evaluate.py runs/quickstart --split test --baseline constant --lat-weighted": [],
-  "python bin/predict.py my_panos/ --checkpoint runs/quickstart --out depth_out "
-  "--formats npy png16 exr color ply views panel": [],
-  "python bin/render.py pano.png --checkpoint runs/quickstart --translation 0 0.1 0 "
+  "panojax-evaluate runs/quickstart --split test --baseline constant --lat-weighted": [],
+  "panojax-predict my_panos/ --checkpoint runs/quickstart --out depth_out "
+  "--formats npy png16 exr color ply views panel --batch-size 4": [],
+  "panojax-export runs/quickstart --step best --out quickstart.safetensors": [],
+  "panojax-render pano.png --checkpoint quickstart.safetensors --translation 0 0.1 0 "
   "--out up.png": [],
   "python bin/demo.py --out demo.png": [],
   "python bin/bench.py --suite foundation": [],
@@ -64,7 +65,7 @@ def test_the_readme_and_the_command_list_agree():
   assert 'pip install -e ".[test]"' in ci and "python -m pytest -q -n 2" in ci
 
 
-def _fresh_copy(dest):
+def fresh_copy(dest):
   """The repository's tracked files (as a clone has them) under dest."""
   files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True)
   for name in files.stdout.decode().split("\0"):
@@ -76,7 +77,7 @@ def _fresh_copy(dest):
 @pytest.mark.slow
 def test_every_readme_command_does_what_it_says(tmp_path):
   repo = tmp_path / "panojax"
-  _fresh_copy(repo)
+  fresh_copy(repo)
   rng = np.random.default_rng(0)
   for name in ("my_panos/a/x.png", "my_panos/b/x.jpg", "pano.png"):
     (repo / name).parent.mkdir(parents=True, exist_ok=True)
@@ -87,7 +88,9 @@ def test_every_readme_command_does_what_it_says(tmp_path):
     if extra is None:
       continue
     argv = [a.replace("/tmp/tiny", str(tmp_path / "tiny")) for a in shlex.split(command)]
-    argv = [sys.executable] + argv[1:] + extra
+    # An installed command runs its module, so the copy's code is what runs.
+    head = ["-m", f"panojax.cli.{argv[0][8:].replace('-', '_')}"] if argv[0] != "python" else []
+    argv = [sys.executable, *head] + argv[1:] + extra
     res = subprocess.run(argv, cwd=repo, capture_output=True, text=True, timeout=1800)
     assert res.returncode == 0, (command, res.stdout[-2000:], res.stderr[-4000:])
     outputs[command] = res.stdout
@@ -96,7 +99,7 @@ def test_every_readme_command_does_what_it_says(tmp_path):
   summary = (repo / "runs" / "quickstart" / "summary.md").read_text()
   abs_rel = float(re.search(r"Final depth:.*?\| metric \| ([0-9.]+)", summary, re.S)[1])
   assert abs_rel < 0.125, summary
-  assert summary in outputs["python bin/train.py"]
+  assert summary in outputs["panojax-train"]
   assert (tmp_path / "tiny" / "summary.md").is_file()
   for run in ("qs_coarse", "lr", "two_stage"):
     assert (repo / "runs" / run / "summary.md").is_file(), run
@@ -105,4 +108,5 @@ def test_every_readme_command_does_what_it_says(tmp_path):
   for stem in ("a/x", "b/x"):  # the input tree, mirrored
     assert (repo / "depth_out" / f"{stem}_depth.npy").is_file(), stem
   assert (repo / "up.png").is_file() and (repo / "demo.png").is_file()
+  assert (repo / "quickstart.safetensors").is_file()
   assert (repo / "bench.json").is_file() and "| " in (repo / "bench.md").read_text()

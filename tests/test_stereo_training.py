@@ -24,8 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs.tiny import get_config
 from panojax import inference
+from panojax.configs.tiny import get_config
 from panojax.data import synthetic
 from panojax.training import evaluation
 from panojax.training import state as state_lib
@@ -100,7 +100,7 @@ def test_spherical_warp_beats_disparity_sampling():
     {k: [round(v, 4) for v in vs] for k, vs in per_seed.items()},
   )
   for w in ("exact", "linear"):
-    assert all(e < d for e, d in zip(per_seed[w], per_seed["disparity"])), per_seed
+    assert all(e < d for e, d in zip(per_seed[w], per_seed["disparity"], strict=True)), per_seed
   assert np.mean(per_seed["exact"]) < 0.9 * np.mean(per_seed["disparity"]), per_seed
 
 

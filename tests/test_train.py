@@ -10,10 +10,9 @@ import jax
 import numpy as np
 import pytest
 
-import configs
-from configs import models
-from configs.tiny import get_config
-from panojax import checkpoint, inference, training
+from panojax import checkpoint, configs, inference, training
+from panojax.configs import models
+from panojax.configs.tiny import get_config
 from panojax.data import pipeline, sources
 from panojax.training import state as state_lib
 from panojax.training import step as step_lib

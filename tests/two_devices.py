@@ -14,8 +14,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
-from configs.tiny import get_config  # noqa: E402
 from panojax import parallel  # noqa: E402
+from panojax.configs.tiny import get_config  # noqa: E402
 from panojax.data import synthetic  # noqa: E402
 from panojax.training import state as state_lib  # noqa: E402
 from panojax.training import step as step_lib

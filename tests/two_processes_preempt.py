@@ -14,8 +14,8 @@ from tests import two_processes  # noqa: E402
 
 pid, (workdir,) = two_processes.join()
 
-from configs.tiny import get_config  # noqa: E402
 from panojax import training  # noqa: E402
+from panojax.configs.tiny import get_config  # noqa: E402
 from panojax.training import preemption  # noqa: E402
 
 c = get_config()

@@ -15,8 +15,8 @@ pid, (workdir,) = two_processes.join()
 
 import jax  # noqa: E402
 
-from configs.tiny import get_config  # noqa: E402
 from panojax import training  # noqa: E402
+from panojax.configs.tiny import get_config  # noqa: E402
 
 c = get_config()
 c.train.num_steps = 4

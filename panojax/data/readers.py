@@ -102,6 +102,7 @@ class FileDataset:
         raise DataError(f"data.cache_dir: cannot create the folder {self.cache_dir}: {e}") from e
     self.skipped = 0
     self.missing = 0
+    self.missing_files = []  # "file (list:line)" of the entries dropped for a missing file
     self.entries = []
     self.entry_files = []
 
@@ -118,6 +119,7 @@ class FileDataset:
     if named and self.on_error == "raise":
       n = sum(len(files) for *_, files in rows)
       raise DataError(f"{what}: {len(named)} of {n} files are missing, e.g. {_first(named)}")
+    self.missing_files = named
     kept = [row for row, gone in zip(rows, lacking, strict=True) if not gone]
     self.entries = [e for e, _, _ in kept]
     self.entry_files = [list(files) for _, _, files in kept]
@@ -132,10 +134,11 @@ class FileDataset:
       )
 
   def validate(self):
-    """Checks the first example decodes to an ERP image; called by subclasses' __init__."""
+    """Checks the first example decodes to an ERP image (with on_error="skip", the first that
+    does); called by subclasses' __init__."""
     if not self.entries:
       raise DataError(f"{self.name}: no examples found")
-    ex = self._load_checked(0)
+    ex = self._load_checked(0) if self.on_error == "raise" else self[0]
     h, w = ex["rgb"].shape[:2]
     if (h, w) != (self.height, 2 * self.height):
       raise DataError(
@@ -144,6 +147,15 @@ class FileDataset:
 
   def __len__(self):
     return len(self.entries)
+
+  def problems(self, indices=None):
+    """Yields the DataError of each example (of `indices`, default all) that fails to load:
+    each is read in turn, as training would, but none is skipped."""
+    for index in range(len(self)) if indices is None else indices:
+      try:
+        self._load_checked(index)
+      except DataError as e:
+        yield e
 
   def _cache_path(self, index):
     """The cache file of entry `index`: a hash of the reader's settings and the entry's files

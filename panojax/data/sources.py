@@ -79,12 +79,13 @@ def describe_validation(cfg):
       f"synthetic scenes {cfg.num_train}-{cfg.num_train + cfg.num_val - 1}, disjoint "
       "from the train and test scenes"
     )
-  if cfg.name == "stanford2d3d":
+  if cfg.name == "stanford2d3d" and not cfg.val_list:
     from panojax.data import stanford2d3d
 
+    where = f"the list {cfg.train_list}" if cfg.train_list else "the training areas"
     return (
-      f"every {stanford2d3d.VAL_EVERY}th panorama of the training areas, held out of "
-      "training (the test areas 5a, 5b are not used)"
+      f"every {stanford2d3d.VAL_EVERY}th panorama of {where}, held out of "
+      "training (the test split is not used)"
     )
   return f"the list {cfg.val_list}"
 
@@ -123,7 +124,17 @@ def make_source(cfg, split):
   if name == "stanford2d3d":
     from panojax.data import stanford2d3d
 
-    return stanford2d3d.Stanford2D3D(cfg.root, split, **common)
+    lists = {s: cfg.get(f"{s}_list", "") for s in ("train", "val", "test")}
+    hold_out = split in ("train", "val") and bool(lists["train"]) and not lists["val"]
+    split_list = lists["train"] if hold_out else lists[split]
+    if any(lists.values()) and not split_list:
+      raise ValueError(
+        f"data.{split}_list: not set, and the other Stanford2D3D splits come from lists "
+        "(give every split's list, or none to read the area folders)"
+      )
+    return stanford2d3d.Stanford2D3D(
+      cfg.root, split, split_list=split_list or None, hold_out=hold_out, **common
+    )
   from panojax.data import matterport3d
 
   return matterport3d.Matterport3D(cfg.root, cfg[f"{split}_list"], **common)

@@ -1,5 +1,5 @@
 """Evaluation, one loop for every caller: the training run's periodic evaluation, a workdir's
-checkpoint on any split or dataset (`bin/evaluate.py`), and the ablation rows.
+checkpoint on any split or dataset (`panojax-evaluate`), and the ablation rows.
 
 Metrics are per image, averaged over images (`metrics.Accumulator`), under both protocols
 ("metric" and "median"), for the final depth and, where the model has one, the coarse depth.
@@ -120,7 +120,7 @@ def evaluate_workdir(
   out=None,
   overwrite=False,
 ):
-  """Evaluates a checkpoint of `workdir` on `split` under both protocols (`bin/evaluate.py`).
+  """Evaluates a checkpoint of `workdir` on `split` under both protocols (`panojax-evaluate`).
 
   step: None (latest), "best" or a step number. data_overrides: keys of the run's config.data
   to change (e.g. another dataset's name and root). max_images: the first that many images.

@@ -4,7 +4,7 @@ and SIGINT (Ctrl-C, a notebook's interrupt).
 The sequence (`training.train`): the first signal only sets a flag. The loop finishes the
 step in flight (and an evaluation or save that step was doing), saves a checkpoint of that
 exact state (model, optimizer, data-iterator position, step), waits for the save to be on
-disk, then raises `Preempted`. `bin/train.py` prints one line and exits with `EXIT_PREEMPTED`,
+disk, then raises `Preempted`. `panojax-train` prints one line and exits with `EXIT_PREEMPTED`,
 so job scripts can requeue; a notebook sees a KeyboardInterrupt. A second signal while the
 run is stopping exits at once (status `EXIT_PREEMPTED` too): orbax writes a checkpoint into a
 temporary folder and renames it when complete, so what is on disk is that checkpoint, whole,
