@@ -243,7 +243,7 @@ def models_suite(configs=("reference-equivalent", "paper")):
   from flax import nnx
 
   from panojax import ops
-  from panojax.models import stereo
+  from panojax.models import aggregation
 
   out = []
   rng = np.random.default_rng(0)
@@ -291,7 +291,7 @@ def models_suite(configs=("reference-equivalent", "paper")):
       )
     )
   # The 3D aggregation of level 1 (paper: D = 48 at 64x128, 32 channels, 3 hourglasses).
-  agg = stereo.Aggregation(32, 32, 3, rngs=nnx.Rngs(0))
+  agg = aggregation.Aggregation(32, 32, 3, rngs=nnx.Rngs(0))
   gd, st = nnx.split(agg)
   vol = jnp.asarray(rng.normal(size=(1, 48, 64, 128, 32)), jnp.float32)
   fwd = lambda st, v: nnx.merge(gd, st)(v)[-1]
@@ -478,7 +478,7 @@ def components_suite():
   from flax import nnx
 
   from panojax.configs import models
-  from panojax.models import coordnet, stereo
+  from panojax.models import coordnet, features
 
   c = models.panodepth()
   rng = np.random.default_rng(0)
@@ -488,7 +488,7 @@ def components_suite():
   )
   views = jnp.asarray(rng.uniform(size=(4, 256, 512, 3)), jnp.float32)
   s = c.stereo
-  extractor = stereo.FeatureExtractor(
+  extractor = features.FeatureExtractor(
     width=s.width,
     blocks=s.blocks,
     spp_scales=s.spp_scales,

@@ -148,8 +148,8 @@ class ConvBN(nnx.Module):
 class Conv3d(nnx.Module):
   """3x3x3 convolution of cost volumes [B, D, H, W, C], stride 1 or 2, ERP padding."""
 
-  def __init__(self, cin, cout, *, stride=1, use_bias=False, rngs: nnx.Rngs):
-    self.kernel = nnx.Param(he_normal(rngs.params(), (3, 3, 3, cin, cout)))
+  def __init__(self, cin, cout, *, stride=1, use_bias=False, kernel_init=he_normal, rngs: nnx.Rngs):
+    self.kernel = nnx.Param(kernel_init(rngs.params(), (3, 3, 3, cin, cout), jnp.float32))
     self.bias = nnx.Param(jnp.zeros((cout,), jnp.float32)) if use_bias else None
     self.stride = stride
 

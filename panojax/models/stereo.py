@@ -24,167 +24,9 @@ import jax.numpy as jnp
 from flax import nnx
 
 from panojax import ops, swl
-from panojax.models import layers
+from panojax.models import aggregation, features
 
 LEVEL1_MODES = ("sweep", "prior")
-
-
-class BasicBlock(nnx.Module):
-  """PSMNet's residual block: convbn-relu, convbn, + (projected) input; no ReLU after the sum."""
-
-  def __init__(self, cin, cout, *, stride=1, dilation=1, rngs: nnx.Rngs):
-    self.a = layers.ConvBN(cin, cout, 3, stride=stride, dilation=dilation, rngs=rngs)
-    self.b = layers.ConvBN(cout, cout, 3, dilation=dilation, relu=False, rngs=rngs)
-    self.proj = (
-      layers.ConvBN(cin, cout, 1, stride=stride, relu=False, rngs=rngs)
-      if stride != 1 or cin != cout
-      else None
-    )
-
-  def __call__(self, x):
-    skip = x if self.proj is None else self.proj(x)
-    return self.b(self.a(x)) + skip
-
-
-class FeatureExtractor(nnx.Module):
-  """PSMNet feature extraction with SPP, and an FPN path to 1/2 and full resolution.
-
-  [B, H, W, 3] -> list of per-level features, level 1 at 1/4 resolution, level 2 at 1/2,
-  level 3 at full resolution.
-  """
-
-  def __init__(
-    self,
-    *,
-    width: int,
-    blocks: Sequence[int],
-    spp_scales: Sequence[int],
-    feature_channels: Sequence[int],
-    num_levels: int,
-    rngs: nnx.Rngs,
-  ):
-    w = width
-    self.num_levels = num_levels
-    self.first = nnx.List(
-      [
-        layers.ConvBN(3, w, 3, stride=2, rngs=rngs),
-        layers.ConvBN(w, w, 3, rngs=rngs),
-        layers.ConvBN(w, w, 3, rngs=rngs),
-      ]
-    )
-
-    def stage(cin, cout, n, stride=1, dilation=1):
-      return nnx.List(
-        [
-          BasicBlock(
-            cin if i == 0 else cout,
-            cout,
-            stride=stride if i == 0 else 1,
-            dilation=dilation,
-            rngs=rngs,
-          )
-          for i in range(n)
-        ]
-      )
-
-    self.layer1 = stage(w, w, blocks[0])
-    self.layer2 = stage(w, 2 * w, blocks[1], stride=2)
-    self.layer3 = stage(2 * w, 4 * w, blocks[2])
-    self.layer4 = stage(4 * w, 4 * w, blocks[3], dilation=2)
-    spp_width = w
-    self.spp = layers.SPP(4 * w, spp_width, tuple(spp_scales), rngs=rngs)
-    cat = 2 * w + 4 * w + spp_width * len(spp_scales)
-    self.last = layers.ConvBN(cat, 4 * w, 3, rngs=rngs)
-    self.out1 = layers.Conv2d(4 * w, feature_channels[0], 1, rngs=rngs)
-    if num_levels >= 2:
-      self.lateral2 = layers.Conv2d(w, feature_channels[0], 1, rngs=rngs)
-      self.out2 = layers.ConvBN(feature_channels[0], feature_channels[1], 3, rngs=rngs)
-    if num_levels >= 3:
-      self.stem3 = layers.ConvBN(3, feature_channels[1], 3, rngs=rngs)
-      self.out3 = layers.ConvBN(feature_channels[1], feature_channels[2], 3, rngs=rngs)
-
-  def __call__(self, x):
-    image = (x - 0.5) / 0.25
-    y = image
-    for conv in self.first:
-      y = conv(y)
-    for block in self.layer1:
-      y = layers.block_call(block, y)
-    half = y
-    for block in self.layer2:
-      y = layers.block_call(block, y)
-    raw = y
-    for block in self.layer3:
-      y = layers.block_call(block, y)
-    for block in self.layer4:
-      y = layers.block_call(block, y)
-    y = jnp.concatenate([raw, y, *self.spp(y)], axis=-1)
-    f1 = self.out1(self.last(y))
-    feats = [f1]
-    if self.num_levels >= 2:
-      b, h, w, _ = half.shape
-      up = ops.upsample_bilinear(f1, h, w) + self.lateral2(half)
-      feats.append(self.out2(up))
-    if self.num_levels >= 3:
-      b, h, w, _ = image.shape
-      up = ops.upsample_bilinear(feats[1], h, w) + self.stem3(image)
-      feats.append(self.out3(up))
-    return feats
-
-
-class Hourglass(nnx.Module):
-  """PSMNet's 3D hourglass (with its pre/post connections between stacked hourglasses)."""
-
-  def __init__(self, c, *, rngs: nnx.Rngs):
-    self.conv1 = layers.Conv3dBN(c, 2 * c, stride=2, rngs=rngs)
-    self.conv2 = layers.Conv3dBN(2 * c, 2 * c, relu=False, rngs=rngs)
-    self.conv3 = layers.Conv3dBN(2 * c, 2 * c, stride=2, rngs=rngs)
-    self.conv4 = layers.Conv3dBN(2 * c, 2 * c, rngs=rngs)
-    self.conv5 = layers.ConvTranspose3d(2 * c, 2 * c, rngs=rngs)
-    self.bn5 = layers.BatchNorm(2 * c, momentum=0.9, rngs=rngs)
-    self.conv6 = layers.ConvTranspose3d(2 * c, c, rngs=rngs)
-    self.bn6 = layers.BatchNorm(c, momentum=0.9, rngs=rngs)
-
-  def __call__(self, x, presqu=None, postsqu=None):
-    out = self.conv2(self.conv1(x))
-    pre = jax.nn.relu(out + postsqu) if postsqu is not None else jax.nn.relu(out)
-    out = self.conv4(self.conv3(pre))
-    up = self.bn5(self.conv5(out))
-    post = jax.nn.relu(up + (presqu if presqu is not None else pre))
-    return self.bn6(self.conv6(post)), pre, post
-
-
-class Aggregation(nnx.Module):
-  """PSMNet stacked hourglass: cost volume [B, D, h, w, C] -> list of logits [B, D, h, w]."""
-
-  def __init__(self, cin, c, num_hourglasses, *, rngs: nnx.Rngs):
-    self.dres0 = nnx.List([layers.Conv3dBN(cin, c, rngs=rngs), layers.Conv3dBN(c, c, rngs=rngs)])
-    self.dres1 = nnx.List(
-      [layers.Conv3dBN(c, c, rngs=rngs), layers.Conv3dBN(c, c, relu=False, rngs=rngs)]
-    )
-    self.hourglasses = nnx.List([Hourglass(c, rngs=rngs) for _ in range(num_hourglasses)])
-    self.heads = nnx.List(
-      [
-        nnx.List([layers.Conv3dBN(c, c, rngs=rngs), layers.Conv3d(c, 1, use_bias=True, rngs=rngs)])
-        for _ in range(num_hourglasses)
-      ]
-    )
-
-  def __call__(self, volume):
-    cost0 = self.dres0[1](self.dres0[0](volume))
-    cost0 = self.dres1[1](self.dres1[0](cost0)) + cost0
-    logits, out, pre, post, total = [], cost0, None, None, None
-    for i, (hg, head) in enumerate(zip(self.hourglasses, self.heads, strict=True)):
-      out, pre_i, post_i = layers.block_call(hg, out, post if i else None, pre if i else None)
-      out = out + cost0
-      if i == 0:
-        pre, post = pre_i, post_i
-      else:
-        post = post_i
-      cost = head[1](head[0](out).astype(jnp.float32))[..., 0]  # one channel: in float32
-      total = cost if total is None else cost + total
-      logits.append(total)
-    return logits
 
 
 class SphericalStereo(nnx.Module):
@@ -244,7 +86,7 @@ class SphericalStereo(nnx.Module):
     self.prior_interval_ratio = float(prior_interval_ratio)
     self.warp = warp
     self.d_min, self.d_max = float(d_min), float(d_max)
-    self.features = FeatureExtractor(
+    self.features = features.FeatureExtractor(
       width=width,
       blocks=blocks,
       spp_scales=spp_scales,
@@ -252,24 +94,54 @@ class SphericalStereo(nnx.Module):
       num_levels=self.num_levels,
       rngs=rngs,
     )
+    # With the prior, zero final cost convolutions: flat logits, so the untrained net returns
+    # the prior and the corrections grow from there (their gradients are not zero).
     self.aggregations = nnx.List(
       [
-        Aggregation(feature_channels[l], volume_channels[l], hourglasses[l], rngs=rngs)
+        aggregation.Aggregation(
+          feature_channels[l],
+          volume_channels[l],
+          hourglasses[l],
+          zero_heads=self.use_prior,
+          rngs=rngs,
+        )
         for l in range(self.num_levels)
       ]
     )
-    if self.use_prior:
-      # Zero final cost convolutions: flat logits, so the untrained net returns the prior and
-      # the corrections grow from there (their gradients are not zero).
-      for agg in self.aggregations:
-        for head in agg.heads:
-          head[1].kernel[...] = jnp.zeros_like(head[1].kernel[...])
     key = jax.random.key(plane_seed)
     self.level1_planes = nnx.Variable(
       swl.hypothesis_planes(self.d_min, self.d_max, self.planes[0], plane_mode, key=key)
     )
 
   def __call__(self, images, sources, baselines, prior=None):
+    b, h, w, _ = images.shape
+    m = sources.shape[1]
+    baselines = self._check_inputs(images, sources, baselines, prior)
+    feats = self.features(jnp.concatenate([images[:, None], sources], 1).reshape(-1, h, w, 3))
+    spacing = (1 / self.d_min - 1 / self.d_max) / (self.planes[0] - 1)
+    estimate = None  # with the prior: the inverse depth so far, full resolution
+    if self.use_prior:
+      spacing *= self.prior_interval_ratio
+      estimate = 1.0 / jax.lax.stop_gradient(jnp.clip(prior, self.d_min, self.d_max))
+    levels, intermediates, prev, last = [], [], None, None
+    for l in range(self.num_levels):
+      f = feats[l].reshape((b, m + 1) + feats[l].shape[1:])
+      planes = self._planes(l, f.shape[2:4], (h, w), spacing, prev, estimate)
+      logits, depths = self._match(l, f, baselines, planes)
+      prev, last = depths[-1], logits[-1]
+      if self.use_prior:
+        full = self._corrected(depths, planes, estimate, h, w)
+        estimate = jax.lax.stop_gradient(1.0 / full[-1])
+      else:
+        full = [ops.upsample_bilinear(d[..., None], h, w)[..., 0] for d in depths]
+      levels.append(full[-1])
+      intermediates.append(full)
+    peak = jax.vmap(swl.peak_probability)(last)
+    confidence = ops.upsample_bilinear(peak[..., None], h, w)[..., 0]
+    return {"levels": levels, "intermediates": intermediates, "confidence": confidence}
+
+  def _check_inputs(self, images, sources, baselines, prior):
+    """The baselines as float32, once every input's shape is checked."""
     b, h, w, _ = images.shape
     m = sources.shape[1]
     if h % 16 or w != 2 * h:
@@ -281,64 +153,53 @@ class SphericalStereo(nnx.Module):
       raise ValueError(f"baselines: expected [{m}] or [{m}, 3], got {baselines.shape}")
     if baselines.ndim == 2 and self.warp != "exact":
       raise ValueError(f"baselines: 3-vector translations need warp='exact', got {self.warp!r}")
-    use_prior = self.use_prior
-    if use_prior and (prior is None or prior.shape != (b, h, w)):
+    if self.use_prior and (prior is None or prior.shape != (b, h, w)):
       raise ValueError(
         f"prior: level1='prior' needs a depth map [{b}, {h}, {w}], got "
         f"{None if prior is None else prior.shape}"
       )
-    feats = self.features(jnp.concatenate([images[:, None], sources], 1).reshape(-1, h, w, 3))
-    spacing = (1 / self.d_min - 1 / self.d_max) / (self.planes[0] - 1)
-    if use_prior:
-      spacing *= self.prior_interval_ratio
-      estimate = 1.0 / jax.lax.stop_gradient(jnp.clip(prior, self.d_min, self.d_max))  # inverse
+    return baselines
+
+  def _planes(self, l, level_size, size, spacing, prev, estimate):
+    """Level l's depth planes: the full sweep [D] (level 1 without the prior), or per-pixel
+    windows [B, D, fh, fw] around the previous level's depth or the prior's estimate."""
+    (fh, fw), (h, w) = level_size, size
+    if l == 0 and estimate is None:
+      return self.level1_planes[...]
+    if estimate is not None:  # centred on the estimate so far (its block mean, inverse depth)
+      b = estimate.shape[0]
+      centre = 1.0 / estimate.reshape(b, fh, h // fh, fw, w // fw).mean(axis=(2, 4))
+    else:
+      centre = ops.upsample_bilinear(jax.lax.stop_gradient(prev)[..., None], fh, fw)[..., 0]
+    interval = spacing * (self.interval_ratio[l - 1] if l else 1.0)
+    return jax.vmap(
+      lambda p, n=self.planes[l], iv=interval: swl.cascade_planes(p, n, iv, self.d_min, self.d_max)
+    )(centre)
+
+  def _match(self, l, f, baselines, planes):
+    """(logits, depths) of level l, each a list over its hourglasses: the variance cost volume
+    of features f [B, M + 1, fh, fw, C] over `planes`, aggregated, regressed."""
+    f32 = f.astype(jnp.float32)  # the cost volume's variance cancels in bfloat16
     volume = functools.partial(swl.variance_cost_volume, mode=self.warp)
-    regress = jax.vmap(swl.regress_depth, in_axes=(0, None))
-    levels, intermediates, prev, last = [], [], None, None
-    for l in range(self.num_levels):
-      f = feats[l].reshape((b, m + 1) + feats[l].shape[1:])
-      f32 = f.astype(jnp.float32)  # the cost volume's variance cancels in bfloat16
-      fh, fw = f.shape[2:4]
-      if l == 0 and not use_prior:
-        planes = self.level1_planes[...]
-        cost = jax.vmap(volume, in_axes=(0, 0, None, None))(
-          f32[:, 0], f32[:, 1:], baselines, planes
-        )
-        logits = self.aggregations[l](cost.astype(f.dtype))  # float32 logits
-        depths = [regress(lg, planes) for lg in logits]
-      else:
-        if use_prior:  # centred on the estimate so far (its block mean, inverse depth)
-          centre = 1.0 / estimate.reshape(b, fh, h // fh, fw, w // fw).mean(axis=(2, 4))
-        else:
-          centre = ops.upsample_bilinear(jax.lax.stop_gradient(prev)[..., None], fh, fw)[..., 0]
-        interval = spacing * (self.interval_ratio[l - 1] if l else 1.0)
-        planes = jax.vmap(
-          lambda p, n=self.planes[l], iv=interval: swl.cascade_planes(
-            p, n, iv, self.d_min, self.d_max
-          )
-        )(centre)  # [B, D, fh, fw]
-        cost = jax.vmap(volume, in_axes=(0, 0, None, 0))(f32[:, 0], f32[:, 1:], baselines, planes)
-        logits = self.aggregations[l](cost.astype(f.dtype))  # float32 logits
-        depths = [jax.vmap(swl.regress_depth)(lg, planes) for lg in logits]
-      prev, last = depths[-1], logits[-1]
-      if use_prior:
-        # The level's correction: its expected inverse depth minus that of flat logits (so
-        # an untrained level changes nothing, even where the window is clipped at a bound).
-        flat = jnp.mean(1.0 / planes, axis=1)
-        full = [
-          1.0
-          / jnp.clip(
-            estimate + ops.upsample_bilinear((1.0 / d - flat)[..., None], h, w)[..., 0],
-            1 / self.d_max,
-            1 / self.d_min,
-          )
-          for d in depths
-        ]
-        estimate = jax.lax.stop_gradient(1.0 / full[-1])
-      else:
-        full = [ops.upsample_bilinear(d[..., None], h, w)[..., 0] for d in depths]
-      levels.append(full[-1])
-      intermediates.append(full)
-    peak = jax.vmap(swl.peak_probability)(last)
-    confidence = ops.upsample_bilinear(peak[..., None], h, w)[..., 0]
-    return {"levels": levels, "intermediates": intermediates, "confidence": confidence}
+    shared = planes.ndim == 1  # one sweep for every pixel and example
+    cost = jax.vmap(volume, in_axes=(0, 0, None, None if shared else 0))(
+      f32[:, 0], f32[:, 1:], baselines, planes
+    )
+    logits = self.aggregations[l](cost.astype(f.dtype))  # float32 logits
+    regress = jax.vmap(swl.regress_depth, in_axes=(0, None if shared else 0))
+    return logits, [regress(lg, planes) for lg in logits]
+
+  def _corrected(self, depths, planes, estimate, h, w):
+    """Full-resolution depths of the prior's estimate plus the level's correction: its
+    expected inverse depth minus that of flat logits (so an untrained level changes nothing,
+    even where the window is clipped at a bound)."""
+    flat = jnp.mean(1.0 / planes, axis=1)
+    return [
+      1.0
+      / jnp.clip(
+        estimate + ops.upsample_bilinear((1.0 / d - flat)[..., None], h, w)[..., 0],
+        1 / self.d_max,
+        1 / self.d_min,
+      )
+      for d in depths
+    ]
