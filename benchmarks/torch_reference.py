@@ -4,7 +4,7 @@
 panojax's speed targets are ratios to the public PyTorch code's times (docs/benchmarks.md).
 Machines differ, so this script computes the same thing in PyTorch on the machine at hand: the
 layers, widths and shapes of panojax's reference-equivalent configuration
-(`benchmarks.suites._model_config`; the parameter counts are checked against it), written as
+(`benchmarks.model_suites.model_config`; the parameter counts are checked against it), written as
 conventional PyTorch code does it, as the public code is: NCHW, nn.Conv2d / Conv3d /
 ConvTranspose3d with their own zero padding (no seam wrap-around, which only makes it cheaper),
 F.grid_sample for the warps, a scatter for DIBR, BatchNorm in training mode. It is panojax's

@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""Benchmarks: writes bench.json and bench.md (a Markdown table) and prints the table.
+"""Benchmarks: writes bench.json, bench.md (a Markdown table) and, with matplotlib (the `report`
+extra), bench.png; prints the table.
 
   python bin/bench.py                      # every suite
   python bin/bench.py --suite foundation   # one suite (repeatable flag)
@@ -20,7 +21,7 @@ from panojax import cpu_setup  # noqa: E402
 
 cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (does nothing on GPU/TPU)
 
-from benchmarks import suites as benchmark  # noqa: E402
+from benchmarks import harness, suites, torch_pairing  # noqa: E402
 
 
 def main():
@@ -30,7 +31,7 @@ def main():
   parser.add_argument(
     "--suite",
     action="append",
-    choices=sorted(benchmark.SUITES) + ["torch"],
+    choices=sorted(suites.SUITES) + ["torch"],
     help="suite to run (default: all)",
   )
   parser.add_argument("--out", default=".", help="folder for bench.json and bench.md")
@@ -38,29 +39,31 @@ def main():
     "--torch", metavar="PYTHON", help="the interpreter (with torch installed) for --suite torch"
   )
   args = parser.parse_args()
-  suites = args.suite or list(benchmark.SUITES)
-  if ("torch" in suites) != bool(args.torch):
+  chosen = args.suite or list(suites.SUITES)
+  if ("torch" in chosen) != bool(args.torch):
     parser.error("--suite torch and --torch PYTHON go together")
   if args.torch:
     try:
-      print(f"PyTorch baseline: torch {benchmark.check_torch_python(args.torch)}", flush=True)
+      print(f"PyTorch baseline: torch {torch_pairing.check_torch_python(args.torch)}", flush=True)
     except ValueError as e:
       parser.error(str(e))
-  env = benchmark.environment()
+  env = harness.environment()
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
-  results = [benchmark.matmul_peak()]
-  for name in suites:
+  results = [harness.matmul_peak()]
+  for name in chosen:
     print(f"running suite {name} ...", flush=True)
-    results += benchmark.torch_suite(args.torch) if name == "torch" else benchmark.SUITES[name]()
+    results += torch_pairing.torch_suite(args.torch) if name == "torch" else suites.SUITES[name]()
     # Written after every suite, so a long run that is stopped keeps what it measured.
-    (out / "bench.json").write_text(benchmark.to_json(results, env))
-    (out / "bench.md").write_text(benchmark.to_markdown(results, env))
-  results.append(benchmark.matmul_peak())  # again at the end: the machine's load drifts
-  (out / "bench.json").write_text(benchmark.to_json(results, env))
-  table = benchmark.to_markdown(results, env)
+    (out / "bench.json").write_text(harness.to_json(results, env))
+    (out / "bench.md").write_text(harness.to_markdown(results, env))
+  results.append(harness.matmul_peak())  # again at the end: the machine's load drifts
+  (out / "bench.json").write_text(harness.to_json(results, env))
+  table = harness.to_markdown(results, env)
   (out / "bench.md").write_text(table)
   print(table)
+  if harness.draw_figure(results, env, out / "bench.png"):
+    print(f"figure: {out / 'bench.png'}")
 
 
 if __name__ == "__main__":

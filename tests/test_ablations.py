@@ -229,6 +229,12 @@ def test_report_judges_by_interval_and_is_rebuilt_byte_for_byte(tmp_path):
   assert "0.1264" in first and "CoordNet with Refinement" in first  # the paper's numbers
   assert "## directions\n\n**Claim 4" in first and "Not run yet." in first
   assert "- 21 row/seeds: test CPU, 2 cores" in first
+  # The figures, by matplotlib: each judged suite's loss curves over seeds.
+  from panojax import io
+
+  for suite in ("swl", "stages"):
+    figure = io.read_image(tmp_path / "docs" / f"{suite}_loss.png")
+    assert figure.shape == (440, 770, 3) and figure.std() > 0.05, suite
 
 
 @pytest.mark.slow

@@ -5,49 +5,101 @@ import time
 import jax.numpy as jnp
 import pytest
 
-from benchmarks import suites as benchmark
+from benchmarks import harness, torch_pairing, training_suites
 
 
-def test_rows_carry_the_matmul_rate_of_their_moment():
-  a = jnp.ones((64, 64), jnp.float32)
-  r = benchmark.time_jitted("small matmul", lambda x: x @ x, a, repeat=2, min_time=0)
-  assert r.gflop > 0 and r.ms > 0
-  assert 0 < r.min_ms <= r.ms
-  assert r.matmul_gflops > 0
-  assert abs(r.pct_of_matmul - 100.0 * r.gflops / r.matmul_gflops) < 1e-9
-  no_flops = benchmark.Result("no flops", 1.0)
-  assert no_flops.pct_of_matmul is None
-  env = benchmark.environment()
-  assert env["cpu"] and env["cpus"] >= 1  # the CPU's name, as rates differ by machine
-  table = benchmark.to_markdown([r, no_flops], env)
-  assert "| % of matmul |" in table
-  assert f"| {r.pct_of_matmul:.0f} |" in table
-  assert f"| {r.ms:.1f} | {r.min_ms:.1f} |" in table and "| 1.0 |  |" in table
+def _table(markdown):
+  """The Markdown table's rows as {column: cell} (the line above the table is skipped)."""
+  rows = [line.strip("|").split("|") for line in markdown.splitlines() if line.startswith("|")]
+  head = [c.strip() for c in rows[0]]
+  return [dict(zip(head, (c.strip() for c in row), strict=True)) for row in rows[2:]]
+
+
+def test_a_row_reports_its_rate_against_the_matmul_peak_of_its_moment():
+  r = harness.Result(
+    "x", 2.0, gflop=4.0, matmul_gflops=4000.0, min_ms=1.5, faults_per_call=3, cpu_s_per_call=0.25
+  )
+  assert r.gflops == 2000.0 and r.pct_of_matmul == 50.0  # 4 GFLOP in 2 ms, half the peak
+  assert harness.Result("no flops", 1.0).pct_of_matmul is None
+  assert _table(harness.to_markdown([r, harness.Result("no flops", 1.0)], {"cpu": "c"})) == [
+    {
+      "benchmark": "x",
+      "ms": "2.0",
+      "fastest ms": "1.5",
+      "compile s": "",
+      "GFLOP": "4.00",
+      "GFLOP/s": "2000.0",
+      "% of matmul": "50",
+      "peak MB": "",
+      "notes": "faults/call=3, CPU s/call=0.25",
+    },
+    {
+      "benchmark": "no flops",
+      "ms": "1.0",
+      "fastest ms": "",
+      "compile s": "",
+      "GFLOP": "",
+      "GFLOP/s": "",
+      "% of matmul": "",
+      "peak MB": "",
+      "notes": "",
+    },
+  ]
+  row = json.loads(harness.to_json([r], {"cpu": "c"}))
+  assert row["environment"] == {"cpu": "c"}
+  assert row["results"][0] | {"extra": None} == {
+    "name": "x",
+    "ms": 2.0,
+    "compile_s": None,
+    "gflop": 4.0,
+    "peak_mb": None,
+    "extra": None,
+    "matmul_gflops": 4000.0,
+    "min_ms": 1.5,
+    "faults_per_call": 3,
+    "cpu_s_per_call": 0.25,
+    "gflops": 2000.0,
+    "pct_of_matmul": 50.0,
+  }
+
+
+def test_the_figure_draws_every_row(tmp_path):
+  from panojax import io
+
+  rows = [harness.Result(f"row {i}", 10.0**i, min_ms=0.8 * 10.0**i) for i in range(3)]
+  assert harness.draw_figure(rows, {"device": "cpu", "jax": "0"}, tmp_path / "bench.png")
+  figure = io.read_image(tmp_path / "bench.png")
+  assert figure.shape == (int(110 * (0.28 * 3 + 1.2)), 990, 3) and figure.std() > 0.05
+
+
+def test_a_timed_matmul_counts_its_flops_and_its_fastest_call():
+  n = 64
+  r = harness.time_jitted("small matmul", lambda x: x @ x, jnp.ones((n, n)), repeat=2, min_time=0)
+  assert r.gflop == pytest.approx(2 * n**3 / 1e9)  # XLA's cost analysis of one n x n matmul
+  assert 0 < r.min_ms <= r.ms and r.matmul_gflops > 0 and r.compile_s > 0
   assert r.faults_per_call >= 0 and r.cpu_s_per_call >= 0
-  assert f"faults/call={r.faults_per_call:.0f}, CPU s/call={r.cpu_s_per_call:.2f}" in table
-  row = json.loads(benchmark.to_json([r], {}))["results"][0]
-  assert row["pct_of_matmul"] == r.pct_of_matmul and row["min_ms"] == r.min_ms
-  assert row["faults_per_call"] == r.faults_per_call
+  env = harness.environment()
+  assert env["cpu"] and env["cpus"] >= 1  # the CPU's name, as rates differ by machine
 
 
 def test_slow_rows_time_the_matmul_between_their_calls_fast_rows_after_them(monkeypatch):
   calls = []
-  real = benchmark._Matmul.call
-  monkeypatch.setattr(benchmark._Matmul, "call", lambda self: (calls.append(1), real(self))[1])
+  real = harness._Matmul.call
+  monkeypatch.setattr(harness._Matmul, "call", lambda self: (calls.append(1), real(self))[1])
   a = jnp.ones((64, 64), jnp.float32)
-  monkeypatch.setattr(benchmark, "_INTERLEAVE_S", 0.0)  # every call counts as slow
-  r = benchmark.time_jitted("interleaved", lambda x: x @ x, a, repeat=3, min_time=0)
+  monkeypatch.setattr(harness, "_INTERLEAVE_S", 0.0)  # every call counts as slow
+  r = harness.time_jitted("interleaved", lambda x: x @ x, a, repeat=3, min_time=0)
   assert len(calls) == 3 and r.matmul_gflops > 0
   calls.clear()
-  monkeypatch.setattr(benchmark, "_INTERLEAVE_S", 1e9)  # every call counts as fast
-  r = benchmark.time_jitted("after", lambda x: x @ x, a, repeat=3, min_time=0)
+  monkeypatch.setattr(harness, "_INTERLEAVE_S", 1e9)  # every call counts as fast
+  r = harness.time_jitted("after", lambda x: x @ x, a, repeat=3, min_time=0)
   assert len(calls) == 5 and r.matmul_gflops > 0
 
 
 def test_checkpoint_rows_time_packed_and_per_leaf_saves():
   from panojax.configs.tiny import get_config
 
-  rows = benchmark.checkpoint_rows({"tiny": get_config()}, repeat=1)
+  rows = training_suites.checkpoint_rows({"tiny": get_config()}, repeat=1)
   assert [r.name for r in rows] == [
     "checkpoint save tiny state, packed",
     "checkpoint save tiny state, one orbax array per leaf",
@@ -69,7 +121,7 @@ for line in sys.stdin:
 def test_the_pytorch_comparison_alternates_its_calls(tmp_path):
   script = tmp_path / "server.py"
   script.write_text(FAKE_TORCH_SERVER)
-  worker = benchmark.TorchWorker(sys.executable, str(script))
+  worker = torch_pairing.TorchWorker(sys.executable, str(script))
   assert worker.info == {"torch": "0.fake", "threads": 2, "params": {"all": 7}}
   order = []
   call = worker.call
@@ -77,7 +129,7 @@ def test_the_pytorch_comparison_alternates_its_calls(tmp_path):
   ours = {
     k: (lambda k=k: (order.append(("ours", k)), time.sleep(0.02))) for k in ("forward", "step")
   }
-  res = benchmark.paired_rounds(ours, worker, {"forward": 3, "step": 1})
+  res = torch_pairing.paired_rounds(ours, worker, {"forward": 3, "step": 1})
   worker.close()
   assert [w for w, k in order if k == "forward"] == [
     "ours",
@@ -93,9 +145,9 @@ def test_the_pytorch_comparison_alternates_its_calls(tmp_path):
   dead = tmp_path / "dead.py"
   dead.write_text("import sys; sys.exit(3)")
   with pytest.raises(RuntimeError, match="stopped \\(exit code 3\\)"):
-    benchmark.TorchWorker(sys.executable, str(dead))
+    torch_pairing.TorchWorker(sys.executable, str(dead))
   with pytest.raises(ValueError, match="cannot run it"):
-    benchmark.check_torch_python(str(tmp_path / "missing"))
+    torch_pairing.check_torch_python(str(tmp_path / "missing"))
   no_torch = tmp_path / "python"
   no_torch.write_text(
     "#!/bin/sh\necho \"ModuleNotFoundError: No module named 'torch'\" >&2\nexit 1\n"
@@ -104,4 +156,4 @@ def test_the_pytorch_comparison_alternates_its_calls(tmp_path):
   with pytest.raises(
     ValueError, match="cannot import torch .ModuleNotFoundError: No module named 'torch'"
   ):
-    benchmark.check_torch_python(str(no_torch))
+    torch_pairing.check_torch_python(str(no_torch))

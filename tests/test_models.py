@@ -34,13 +34,13 @@ def _counts(model_config):
 
 
 def test_parameter_counts():
-  from benchmarks import suites
+  from benchmarks import model_suites
   from panojax.configs import quickstart
 
   counts = {
     "paper": _counts(models.panodepth()),
     "table": _counts(models.panodepth("table")),
-    "reference-equivalent": _counts(suites._model_config("reference-equivalent")),
+    "reference-equivalent": _counts(model_suites.model_config("reference-equivalent")),
     "quickstart": _counts(quickstart.get_config().model),
   }
   for name, (coarse, st, total) in counts.items():

@@ -1,0 +1,282 @@
+"""The training-side suites: train steps, checkpoint writes, data parallelism, and the real
+datasets' input pipeline on fake trees of real-sized files."""
+
+import json
+import os
+import pathlib
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks.harness import Result
+
+
+def time_train_step(step, state, batch, *, repeat):
+  """Median ms of a donated `step(state, batch) -> (state, metrics)` after one warm-up call."""
+  state, m = step(state, batch)
+  jax.block_until_ready(m)
+  times = []
+  for _ in range(repeat):
+    t = time.perf_counter()
+    state, m = step(state, batch)
+    jax.block_until_ready(m)
+    times.append(time.perf_counter() - t)
+  return 1e3 * float(np.median(times))
+
+
+def training_suite():
+  """Training throughput (examples/s) of the quickstart config, the input pipeline, and
+  checkpoint saves (the quickstart and the paper models' train states)."""
+  from panojax.configs import panodepth_3d60, quickstart
+  from panojax.data import pipeline, sources
+  from panojax.training import state as state_lib
+  from panojax.training import step as step_lib
+
+  qs = quickstart.get_config()
+  out = []
+  src = sources.make_source(qs.data, "train")
+  for workers in (0, 2):
+    it = pipeline.to_iterator(
+      pipeline.train_dataset(
+        src, batch_size=qs.train.batch_size, seed=0, augment=pipeline.Augment()
+      ),
+      num_workers=workers,
+    )
+    next(it)
+    t0 = time.perf_counter()
+    n = 10
+    for _ in range(n):
+      next(it)
+    dt = time.perf_counter() - t0
+    out.append(
+      Result(
+        f"input pipeline quickstart ({workers} workers)",
+        1e3 * dt / n,
+        extra={"examples_per_s": round(n * qs.train.batch_size / dt, 1)},
+      )
+    )
+  graphdef, state = state_lib.create_state(qs)
+  step = step_lib.make_train_step(graphdef, qs)
+  batch = next(
+    pipeline.to_iterator(pipeline.train_dataset(src, batch_size=qs.train.batch_size, seed=0))
+  )
+  batch = {k: jnp.asarray(v) for k, v in batch.items() if k in ("rgb", "depth", "mask")}
+  ms = time_train_step(step, state, batch, repeat=5)
+  out.append(
+    Result(
+      "train step quickstart (two-stage, 64x128, batch 4)",
+      ms,
+      extra={"examples_per_s": round(qs.train.batch_size / (ms / 1e3), 2)},
+    )
+  )
+  out += data_parallel_speedup()
+  paper = panodepth_3d60.get_config()
+  out += checkpoint_rows({"quickstart": qs, "paper": paper})
+  return out
+
+
+def checkpoint_rows(configs, repeat=3):
+  """Synchronous saves (median of `repeat`, after one) and a restore of each config's fresh
+  train state as `panojax.checkpoint` writes it (packed), and the saves with one orbax array
+  per leaf (orbax's StandardCheckpointHandler) for comparison."""
+  from panojax.training import state as state_lib
+
+  return [
+    r
+    for name, config in configs.items()
+    for r in _checkpoint_rows(name, state_lib.create_state(config)[1], repeat)
+  ]
+
+
+def _checkpoint_rows(name, state, repeat):
+  import pathlib
+  import tempfile
+
+  import orbax.checkpoint as ocp
+
+  from panojax import checkpoint
+
+  def timed(save):  # seconds of each of the repeat + 1 calls save(i)
+    times = []
+    for i in range(repeat + 1):
+      t = time.perf_counter()
+      save(i)
+      times.append(time.perf_counter() - t)
+    return times
+
+  leaves = jax.tree.leaves(state)
+  size = {"arrays": len(leaves), "MB": round(sum(np.asarray(x).nbytes for x in leaves) / 1e6, 1)}
+
+  def row(label, times, **extra):  # the median and fastest after the first call
+    return Result(
+      label,
+      1e3 * float(np.median(times[1:])),
+      min_ms=1e3 * min(times[1:]),
+      extra={**size, "first_save_s": round(times[0], 2), **extra},
+    )
+
+  with tempfile.TemporaryDirectory() as d:
+    d = pathlib.Path(d)
+    ck = checkpoint.Checkpoints(d / "packed", save_every=1, async_save=False)
+    packed = timed(lambda i: ck.save(i, state, {}))
+    t = time.perf_counter()
+    ck.restore(repeat, jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state))
+    restore_s = time.perf_counter() - t
+    ck.close()
+    per_leaf = ocp.Checkpointer(ocp.StandardCheckpointHandler())
+    orbax_times = timed(
+      lambda i: per_leaf.save(d / f"per_leaf_{i}", args=ocp.args.StandardSave(state))
+    )
+    per_leaf.close()
+  return [
+    row(f"checkpoint save {name} state, packed", packed, restore_s=round(restore_s, 2)),
+    row(f"checkpoint save {name} state, one orbax array per leaf", orbax_times),
+  ]
+
+
+def data_parallel_speedup(devices=2):
+  """The quickstart train step on a 1-device and a `devices`-device mesh of forced host
+  devices (a child process: the device count is fixed at jax start-up), same global batch."""
+  import subprocess
+
+  env = dict(
+    os.environ,
+    XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+    + f" --xla_force_host_platform_device_count={devices}",
+  )
+  code = "from benchmarks import suites; suites._data_parallel_child()"
+  r = subprocess.run(
+    [sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=str(_repo_root())
+  )
+  if r.returncode:
+    raise RuntimeError(f"data-parallel benchmark failed:\n{r.stderr[-2000:]}")
+  res = json.loads(r.stdout.strip().splitlines()[-1])
+  one, many = res["1"], res[str(devices)]
+  return [
+    Result("train step quickstart, 1 host device", one),
+    Result(
+      f"train step quickstart, {devices} host devices (data parallel)",
+      many,
+      extra={"speedup": round(one / many, 2)},
+    ),
+  ]
+
+
+def _repo_root():
+  return pathlib.Path(__file__).resolve().parents[1]
+
+
+def _data_parallel_child():
+  from panojax import cpu_setup
+
+  cpu_setup.apply()
+  from panojax import parallel
+  from panojax.configs import quickstart
+  from panojax.data import synthetic
+  from panojax.training import state as state_lib
+  from panojax.training import step as step_lib
+
+  qs = quickstart.get_config()
+  ds = synthetic.SyntheticScenes(
+    seed=5, height=qs.data.height, width=2 * qs.data.height, length=qs.train.batch_size
+  )
+  batch = {k: np.stack([ds[i][k] for i in range(len(ds))]) for k in ("rgb", "depth", "mask")}
+  res = {}
+  for n in (1, jax.device_count()):
+    mesh = jax.make_mesh(
+      (n,), ("data",), devices=jax.devices()[:n], axis_types=(jax.sharding.AxisType.Auto,)
+    )
+    graphdef, state = state_lib.create_state(qs)
+    state = parallel.replicate(state, mesh)
+    step = step_lib.make_train_step(graphdef, qs)
+    res[str(n)] = time_train_step(step, state, parallel.shard_batch(batch, mesh), repeat=4)
+  print(json.dumps(res))
+
+
+# What one GPU's paper-scale training step would consume, for the input suite's comparison: an
+# assumed 0.5 s per step of the paper model at 256x512, batch 8 (an A100-class GPU in float32;
+# the figure is an assumption, not a measurement), i.e. 16 examples/s.
+GPU_STEP_EXAMPLES_PER_S = 8 / 0.5
+
+
+def _fake_tree(root, n, rng):
+  """`n` panoramas of 3D60 (512x256 PNG + EXR) and of Stanford2D3D (4096x2048 PNGs, uint16
+  depth) under root, with their split list; returns (3D60 list, Stanford2D3D root)."""
+  from panojax import io
+
+  lines = []
+  for i in range(n):
+    prefix = root / "3d60" / "Matterport3D" / f"s{i}"
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    io.write_image(
+      f"{prefix}_color_0_Left_Down_0.0.png", rng.integers(0, 255, (256, 512, 3), dtype=np.uint8)
+    )
+    io.write_exr_depth(
+      f"{prefix}_depth_0_Left_Down_0.0.exr", rng.uniform(0.5, 8, (256, 512)).astype(np.float32)
+    )
+    lines.append(f"Matterport3D/s{i}_color_0_Left_Down_0.0.png")
+    s2 = root / "s2d3d" / "area_1" / "pano"
+    (s2 / "rgb").mkdir(parents=True, exist_ok=True)
+    (s2 / "depth").mkdir(parents=True, exist_ok=True)
+    name = f"camera_{i}_office_1_frame_equirectangular_domain"
+    # Smooth images, as photographs are: PNG's compression (and its decode) depends on it.
+    small = rng.integers(0, 255, (64, 128, 3), dtype=np.uint8)
+    io.write_image(s2 / "rgb" / f"{name}_rgb.png", io.resize(small, 2048, 4096))
+    io.write_depth_png(
+      s2 / "depth" / f"{name}_depth.png",
+      io.resize(rng.integers(500, 4000, (64, 128)).astype(np.float32), 2048, 4096),
+      scale=1.0,
+    )
+  (root / "3d60" / "train.txt").write_text("\n".join(lines) + "\n")
+  return root / "3d60" / "train.txt", root / "s2d3d"
+
+
+def input_suite(n=12, batch_size=8):
+  """Examples/s of each real reader through the training pipeline (decode, resize to 256x512,
+  augment, batch) on a fake tree of real-sized files, with 0 and 2 grain workers, next to what
+  one paper-scale GPU step would consume (`GPU_STEP_EXAMPLES_PER_S`, an assumption); and
+  Stanford2D3D's from a warm `cache_dir`."""
+  import tempfile
+
+  from panojax.data import pipeline, stanford2d3d, threed60
+
+  out = []
+  with tempfile.TemporaryDirectory() as tmp:
+    split, s2d3d = _fake_tree(pathlib.Path(tmp), n, np.random.default_rng(0))
+    cache = pathlib.Path(tmp) / "cache"
+    readers = {
+      "3D60 (512x256 PNG + EXR)": lambda: threed60.ThreeD60(split.parent, split),
+      "Stanford2D3D (4096x2048 PNGs)": lambda: stanford2d3d.Stanford2D3D(
+        s2d3d, "all", areas=("area_1",)
+      ),
+      "Stanford2D3D, data.cache_dir warm": lambda: stanford2d3d.Stanford2D3D(
+        s2d3d, "all", areas=("area_1",), cache_dir=cache
+      ),
+    }
+    for name, make in readers.items():
+      src = make()
+      if src.cache_dir is not None:
+        for i in range(len(src)):  # the first epoch, which fills the cache
+          src[i]
+      for workers in (0, 2):
+        ds = pipeline.train_dataset(src, batch_size=batch_size, seed=0, augment=pipeline.Augment())
+        it = pipeline.to_iterator(ds, num_workers=workers)
+        next(it)  # workers started, first batch decoded
+        t0 = time.perf_counter()
+        batches = 6  # beyond the batches decoded ahead (`to_iterator`'s prefetch)
+        for _ in range(batches):
+          next(it)
+        dt = time.perf_counter() - t0
+        rate = batches * batch_size / dt
+        out.append(
+          Result(
+            f"input {name}, {workers} workers",
+            1e3 * dt / batches,
+            extra={"examples_per_s": round(rate, 1), "gpu_step_needs": GPU_STEP_EXAMPLES_PER_S},
+          )
+        )
+        print(f"  {out[-1].name}: {rate:.1f} examples/s", flush=True)
+  return out
