@@ -11,17 +11,19 @@ import contextlib
 import json
 import os
 import pathlib
+from collections.abc import Iterator
 
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # must precede the first cv2 import
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+PathLike = str | os.PathLike  # a file name: str or pathlib.Path
 DEPTH_PNG_SCALE = 1000.0  # panojax's own 16-bit depth PNGs store millimetres
 
 
 @contextlib.contextmanager
-def atomic_path(path):
+def atomic_path(path: PathLike) -> Iterator[pathlib.Path]:
   """Yields a temporary path beside `path` (same suffix, so writers pick the same format) and
   renames it onto `path` only when the block succeeds: a killed or failed write leaves no
   half-written file that a rerun would then keep."""
@@ -41,12 +43,12 @@ def _imwrite(path, array, what):
       raise OSError(f"could not write {what}: {path}")
 
 
-def write_npy(path, array):
+def write_npy(path: PathLike, array: np.ndarray) -> None:
   with atomic_path(path) as tmp:
     np.save(tmp, array)
 
 
-def write_json(path, obj):
+def write_json(path: PathLike, obj) -> None:
   with atomic_path(path) as tmp:
     tmp.write_text(json.dumps(obj, indent=2))
 
@@ -62,7 +64,7 @@ def _check_exists(path):
   return path
 
 
-def read_image(path):
+def read_image(path: PathLike) -> np.ndarray:
   """RGB float32 [H, W, 3] in [0, 1] from any image OpenCV reads (8 or 16 bit)."""
   path = _check_exists(path)
   raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -76,7 +78,7 @@ def read_image(path):
   return np.ascontiguousarray(raw[..., ::-1], np.float32) / np.float32(scale)
 
 
-def write_image(path, rgb):
+def write_image(path: PathLike, rgb: np.ndarray) -> None:
   """Writes RGB [H, W, 3] float in [0, 1] (or uint8) as an 8-bit image."""
   rgb = np.asarray(rgb)
   if rgb.dtype != np.uint8:
@@ -84,7 +86,7 @@ def write_image(path, rgb):
   _imwrite(path, np.ascontiguousarray(rgb[..., ::-1]), "image")
 
 
-def read_raw(path, flags=cv2.IMREAD_UNCHANGED):
+def read_raw(path: PathLike, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
   """The decoded array as stored (no scaling), for dataset readers; raises on failure."""
   path = _check_exists(path)
   raw = cv2.imread(str(path), flags)
@@ -93,7 +95,7 @@ def read_raw(path, flags=cv2.IMREAD_UNCHANGED):
   return raw
 
 
-def resize(array, height, width, *, nearest=False):
+def resize(array: np.ndarray, height: int, width: int, *, nearest: bool = False) -> np.ndarray:
   """Resizes an ERP panorama [H, W] or [H, W, C]: `nearest` for depth and masks (never mixes
   values), else area averaging to shrink and bilinear to enlarge, whose columns wrap around
   the seam (`resize_linear_wrap`)."""
@@ -105,7 +107,7 @@ def resize(array, height, width, *, nearest=False):
   return out.reshape((height, width) + np.shape(array)[2:])
 
 
-def resize_linear_wrap(array, height, width):
+def resize_linear_wrap(array: np.ndarray, height: int, width: int) -> np.ndarray:
   """Bilinear resize of [H, W] or [H, W, C] with pixel centres at half-integers (as OpenCV's
   INTER_LINEAR), but the columns wrap around the ERP seam where OpenCV repeats the edge
   column; rows clamp at the poles. Integer input is rounded back to its dtype."""
@@ -129,7 +131,7 @@ def resize_linear_wrap(array, height, width):
   return out.astype(a.dtype, copy=False)
 
 
-def read_exr_depth(path):
+def read_exr_depth(path: PathLike) -> np.ndarray:
   """Single-channel float EXR depth (metres) [H, W] float32; non-finite values become 0."""
   raw = read_raw(path, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
   if raw.ndim == 3:
@@ -139,17 +141,19 @@ def read_exr_depth(path):
   return d
 
 
-def write_exr_depth(path, depth):
+def write_exr_depth(path: PathLike, depth: np.ndarray) -> None:
   _imwrite(path, np.asarray(depth, np.float32), "EXR (is OPENCV_IO_ENABLE_OPENEXR set?)")
 
 
-def write_depth_png(path, depth, scale=DEPTH_PNG_SCALE):
+def write_depth_png(path: PathLike, depth: np.ndarray, scale: float = DEPTH_PNG_SCALE) -> None:
   """16-bit PNG of depth * scale (default millimetres); 0 = invalid; saturates at 65535."""
   d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
   _imwrite(path, np.clip(np.round(d * scale), 0, 65535).astype(np.uint16), "depth PNG")
 
 
-def read_depth_png(path, scale=DEPTH_PNG_SCALE, invalid=None):
+def read_depth_png(
+  path: PathLike, scale: float = DEPTH_PNG_SCALE, invalid: int | None = None
+) -> np.ndarray:
   """16-bit PNG -> metres [H, W] float32 (value / scale); `invalid` raw value becomes 0."""
   raw = read_raw(path, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
   if raw.ndim == 3:
@@ -162,7 +166,15 @@ def read_depth_png(path, scale=DEPTH_PNG_SCALE, invalid=None):
   return d
 
 
-def put_text(image_u8, text, origin, scale=0.45, colour=(255, 255, 255), *, outline=True):
+def put_text(
+  image_u8: np.ndarray,
+  text: str,
+  origin: tuple[int, int],
+  scale: float = 0.45,
+  colour: tuple[int, int, int] = (255, 255, 255),
+  *,
+  outline: bool = True,
+) -> None:
   """Draws text on an RGB uint8 image in place (with a dark outline for legibility)."""
   if outline:
     cv2.putText(image_u8, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
@@ -180,7 +192,7 @@ COLORMAPS = {
 }
 
 
-def apply_colormap(gray_u8, name):
+def apply_colormap(gray_u8: np.ndarray, name: str) -> np.ndarray:
   """RGB uint8 [H, W, 3] of gray_u8 [H, W] through the colour map `name` (COLORMAPS)."""
   if name not in COLORMAPS:
     raise ValueError(f"cmap: expected one of {sorted(COLORMAPS)}, got {name!r}")
@@ -189,7 +201,7 @@ def apply_colormap(gray_u8, name):
   return cv2.applyColorMap(gray_u8, COLORMAPS[name])[..., ::-1]
 
 
-def write_ply(path, points, colours=None):
+def write_ply(path: PathLike, points: np.ndarray, colours: np.ndarray | None = None) -> None:
   """Binary little-endian PLY of points [N, 3] float (metres) and colours [N, 3] in [0, 1] or
   uint8. Opens in MeshLab / Open3D / CloudCompare."""
   points = np.asarray(points, np.float32).reshape(-1, 3)
@@ -219,7 +231,7 @@ def write_ply(path, points, colours=None):
     f.write(data.tobytes())
 
 
-def read_depth(path):
+def read_depth(path: PathLike) -> np.ndarray:
   """Depth in metres from .npy (float metres), .exr (metres) or 16-bit .png (millimetres).
 
   Non-finite values (NaN, inf: how some datasets mark missing depth) become 0, invalid.

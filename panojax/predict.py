@@ -16,7 +16,9 @@ FORMATS = ("npy", "png16", "exr", "color", "ply", "views", "panel")
 PNG16_SCALES = (1000, 512, 4000)
 
 
-def collect_inputs(inputs, exclude=None):
+def collect_inputs(
+  inputs: list[str | pathlib.Path], exclude: str | pathlib.Path | None = None
+) -> tuple[list[pathlib.Path], list[tuple[str, str]]]:
   """Files, globs and folders (str or Path; a folder gives the images of its whole tree, sorted,
   but hidden files and folders and anything under `exclude`, the output folder).
 
@@ -57,7 +59,7 @@ def collect_inputs(inputs, exclude=None):
   return out, unmatched
 
 
-def output_stems(paths):
+def output_stems(paths: list[pathlib.Path]) -> dict[pathlib.Path, pathlib.Path]:
   """{input path: its outputs' stem relative to the output folder}: the inputs' tree below their
   common folder, so `a/x.png` and `b/x.png` write `a/x_*` and `b/x_*`; inputs that would still
   share a stem (`x.png`, `x.jpg`) keep their suffix in it (`x_png`, `x_jpg`)."""
@@ -73,7 +75,7 @@ def output_stems(paths):
   }
 
 
-def fit_to_erp(image, allow_resize):
+def fit_to_erp(image: np.ndarray, allow_resize: bool) -> np.ndarray:
   """Returns a 2:1 image; non-2:1 inputs raise unless `allow_resize` (then they are padded
   with black rows/columns to 2:1, which keeps the pixels' angles where they were)."""
   h, w = image.shape[:2]
@@ -118,7 +120,9 @@ class Options:
       raise ValueError(f"ply_max_depth: need > 0 metres, got {self.ply_max_depth}")
 
 
-def outputs_for(stem, out_dir, formats):
+def outputs_for(
+  stem: pathlib.Path, out_dir: pathlib.Path, formats: tuple[str, ...]
+) -> dict[str, pathlib.Path]:
   """{format: output path} for an input whose outputs' stem is `stem` (a relative path)."""
   stem = pathlib.Path(stem)
   names = {
@@ -133,7 +137,9 @@ def outputs_for(stem, out_dir, formats):
   return {f: out_dir / stem.parent / f"{stem.name}{names[f]}" for f in formats}
 
 
-def write_prediction(stem, image, result, out_dir, opts):
+def write_prediction(
+  stem: pathlib.Path, image: np.ndarray, result: dict, out_dir: pathlib.Path, opts: "Options"
+) -> list[pathlib.Path]:
   """Writes the selected formats for one image; returns the paths written."""
   depth = result["depth"]
   written = []
@@ -184,7 +190,9 @@ def write_prediction(stem, image, result, out_dir, opts):
   return written
 
 
-def predict_files(predictor, inputs, out_dir, opts, *, progress=True):
+def predict_files(
+  predictor, inputs: list, out_dir: str | pathlib.Path, opts: Options, *, progress: bool = True
+) -> dict:
   """Predicts every input (see `collect_inputs`), writing `opts.formats` into `out_dir`, the
   inputs' folder tree mirrored there (`output_stems`); every file is written whole or not at all.
 

@@ -5,7 +5,14 @@ import numpy as np
 from panojax import io
 
 
-def colorize_depth(depth, *, vmin=None, vmax=None, cmap="turbo", mask=None):
+def colorize_depth(
+  depth: np.ndarray,
+  *,
+  vmin: float | None = None,
+  vmax: float | None = None,
+  cmap: str = "turbo",
+  mask: np.ndarray | None = None,
+) -> np.ndarray:
   """Depth [H, W] metres -> RGB uint8 [H, W, 3]; near is warm for turbo. Invalid = black."""
   d = np.asarray(depth, np.float32)
   valid = np.isfinite(d) & (d > 0) if mask is None else np.asarray(mask, bool)
@@ -20,7 +27,9 @@ def colorize_depth(depth, *, vmin=None, vmax=None, cmap="turbo", mask=None):
   return rgb
 
 
-def colorize_error(error, *, vmax=None, mask=None):
+def colorize_error(
+  error: np.ndarray, *, vmax: float | None = None, mask: np.ndarray | None = None
+) -> np.ndarray:
   """Absolute error [H, W] -> RGB uint8 (inferno, bright = large); masked-out pixels black."""
   e = np.abs(np.asarray(error, np.float32))
   valid = np.isfinite(e) if mask is None else np.asarray(mask, bool)
@@ -33,14 +42,16 @@ def colorize_error(error, *, vmax=None, mask=None):
   return rgb
 
 
-def to_u8(rgb):
+def to_u8(rgb: np.ndarray) -> np.ndarray:
   rgb = np.asarray(rgb)
   if rgb.dtype == np.uint8:
     return rgb.copy()
   return np.clip(np.round(np.nan_to_num(rgb) * 255), 0, 255).astype(np.uint8)
 
 
-def colour_bar(height, width, vmin, vmax, cmap="turbo"):
+def colour_bar(
+  height: int, width: int, vmin: float, vmax: float, cmap: str = "turbo"
+) -> np.ndarray:
   """A vertical colour bar [height, width, 3] labelled with its range in metres."""
   ramp = np.linspace(255, 0, height, dtype=np.float32)[:, None].repeat(width // 2, 1)
   bar = np.zeros((height, width, 3), np.uint8)
@@ -50,7 +61,9 @@ def colour_bar(height, width, vmin, vmax, cmap="turbo"):
   return bar
 
 
-def panel(tiles, *, columns=None, label=True):
+def panel(
+  tiles: list[tuple[str, np.ndarray]], *, columns: int | None = None, label: bool = True
+) -> np.ndarray:
   """Labelled grid of (title, RGB image) tiles, all resized to the first tile's size."""
   if not tiles:
     raise ValueError("tiles: need at least one (title, image)")
@@ -72,7 +85,9 @@ def panel(tiles, *, columns=None, label=True):
   return np.concatenate(rows, axis=0)
 
 
-def training_panel(inputs, outputs, *, d_max=8.0, index=0):
+def training_panel(
+  inputs: dict, outputs: dict, *, d_max: float = 8.0, index: int = 0
+) -> np.ndarray:
   """Input, GT, coarse, final, |error| and synthesised views of one example (RGB uint8)."""
   gt = np.asarray(inputs["depth"][index])
   mask = gt > 0

@@ -25,7 +25,7 @@ class Matterport3D(readers.FileDataset):
     )
     self.validate()
 
-  def load(self, entry):
+  def load(self, entry: tuple) -> dict:
     rgb = io.read_image(entry[0])
     depth = io.read_depth_png(entry[1], scale=DEPTH_SCALE)
     return readers.finish(rgb, depth, self.height, self.max_depth)

@@ -20,6 +20,7 @@ import dataclasses
 import signal
 
 import grain
+import ml_collections
 import numpy as np
 
 
@@ -68,7 +69,7 @@ class Augment:
     return ex
 
 
-def to_wire(ex):
+def to_wire(ex: dict) -> dict:
   """`ex` with rgb and views as uint8, `round(255 * x)`: exact for images decoded from 8-bit
   files, and within 1/510 after colour jitter. ValueError for a non-finite image (uint8 has no
   NaN: it would have become a black pixel)."""
@@ -85,7 +86,7 @@ def to_wire(ex):
   return ex
 
 
-def augment_from_config(cfg):
+def augment_from_config(cfg: ml_collections.ConfigDict) -> "Augment | None":
   """The `Augment` of config.data.augment (configs/base.py), or None where it is disabled."""
   if not cfg.enabled:
     return None
@@ -99,7 +100,15 @@ def augment_from_config(cfg):
   )
 
 
-def train_dataset(source, *, batch_size, seed, augment=None, shard_index=0, shard_count=1):
+def train_dataset(
+  source,
+  *,
+  batch_size: int,
+  seed: int,
+  augment: "Augment | None" = None,
+  shard_index: int = 0,
+  shard_count: int = 1,
+) -> grain.MapDataset:
   """Infinite, shuffled, augmented, batched MapDataset of this host's shard of `source`, its
   images uint8 (`to_wire`)."""
   if batch_size < 1:
@@ -115,7 +124,14 @@ def train_dataset(source, *, batch_size, seed, augment=None, shard_index=0, shar
   return ds.map(to_wire).batch(batch_size, drop_remainder=True)
 
 
-def eval_dataset(source, *, batch_size, max_images=None, shard_index=0, shard_count=1):
+def eval_dataset(
+  source,
+  *,
+  batch_size: int,
+  max_images: int | None = None,
+  shard_index: int = 0,
+  shard_count: int = 1,
+) -> grain.MapDataset:
   """One ordered pass over the first `max_images` (default all); the last batch may be
   smaller."""
   if batch_size < 1:
@@ -163,14 +179,14 @@ class _Iterator:
         "smaller batch need less memory"
       ) from None
 
-  def get_state(self):
+  def get_state(self) -> dict:
     return self._it.get_state()
 
-  def set_state(self, state):
+  def set_state(self, state: dict) -> None:
     self._it.set_state(state)
 
 
-def to_iterator(ds, *, num_workers=0, prefetch=2):
+def to_iterator(ds: grain.MapDataset, *, num_workers: int = 0, prefetch: int = 2) -> "_Iterator":
   """An iterator with get_state()/set_state(); worker processes when num_workers > 0.
 
   Each process decodes `prefetch` batches ahead, in as many threads, so the next batch loads

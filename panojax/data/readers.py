@@ -26,6 +26,7 @@ import logging
 import os
 import pathlib
 import zipfile
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 
@@ -45,7 +46,9 @@ def _first(items, n=5):
 _log = logging.getLogger("panojax.data")
 
 
-def read_split_list(path, root):
+def read_split_list(
+  path: str | pathlib.Path, root: str | pathlib.Path
+) -> list[tuple[str, list[str]]]:
   """[(where, paths)]: each row's whitespace-separated paths (relative to root, or absolute) and
   where it is ("list.txt:N"); '#' comments."""
   path = pathlib.Path(path)
@@ -75,7 +78,9 @@ def read_split_list(path, root):
   return rows
 
 
-def resize_example(rgb, depth, height):
+def resize_example(
+  rgb: np.ndarray, depth: np.ndarray, height: int
+) -> tuple[np.ndarray, np.ndarray]:
   """Resizes to (height, 2 height): area/linear for RGB, nearest for depth (never mixes the
   invalid value into valid pixels)."""
   if rgb.shape[0] == height:
@@ -106,7 +111,7 @@ class FileDataset:
     self.entries = []
     self.entry_files = []
 
-  def add_entries(self, rows, what):
+  def add_entries(self, rows: list[tuple], what: str) -> None:
     """Sets `entries` from rows (entry, where, files): with on_error="raise" every file must
     exist (DataError naming the first few and their split-list lines); with "skip" the entries
     that lack one are dropped, logged and counted in `missing`."""
@@ -133,7 +138,7 @@ class FileDataset:
         _first(named),
       )
 
-  def validate(self):
+  def validate(self) -> None:
     """Checks the first example decodes to an ERP image (with on_error="skip", the first that
     does); called by subclasses' __init__."""
     if not self.entries:
@@ -148,7 +153,7 @@ class FileDataset:
   def __len__(self):
     return len(self.entries)
 
-  def problems(self, indices=None):
+  def problems(self, indices: Iterable[int] | None = None) -> Iterator[DataError]:
     """Yields the DataError of each example (of `indices`, default all) that fails to load:
     each is read in turn, as training would, but none is skipped."""
     for index in range(len(self)) if indices is None else indices:
@@ -229,7 +234,7 @@ class FileDataset:
     raise DataError(f"{self.name}: every example failed to load")
 
 
-def finish(rgb, depth, height, max_depth=None):
+def finish(rgb: np.ndarray, depth: np.ndarray, height: int, max_depth: float | None = None) -> dict:
   """Checks, resizes, cleans (non-finite -> 0, beyond max_depth -> 0) and masks one example.
   ValueError for a depth map of another size than the image, negative depth (a corrupt file:
   no dataset stores it) or no valid depth at all."""

@@ -2,12 +2,13 @@
 
 import pathlib
 
+import ml_collections
 import numpy as np
 
 from panojax.data import synthetic
 
 
-def check_split(split):
+def check_split(split: str) -> None:
   if split not in ("train", "val", "test"):
     raise ValueError(f"split: expected train, val or test, got {split!r}")
 
@@ -38,7 +39,7 @@ class DibrViews:
     return ex
 
 
-def synthetic_split(cfg, split):
+def synthetic_split(cfg: ml_collections.ConfigDict, split: str):
   """Train / val / test index ranges that never overlap: [0, n_train), then val, then test."""
   check_split(split)
   n = {"train": cfg.num_train, "val": cfg.num_val, "test": cfg.num_test}
@@ -71,7 +72,7 @@ def _require(cfg, key):
     )
 
 
-def describe_validation(cfg):
+def describe_validation(cfg: ml_collections.ConfigDict) -> str:
   """What the "val" split of `cfg` is: the split that evaluations during training, and so the
   "best" checkpoint, are chosen on (never the test split)."""
   if cfg.name == "synthetic":
@@ -90,7 +91,7 @@ def describe_validation(cfg):
   return f"the list {cfg.val_list}"
 
 
-def make_source(cfg, split):
+def make_source(cfg: ml_collections.ConfigDict, split: str):
   """The random-access source for `split` of `cfg.name` (synthetic | 3d60 | stanford2d3d |
   matterport3d)."""
   name = cfg.name

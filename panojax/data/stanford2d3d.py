@@ -84,7 +84,7 @@ class Stanford2D3D(readers.FileDataset):
     )
     self.validate()
 
-  def load(self, entry):
+  def load(self, entry: tuple) -> dict:
     rgb_path, depth_path = entry
     rgb = io.read_image(rgb_path)
     depth = io.read_depth_png(depth_path, scale=DEPTH_SCALE, invalid=INVALID)

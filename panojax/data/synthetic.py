@@ -35,7 +35,7 @@ class Scene:
   noise: np.ndarray  # [_TILE, _TILE] value-noise lattice
 
   @property
-  def num_surfaces(self):
+  def num_surfaces(self) -> int:
     return len(self.colours)
 
 
@@ -43,7 +43,7 @@ def _add_box(boxes, centre, half, yaw=0.0):
   boxes.append(np.array([*centre, *half, yaw], np.float64))
 
 
-def make_scene(seed, index, *, doorway_probability=0.5):
+def make_scene(seed: int, index: int, *, doorway_probability: float = 0.5) -> "Scene":
   """The scene of (seed, index): a random room, furniture and lights."""
   rng = np.random.default_rng([int(seed), int(index)])
   size = np.array([rng.uniform(3.0, 7.0), rng.uniform(2.4, 3.2), rng.uniform(3.0, 7.0)])
@@ -144,7 +144,7 @@ def make_scene(seed, index, *, doorway_probability=0.5):
   return Scene(lo, hi, camera, boxes, cylinders, spheres, colours, tex, lights, noise)
 
 
-def erp_rays_np(height, width):
+def erp_rays_np(height: int, width: int) -> np.ndarray:
   """Unit rays [H, W, 3] (float64) of the pixel centres, the conventions of `geometry`."""
   lat = np.pi / 2 - np.pi * (np.arange(height) + 0.5) / height
   lon = 2 * np.pi * (np.arange(width) + 0.5) / width - np.pi
@@ -325,7 +325,9 @@ def _shade(scene, points, normals):
   return light
 
 
-def render_scene(scene, height, width, translation=(0.0, 0.0, 0.0)):
+def render_scene(
+  scene: "Scene", height: int, width: int, translation=(0.0, 0.0, 0.0)
+) -> tuple[np.ndarray, np.ndarray]:
   """Ray casts the scene from `scene.camera + translation`.
 
   Returns:

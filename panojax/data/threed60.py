@@ -24,7 +24,7 @@ _NAME = re.compile(
 )
 
 
-def parse(path, where=""):
+def parse(path: str, where: str = "") -> tuple[str, str, float]:
   """(prefix, view, angle) of a 3D60 file name, or DataError (naming `where` it was read)."""
   m = _NAME.match(str(path))
   if not m:
@@ -35,7 +35,7 @@ def parse(path, where=""):
   return m["prefix"], m["view"], float(m["angle"])
 
 
-def file_of(prefix, kind, view):
+def file_of(prefix: str, kind: str, view: str) -> str:
   return f"{prefix}_{kind}_0_{view}_0.0.{'png' if kind == 'color' else 'exr'}"
 
 
@@ -83,7 +83,7 @@ class ThreeD60(readers.FileDataset):
       ex = {key: np.roll(v, k, axis=1) for key, v in ex.items()}
     return ex
 
-  def load(self, entry):
+  def load(self, entry: tuple) -> dict:
     prefix, angle = entry
     ex = self._read(prefix, "Left_Down", angle)
     if self.views:

@@ -8,6 +8,7 @@ Metrics are per image, averaged over images (`metrics.Accumulator`), under both 
 import functools
 import itertools
 import pathlib
+from collections.abc import Iterator
 
 import jax
 import numpy as np
@@ -19,12 +20,12 @@ from panojax.training import step as step_lib
 MODEL_INPUTS = ("rgb", "depth", "mask", "views")
 
 
-def model_inputs(batch):
+def model_inputs(batch: dict) -> dict:
   """The arrays of a loader batch that the steps take (the loader adds others, e.g. names)."""
   return {k: v for k, v in batch.items() if k in MODEL_INPUTS}
 
 
-def pad_batch(batch, size):
+def pad_batch(batch: dict, size: int) -> tuple[dict, int]:
   """Pads every array of a (last, short) batch to `size` along axis 0; returns (batch, n)."""
   n = len(next(iter(batch.values())))
   if n == size:
@@ -33,7 +34,9 @@ def pad_batch(batch, size):
   return {k: pad(np.asarray(v)) for k, v in batch.items()}, n
 
 
-def eval_batches(eval_step, variables, source_ds, mesh, batch_size, *, max_batches=None):
+def eval_batches(
+  eval_step, variables, source_ds, mesh, batch_size: int, *, max_batches: int | None = None
+) -> Iterator[tuple]:
   """Runs `eval_step` over `source_ds`; yields (inputs, outputs, per_image) of each batch:
   the loader's arrays, a function giving the model's outputs, and the per-image metrics, as
   numpy, this process's rows (a short last batch is padded for the step and cut back after
@@ -51,8 +54,15 @@ def eval_batches(eval_step, variables, source_ds, mesh, batch_size, *, max_batch
 
 
 def evaluate(
-  eval_step, variables, source_ds, mesh, batch_size, *, max_batches=None, keep_first=False
-):
+  eval_step,
+  variables,
+  source_ds,
+  mesh,
+  batch_size: int,
+  *,
+  max_batches: int | None = None,
+  keep_first: bool = False,
+) -> tuple[dict, tuple | None]:
   """One pass of `eval_batches`; returns (averaged metrics, (outputs, inputs) of the first
   batch, or None)."""
   acc = metrics.Accumulator()
@@ -66,7 +76,7 @@ def evaluate(
   return acc.result(), first
 
 
-def summary_line(res):
+def summary_line(res: dict) -> str:
   """One line of an evaluation's results (`evaluate`'s dict with "step"): both protocols."""
   v = lambda k: res.get(k, float("nan"))
   line = (
@@ -79,13 +89,13 @@ def summary_line(res):
   return line
 
 
-def constant_prediction(train_source, num=64):
+def constant_prediction(train_source, num: int = 64) -> float:
   """The constant-depth baseline: the mean valid GT depth of the first `num` train images."""
   vals = [train_source[i]["depth"] for i in range(min(num, len(train_source)))]
   return float(np.mean([d[d > 0].mean() for d in vals]))
 
 
-def constant_metrics(source, value, ev, max_images=None):
+def constant_metrics(source, value: float, ev, max_images: int | None = None) -> dict:
   acc = metrics.Accumulator()
   n = len(source) if max_images is None else min(max_images, len(source))
   for i in range(n):
@@ -107,19 +117,19 @@ def _lat_weighted_metrics(pred, gt, mask, *, d_min, d_max, protocol):
 
 
 def evaluate_workdir(
-  workdir,
+  workdir: str | pathlib.Path,
   *,
-  split="val",
-  step=None,
-  data_overrides=None,
-  batch_size=None,
-  max_images=None,
-  save_predictions=False,
-  lat_weighted=False,
-  baseline=None,
-  out=None,
-  overwrite=False,
-):
+  split: str = "val",
+  step: int | str | None = None,
+  data_overrides: dict | None = None,
+  batch_size: int | None = None,
+  max_images: int | None = None,
+  save_predictions: bool = False,
+  lat_weighted: bool = False,
+  baseline: str | None = None,
+  out: str | pathlib.Path | None = None,
+  overwrite: bool = False,
+) -> dict:
   """Evaluates a checkpoint of `workdir` on `split` under both protocols (`panojax-evaluate`).
 
   step: None (latest), "best" or a step number. data_overrides: keys of the run's config.data

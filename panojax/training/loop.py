@@ -20,8 +20,10 @@ import math
 import os
 import pathlib
 import time
+from collections.abc import Callable
 
 import jax
+import ml_collections
 from flax import nnx
 
 from panojax import checkpoint, io, parallel, viz
@@ -87,7 +89,13 @@ def _initial_state(config, ckpt, it, resume):
 
 
 def train(
-  config, workdir, *, resume=None, max_steps=None, progress=True, callback=None
+  config: ml_collections.ConfigDict,
+  workdir: str | pathlib.Path,
+  *,
+  resume: bool | None = None,
+  max_steps: int | None = None,
+  progress: bool = True,
+  callback: Callable[[str, int], None] | None = None,
 ) -> RunResult:
   """Trains `config` in `workdir` (created); resumes from its latest checkpoint by default.
 

@@ -22,6 +22,7 @@ import os
 import signal
 import sys
 import threading
+from collections.abc import Callable
 
 import jax
 from jax.experimental import multihost_utils
@@ -103,7 +104,7 @@ class StopSignals:
     self._previous.clear()
     return False
 
-  def requested(self, step):
+  def requested(self, step: int) -> bool:
     """Whether the run should stop after `step` (every process gets the same answer)."""
     if _distributed():
       if multihost_utils.reached_preemption_sync_point(step):
@@ -113,7 +114,7 @@ class StopSignals:
     return self.signum is not None
 
 
-def wait_with_timeout(wait, timeout):
+def wait_with_timeout(wait: Callable[[], None], timeout: float | None) -> bool:
   """Calls `wait()`; returns whether it finished within `timeout` seconds (None: no limit).
   Past the limit the wait is abandoned (it goes on in a daemon thread until the exit)."""
   if timeout is None:

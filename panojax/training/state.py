@@ -4,25 +4,28 @@ Entry 0 of the state is the model's variables, entry 1 the optimizer's; the chec
 them as two items, so the model restores alone.
 """
 
+import pathlib
+
 import jax
 import jax.numpy as jnp
+import ml_collections
 import optax
 from flax import nnx
 
 from panojax.models import panodepth
 
 
-def param_group(module_key):
+def param_group(module_key) -> str:
   """The optimizer group of a parameter under the model's submodule `module_key`: 'coarse'
   for the first-stage network, 'stereo' for everything else."""
   return "coarse" if getattr(module_key, "key", None) == "coarse" else "stereo"
 
 
-def param_labels(params):
+def param_labels(params: nnx.State):
   return jax.tree_util.tree_map_with_path(lambda path, _: param_group(path[0]), params)
 
 
-def in_group(path, group):
+def in_group(path: tuple, group: str) -> bool:
   """Whether a state leaf's path lies in optimizer parameter group `group` (the optax
   partition's `inner_states[group]`)."""
   keys = [getattr(k, "key", None) for k in path]
@@ -46,7 +49,9 @@ def make_optimizer(optim) -> optax.GradientTransformation:
   return tx
 
 
-def learning_rates(optim, step, coarse_steps=0):
+def learning_rates(
+  optim: ml_collections.ConfigDict, step: int, coarse_steps: int = 0
+) -> dict[str, float]:
   """{"coarse": lr, "stereo": lr} of the update at step `step` (0-based): each group's schedule
   counts its own updates, and the stereo group is not updated in the first `coarse_steps`."""
   stereo_updates = max(step - coarse_steps, 0)
@@ -56,18 +61,18 @@ def learning_rates(optim, step, coarse_steps=0):
   }
 
 
-def create_state(config):
+def create_state(config: ml_collections.ConfigDict) -> tuple[nnx.GraphDef, nnx.State]:
   """(graphdef, state) of the model and its optimizer."""
   model = panodepth.PanoDepth.from_config(config.model, rngs=nnx.Rngs(config.seed))
   optimizer = nnx.Optimizer(model, make_optimizer(config.optim), wrt=nnx.Param)
   return nnx.split((model, optimizer))
 
 
-def abstract_state(config):
+def abstract_state(config: ml_collections.ConfigDict) -> nnx.State:
   return nnx.eval_shape(lambda: create_state(config)[1])
 
 
-def abstract_batch(config, sharding=None):
+def abstract_batch(config: ml_collections.ConfigDict, sharding=None) -> dict:
   """The train step's batch as ShapeDtypeStructs (config.train.batch_size at data.height), for
   lowering it without data: rgb (uint8, as the pipeline gives it), depth and mask."""
   b, h = config.train.batch_size, config.data.height
@@ -77,7 +82,7 @@ def abstract_batch(config, sharding=None):
   return {"rgb": spec(3, dtype=jnp.uint8), "depth": spec(), "mask": spec(dtype=jnp.bool_)}
 
 
-def warm_start(state, source):
+def warm_start(state: nnx.State, source: nnx.State) -> tuple[nnx.State, int, int]:
   """`state` with the model's variables (parameters, BatchNorm statistics) that `source`, another
   run's train state, has at the same path and shape copied from it, and the optimizer state of
   each parameter group whose parameters were copied: e.g. a two-stage model starting from a
@@ -111,7 +116,9 @@ def warm_start(state, source):
   return jax.tree_util.tree_unflatten(treedef, leaves), copied, len(leaves)
 
 
-def load_state(path, step=None):
+def load_state(
+  path: str | pathlib.Path, step: int | str | None = None
+) -> tuple[ml_collections.ConfigDict, nnx.GraphDef, nnx.State, int]:
   """(config, graphdef, state, step): a workdir's whole train state at a checkpoint (`step` as
   `checkpoint.Checkpoints.choose` takes it). A predictor needs the model only:
   `inference.load_model`."""

@@ -7,9 +7,11 @@ training, or what `inference.load_model` restores.
 """
 
 import json
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 import optax
 from flax import nnx
@@ -19,7 +21,7 @@ from panojax.models import layers
 from panojax.training.state import in_group
 
 
-def loss_kwargs(config):
+def loss_kwargs(config: ml_collections.ConfigDict) -> dict:
   lc = config.loss
   return dict(
     coarse_weight=lc.coarse_weight,
@@ -33,7 +35,9 @@ def _finite(tree):
   return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
 
 
-def make_train_step(graphdef, config, *, coarse_only=False):
+def make_train_step(
+  graphdef: nnx.GraphDef, config: ml_collections.ConfigDict, *, coarse_only: bool = False
+) -> Callable:
   """The pure step `(state, batch) -> (state, metrics)`, jitted with the state donated.
 
   With `coarse_only` (the paper's first stage) the stereo group's optimizer state stays as it
@@ -87,7 +91,7 @@ def make_train_step(graphdef, config, *, coarse_only=False):
   )
 
 
-def make_eval_step(model_graphdef, config):
+def make_eval_step(model_graphdef: nnx.GraphDef, config: ml_collections.ConfigDict) -> Callable:
   """`(variables, batch) -> (outputs, per-image metrics)`, the model in inference mode.
 
   `model_graphdef` is the model's alone (`nnx.split(model)`), `variables` its state."""
@@ -137,7 +141,7 @@ def _cached(kind, fields, make):
   return _CACHE[key]
 
 
-def train_steps(graphdef, config):
+def train_steps(graphdef: nnx.GraphDef, config: ml_collections.ConfigDict) -> dict[bool, Callable]:
   """{coarse_only: train_step} for `config` (`graphdef` from its `create_state`), shared by
   every call in this process with the same model, optimizer and loss."""
   fields = {
@@ -152,7 +156,7 @@ def train_steps(graphdef, config):
   )
 
 
-def eval_step(model_graphdef, config):
+def eval_step(model_graphdef: nnx.GraphDef, config: ml_collections.ConfigDict) -> Callable:
   """`make_eval_step`, shared by every call in this process with the same model and
   evaluation depth range."""
   fields = {"model": config.model.to_dict(), "range": [config.eval.d_min, config.eval.d_max]}

@@ -10,15 +10,17 @@ the loop's settings checked before anything is written, metrics.jsonl and summar
 
 import json
 import pathlib
+from typing import TextIO
 
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 
 from panojax import checkpoint, metrics
 from panojax.data import sources
 
 
-def jsonable(d):
+def jsonable(d: dict) -> dict:
   return {
     k: (
       float(v)
@@ -29,7 +31,7 @@ def jsonable(d):
   }
 
 
-def check_loop_config(config):
+def check_loop_config(config: ml_collections.ConfigDict) -> None:
   """Raises ValueError naming the first bad field of the loop's settings (config.train,
   config.eval).
 
@@ -62,7 +64,7 @@ def check_loop_config(config):
     raise ValueError(f"eval.d_min, eval.d_max: need 0 <= d_min < d_max, got {ev.d_min}, {ev.d_max}")
 
 
-def check_config(config):
+def check_config(config: ml_collections.ConfigDict) -> None:
   """Raises ValueError naming the first bad field of `config`, before a run writes anything:
   the loop's settings (`check_loop_config`), the model (built abstractly, so every
   constructor's check runs) and the input size the network can take."""
@@ -95,7 +97,7 @@ def check_config(config):
     )
 
 
-def flat_keys(d, prefix=""):
+def flat_keys(d: dict, prefix: str = "") -> dict:
   """{"a.b": value} of a nested dict."""
   out = {}
   for k, v in d.items():
@@ -106,7 +108,7 @@ def flat_keys(d, prefix=""):
   return out
 
 
-def resume_changes(saved, config):
+def resume_changes(saved: dict, config: ml_collections.ConfigDict) -> list[tuple]:
   """[(key, saved value, new value)] where `config` differs from a run's saved config.json dict.
 
   Raises ValueError if config.model differs: the checkpoints hold that model's parameters, and
@@ -127,7 +129,9 @@ def resume_changes(saved, config):
   return changed
 
 
-def claim(workdir, config, resume, *, write):
+def claim(
+  workdir: pathlib.Path, config: ml_collections.ConfigDict, resume: bool | None, *, write: bool
+) -> bool:
   """Whether the run resumes; writes `config` as the workdir's config.json where `write` (the
   run's files are process 0's; checkpoints are orbax's). Raises ValueError before anything is
   written where the workdir's files would no longer match its checkpoints (`train`'s resume)."""
@@ -164,7 +168,7 @@ def claim(workdir, config, resume, *, write):
   return resume
 
 
-def open_log(path, start):
+def open_log(path: pathlib.Path, start: int) -> TextIO:
   """metrics.jsonl for appending, holding only the records up to step `start` (all of them at a
   fresh start are dropped): an interrupted run logged steps after its last checkpoint, which the
   resumed run logs again."""
@@ -182,7 +186,13 @@ def open_log(path, start):
   return log
 
 
-def write_summary(workdir, config, final_eval, history, skipped):
+def write_summary(
+  workdir: pathlib.Path,
+  config: ml_collections.ConfigDict,
+  final_eval: dict,
+  history: list,
+  skipped: int,
+) -> None:
   lines = [
     f"# Run summary: {workdir}",
     "",

@@ -44,12 +44,12 @@ class TensorBoardWriter(Writer):
       ) from None
     self._files, self._summary, self._proto = FileWriter(str(logdir)), summary, Summary
 
-  def scalars(self, step, values):
+  def scalars(self, step: int, values: Mapping[str, float]) -> None:
     for name, value in values.items():
       self._files.add_summary(self._summary.scalar(name, float(value)), int(step))
     self._files.flush()
 
-  def image(self, step, name, image):
+  def image(self, step: int, name: str, image: np.ndarray) -> None:
     import cv2
 
     image = np.asarray(image)
@@ -65,11 +65,11 @@ class TensorBoardWriter(Writer):
     )
     self._files.flush()
 
-  def hparams(self, config):
+  def hparams(self, config: Mapping) -> None:
     text = "\n".join(f"    {k} = {v!r}" for k, v in sorted(flat_keys(config).items()))
     self._files.add_summary(self._summary.text("config", text), 0)
 
-  def close(self):
+  def close(self) -> None:
     self._files.close()
 
 
