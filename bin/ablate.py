@@ -24,12 +24,12 @@ cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (does nothing
 
 
 def main():
-  from experiments import ablations
+  from experiments import ablations, suites
 
   p = argparse.ArgumentParser(
     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
   )
-  p.add_argument("--suite", action="append", choices=[*ablations.SUITES, "all"])
+  p.add_argument("--suite", action="append", choices=[*suites.SUITES, "all"])
   p.add_argument("--workdir", default="runs/ablations", help="the rows' training runs")
   p.add_argument(
     "--results",
@@ -47,7 +47,7 @@ def main():
   )
   args = p.parse_args()
   if args.list or not args.suite:
-    for name, suite in ablations.SUITES.items():
+    for name, suite in suites.SUITES.items():
       print(f"{name}: {suite['title']}\n  rows: {', '.join(suite['rows'])}")
     return 0 if args.list else 2
 
@@ -62,14 +62,14 @@ def main():
       f"--skip: unknown rows {sorted(skip - set(ablations.ROWS))}; rows: "
       + ", ".join(ablations.ROWS)
     )
-  names = list(ablations.SUITES) if "all" in args.suite else args.suite
+  names = list(suites.SUITES) if "all" in args.suite else args.suite
   left = args.max_runs
   for name in names:
     t0 = time.perf_counter()
     left_before = left
     n = runner.run_suite(
       name,
-      ablations.SUITES[name],
+      suites.SUITES[name],
       ablations.row_config,
       args.workdir,
       args.results,
@@ -84,7 +84,7 @@ def main():
   from experiments import report
 
   path = report.write_report(
-    args.results, ablations.SUITES, ablations.ROWS, out=pathlib.Path(args.results).parent
+    args.results, suites.SUITES, ablations.ROWS, out=pathlib.Path(args.results).parent
   )
   print(f"wrote {path}")
   return 0

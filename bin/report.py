@@ -28,7 +28,7 @@ def main():
     help="folder for REPORT.md and figures (default: the results folder's parent)",
   )
   args = p.parse_args()
-  from experiments import ablations, report
+  from experiments import ablations, report, suites
 
   if not pathlib.Path(args.results).is_dir():
     print(
@@ -36,7 +36,7 @@ def main():
       file=sys.stderr,
     )
     return 1
-  path = report.write_report(args.results, ablations.SUITES, ablations.ROWS, out=args.out)
+  path = report.write_report(args.results, suites.SUITES, ablations.ROWS, out=args.out)
   print(f"wrote {path}")
   return 0
 

@@ -214,33 +214,7 @@ def machines(results):
   ]
 
 
-INTRO = """# panojax ablations: the paper's claims at CPU scale
-
-Every row is trained on the embedded synthetic scenes at 64x128 (`experiments/ablations.py`)
-and evaluated on the same 64 held-out test scenes, once per seed; a seed sets the
-initialisation and the data order. Tables give the mean ± the standard deviation over seeds.
-A claim "A beats B" is judged on the paired per-seed difference Δ of test Abs Rel (metric
-protocol): its 95% t-interval over seeds (the verdict's basis; `experiments/stats.py` says why),
-a two-level bootstrap over seeds and test images as a check, and the p-value Holm-adjusted over
-every distinct claim the suites make (run or not, so that a verdict stands as results arrive).
-**holds**: adjusted p < 0.05 in the paper's direction; **fails**: the other way;
-**inconclusive**: neither (an unadjusted interval may then exclude 0). The paper's numbers
-stand beside ours for orientation only: they come from other data (3D60, Stanford2D3D) at
-256x512, with full-width networks and far longer training, so only orderings compare.
-
-Protocols: *metric* compares depth as predicted; *median per image* scales each prediction by
-median(gt) / median(pred) over its valid pixels; *median per pair* is the paper's code's
-evaluation (`evaluate_fullpipeline.py`: batches of 2 scaled jointly, errors averaged over the
-pair's valid pixels), here over our depth range. RMSElog is the RMSE of natural logarithms.
-All protocols use valid ground truth in 0.1–10 m.
-
-Deviations from the paper: learning rates 1e-3 for both networks (paper 2e-4 CoordNet, 5e-4
-stereo), halved every half run (paper: a fixed epoch schedule); 160 stereo and 240 pipeline
-steps at batch 4 (paper: hundreds of epochs); networks narrowed for 2 CPU cores (widths 8,
-D1=24, D2=12 planes against 48/24); 64x128 synthetic scenes, not 256x512 real ones;
-augmentation: roll and flip for vertical rigs only (a roll would rotate a horizontal baseline
-that the model holds fixed), so rigs with other baselines train without it.
-"""
+INTRO = (pathlib.Path(__file__).parent / "report_intro.md").read_text()  # the preface
 
 
 def write_report(results, suites, rows, *, out=None, command="python bin/report.py"):

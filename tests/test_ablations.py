@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from experiments import ablations, runner, stats
+from experiments import ablations, runner, stats, suites
 from panojax.configs import models
 from panojax.data import sources
 from panojax.models import panodepth
@@ -49,7 +49,7 @@ def test_every_row_builds(row):
 
 
 def test_rows_of_a_table_share_budget_data_and_seed():
-  for name, suite in ablations.SUITES.items():
+  for name, suite in suites.SUITES.items():
     cs = [ablations.row_config(r) for r in suite["rows"]]
     starts = {c.get("ablation_from") for c in cs} - {"", None}  # a long run's starting point
     cs = [c for r, c in zip(suite["rows"], cs, strict=True) if r not in starts]
@@ -165,7 +165,7 @@ def test_two_level_bootstrap_matches_a_numpy_reference():
 
 
 def test_runner_resumes_seed_major_and_never_reruns(tmp_path):
-  suite = ablations.SUITES["swl"]
+  suite = suites.SUITES["swl"]
   write_fake(tmp_path, "stereo_base", 0, 0.1)  # a result left by an earlier piece
   ran = []
 
