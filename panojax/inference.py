@@ -129,7 +129,7 @@ class Predictor:
     if self.height % 16:
       raise ValueError(f"resolution: need a height divisible by 16, got {self.height}")
     self.d_min, self.d_max = float(config.model.d_min), float(config.model.d_max)
-    if config.model.mode == "stereo":
+    if panodepth.MODES[config.model.mode].given_views:
       raise ValueError(
         "load_predictor: a stereo-only checkpoint needs real extra views; "
         "monocular prediction needs a two_stage, coarse or refine model"

@@ -31,11 +31,14 @@ def total_loss(
   level_weights=(1.0, 1.0, 1.0),
   intermediate_weights=(0.5, 0.7, 1.0),
   refine_weight=1.0,
+  refined=False,
 ):
   """omega1 L_coarse + omega2 sum_l lambda_l sum_k mu_k L_berHu(level l, hourglass k).
 
   The hourglass weights mu are applied to the last len(mu) intermediate outputs of a level
   (PSMNet's 0.5 / 0.7 / 1.0); a level with one hourglass uses the last weight only.
+  refined: whether outputs["depth"] is a refinement of outputs["coarse"] (a "refine" model
+  past its first stage), which then has a loss term of its own.
   Returns (loss, dict of the terms).
   """
   terms = {}
@@ -52,7 +55,7 @@ def total_loss(
       stereo = stereo + level_weights[l] * level
     terms["stereo"] = stereo
     loss = loss + stereo_weight * stereo
-  elif "coarse" in outputs and outputs["depth"] is not outputs["coarse"]:
+  elif refined:
     terms["refined"] = berhu(outputs["depth"], gt, valid)
     loss = loss + refine_weight * terms["refined"]
   return loss, terms

@@ -11,6 +11,7 @@ Modes, so that every one-stage/two-stage row of the paper is a switch:
 stereo net gets scalar baselines and any warp mode works, otherwise warp must be "exact".
 """
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 
 import jax
@@ -22,7 +23,25 @@ from panojax import dibr, ops
 from panojax.models import coordnet, layers
 from panojax.models.stereo import SphericalStereo
 
-MODES = ("two_stage", "coarse", "refine", "stereo")
+
+@dataclasses.dataclass(frozen=True)
+class Mode:
+  """What a mode has, for everything that depends on it (the model, the loss, the training
+  stages, the evaluation, the checks): `MODES[config.model.mode]`."""
+
+  coarse: bool  # a CoordNet, and a "coarse" output
+  stereo: bool  # the stereo network
+  refined: bool  # a final depth beyond the coarse one (the stereo's or the refinement's)
+  staged: bool  # trains the CoordNet alone first, for train.coarse_only_steps
+  given_views: bool  # the batch brings real extra views (else none, or synthesised ones)
+
+
+MODES = {
+  "two_stage": Mode(coarse=True, stereo=True, refined=True, staged=True, given_views=False),
+  "coarse": Mode(coarse=True, stereo=False, refined=False, staged=False, given_views=False),
+  "refine": Mode(coarse=True, stereo=False, refined=True, staged=True, given_views=False),
+  "stereo": Mode(coarse=False, stereo=True, refined=True, staged=False, given_views=True),
+}
 DTYPES = ("float32", "bfloat16")
 
 
@@ -82,29 +101,30 @@ class PanoDepth(nnx.Module):
     rngs: nnx.Rngs,
   ):
     if mode not in MODES:
-      raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+      raise ValueError(f"mode: expected one of {tuple(MODES)}, got {mode!r}")
     if dtype not in DTYPES:
       raise ValueError(f"dtype: expected one of {DTYPES}, got {dtype!r}")
     self.dtype = dtype
     self.remat = layers.check_remat(remat)
-    self.mode = mode
+    self.mode, self.has = mode, MODES[mode]
     self.kernels = ops.policy.check(kernels)
     self.d_min, self.d_max = float(d_min), float(d_max)
     self.tau, self.min_splat_weight = float(tau), float(min_splat_weight)
     self.translations = np.asarray(views, np.float32).reshape(-1, 3)
     self.baselines = view_baselines(self.translations)
-    if mode != "stereo":
+    has = self.has
+    if has.coarse:
       self.coarse = coordnet.CoordNet(**coarse, rngs=rngs)
-    if mode == "refine":
+    if has.refined and not has.stereo:
       self.refine = coordnet.CoordNet(**coarse, in_channels=4, rngs=rngs)
-    if mode in ("two_stage", "stereo"):
+    if has.stereo:
       warp = stereo.get("warp", "linear")
       if self.baselines.ndim == 2 and warp != "exact":
         raise ValueError(
           f"views: non-vertical views {self.translations.tolist()} need "
           f"stereo.warp='exact', got {warp!r}"
         )
-      if mode == "stereo" and stereo.get("level1") == "prior":
+      if not has.coarse and stereo.get("level1") == "prior":
         raise ValueError(
           "stereo.level1='prior' centres the stereo on the coarse depth; the "
           "stereo-only mode has none (use level1='sweep')"
@@ -134,13 +154,13 @@ class PanoDepth(nnx.Module):
     images = _unit_range(images, dtype)
     views = None if views is None else _unit_range(views, dtype)
     with ops.use(self.kernels), layers.rematerialise(self.remat):
-      if self.mode == "stereo":
+      if not self.has.coarse:
         return self._stereo(images, self._given_views(views))
       coarse = self._net(self.coarse, images)
       out = {"coarse": coarse, "depth": coarse}
-      if coarse_only or self.mode == "coarse":
+      if coarse_only or not self.has.refined:
         return out
-      if self.mode == "refine":
+      if not self.has.stereo:  # a refinement
         rel = coordnet.clamped_depth(coarse, self.d_min, self.d_max) / self.d_max
         return {
           **out,

@@ -28,6 +28,7 @@ from flax import nnx
 
 from panojax import checkpoint, io, parallel, viz
 from panojax.data import pipeline, sources
+from panojax.models import panodepth
 from panojax.training import evaluation, preemption, writers
 from panojax.training import state as state_lib
 from panojax.training import step as step_lib
@@ -50,7 +51,7 @@ class RunResult:
 def _train_data(config, proc, nproc):
   """(train iterator, validation source), checked before the run's first step."""
   src = sources.make_source(config.data, "train")
-  if config.model.mode == "stereo" and "views" not in src[0]:  # else: when traced
+  if panodepth.MODES[config.model.mode].given_views and "views" not in src[0]:
     raise ValueError(
       f"model.mode='stereo' takes real extra views, and data {config.data.name!r}"
       " gives none: data.with_views=True for synthetic scenes, "
@@ -134,7 +135,7 @@ def train(
   state = parallel.replicate(state, mesh)
   steps = step_lib.train_steps(graphdef, config)
   eval_step = step_lib.eval_step(nnx.graphdef(nnx.merge(graphdef, state)[0]), config)
-  coarse_steps = tc.coarse_only_steps if config.model.mode in ("two_stage", "refine") else 0
+  coarse_steps = tc.coarse_only_steps if panodepth.MODES[config.model.mode].staged else 0
   total = tc.num_steps if max_steps is None else min(tc.num_steps, max_steps)
   history, skipped, last_eval = [], 0, {}
   log = wd.open_log(workdir / "metrics.jsonl", start) if proc == 0 else open(os.devnull, "w")

@@ -17,7 +17,7 @@ import optax
 from flax import nnx
 
 from panojax import losses, metrics
-from panojax.models import layers
+from panojax.models import layers, panodepth
 from panojax.training.state import in_group
 
 
@@ -47,6 +47,8 @@ def make_train_step(
   up to ~30x too large.)"""
   d_min, d_max = config.model.d_min, config.model.d_max
   kwargs = loss_kwargs(config)
+  # A refinement's own loss term: past the first stage only (its depth is the coarse one there).
+  refined = panodepth.MODES[config.model.mode].refined and not coarse_only
 
   def train_step(state, batch):
     # The arrays before the update, to fall back on when the step is not finite (the merged
@@ -57,7 +59,7 @@ def make_train_step(
     def loss_fn(model):
       out = model(batch["rgb"], batch.get("views"), coarse_only=coarse_only)
       valid = metrics.valid_depth(batch["depth"], d_min, d_max, batch.get("mask"))
-      return losses.total_loss(out, batch["depth"], valid, **kwargs)
+      return losses.total_loss(out, batch["depth"], valid, refined=refined, **kwargs)
 
     (loss, terms), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
     grad_norm = optax.tree.norm(grads)
@@ -96,12 +98,13 @@ def make_eval_step(model_graphdef: nnx.GraphDef, config: ml_collections.ConfigDi
 
   `model_graphdef` is the model's alone (`nnx.split(model)`), `variables` its state."""
   ev = config.eval
+  has = panodepth.MODES[config.model.mode]
 
   def eval_step(variables, batch):
     model = nnx.view(nnx.merge(model_graphdef, variables), use_running_average=True)
     out = model(batch["rgb"], batch.get("views"))
     per_image = {}
-    keys = ["depth"] + (["coarse"] if "coarse" in out and out["coarse"] is not out["depth"] else [])
+    keys = ["depth"] + (["coarse"] if has.coarse and has.refined else [])
     for key in keys:
       for protocol in metrics.PROTOCOLS:
         m = metrics.batch_metrics(

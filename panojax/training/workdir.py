@@ -18,6 +18,7 @@ import numpy as np
 
 from panojax import checkpoint, metrics
 from panojax.data import sources
+from panojax.models import panodepth
 
 
 def jsonable(d: dict) -> dict:
@@ -76,10 +77,10 @@ def check_config(config: ml_collections.ConfigDict) -> None:
     inference.abstract_model(m)
   except (ValueError, TypeError) as e:
     raise ValueError(f"config.model: {e}") from None
-  stereo = m.mode in ("two_stage", "stereo")
-  if stereo and h % 16:
+  has = panodepth.MODES[m.mode]  # a known mode: abstract_model checked it
+  if has.stereo and h % 16:
     raise ValueError(f"data.height: the stereo network needs a multiple of 16, got {h}")
-  if m.mode != "stereo":
+  if has.coarse:
     if h % 4:
       raise ValueError(f"data.height: CoordNet needs a multiple of 4, got {h}")
     if max(m.coarse.aspp_dilations) > h // 2:  # wider than the 1/4-resolution map's width
@@ -89,7 +90,7 @@ def check_config(config: ml_collections.ConfigDict) -> None:
         f"wide; data.height {h} gives {h // 2} (use a larger height or smaller "
         "dilations)"
       )
-  if m.mode in ("two_stage", "refine") and 0 < tc.num_steps <= tc.coarse_only_steps:
+  if has.staged and 0 < tc.num_steps <= tc.coarse_only_steps:
     raise ValueError(
       f"train.coarse_only_steps ({tc.coarse_only_steps}) >= train.num_steps "
       f"({tc.num_steps}): the run would train the coarse stage only; lower "
