@@ -74,7 +74,7 @@ def fresh_copy(dest):
       shutil.copy2(ROOT / name, dest / name)
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_every_readme_command_does_what_it_says(tmp_path):
   repo = tmp_path / "panojax"
   fresh_copy(repo)

@@ -82,7 +82,7 @@ def held_out_abs_rel():
   }
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_spherical_warp_beats_disparity_sampling():
   env = dict(os.environ)
   env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
