@@ -12,8 +12,7 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
-from panojax import geometry, sampling, validate
-from panojax.ops import policy
+from panojax import geometry, ops, sampling, validate
 
 PLANE_MODES = ("inverse", "uniform", "random")
 WARP_MODES = ("linear", "exact", "disparity")
@@ -207,32 +206,15 @@ def variance_cost_volume(
   return total_sq / n - mean * mean
 
 
-def _reduce_planes(op, a):
-  """`op` (jnp.maximum or jnp.add) of [D, ...] over D.
-
-  Under the "cpu" kernel policy as elementwise ops on whole slices (the two halves while D is
-  even, then the rest one by one): XLA:CPU's reduce over the major axis of a cost volume does not
-  vectorise, and recomputes the fused producers in every reduction that reads them
-  (docs/benchmarks.md). Otherwise one `jnp.max` / `jnp.sum`."""
-  if policy.resolve() == "xla":
-    return (jnp.max if op is jnp.maximum else jnp.sum)(a, axis=0)
-  while a.shape[0] > 1 and a.shape[0] % 2 == 0:
-    a = op(a[: a.shape[0] // 2], a[a.shape[0] // 2 :])
-  out = a[0]
-  for i in range(1, a.shape[0]):
-    out = op(out, a[i])
-  return out
-
-
 def _shifted_exp(cost_logits):
   """exp(logits - max over planes), the max held constant (as jax.nn.softmax does)."""
-  peak = jax.lax.stop_gradient(_reduce_planes(jnp.maximum, cost_logits))
+  peak = jax.lax.stop_gradient(ops.reduce_leading(jnp.maximum, cost_logits))
   return jnp.exp(cost_logits - peak)
 
 
 def peak_probability(cost_logits: ArrayLike) -> jax.Array:
   """[H, W]: the largest plane probability of [D, H, W] logits (the softmax's max)."""
-  return 1.0 / _reduce_planes(jnp.add, _shifted_exp(cost_logits))
+  return 1.0 / ops.reduce_leading(jnp.add, _shifted_exp(cost_logits))
 
 
 def regress_depth(cost_logits: ArrayLike, planes: ArrayLike) -> jax.Array:
@@ -249,4 +231,4 @@ def regress_depth(cost_logits: ArrayLike, planes: ArrayLike) -> jax.Array:
   if planes.ndim == 1:
     planes = planes[:, None, None]
   e = _shifted_exp(cost_logits)
-  return _reduce_planes(jnp.add, e) / _reduce_planes(jnp.add, e / planes)
+  return ops.reduce_leading(jnp.add, e) / ops.reduce_leading(jnp.add, e / planes)

@@ -1,7 +1,7 @@
-"""Numerical kernels behind the networks: convolutions, BatchNorm, resampling, Winograd, each
-chosen by one kernel policy (`policy`: "auto", "xla" or "cpu")."""
+"""Numerical kernels behind the networks: convolutions, BatchNorm, resampling, Winograd and the
+halving reductions, each chosen by one kernel policy (`policy`: "auto", "xla" or "cpu")."""
 
-from panojax.ops.batch_norm import batch_norm, channel_sum
+from panojax.ops.batch_norm import batch_norm
 from panojax.ops.conv import (
   conv2d,
   conv3d_erp,
@@ -13,6 +13,7 @@ from panojax.ops.conv import (
   pad_erp,
 )
 from panojax.ops.policy import KERNELS, resolve, use
+from panojax.ops.reduce import channel_sum, reduce_leading
 from panojax.ops.resample import avg_pool, upsample_bilinear
 
 __all__ = [
@@ -28,6 +29,7 @@ __all__ = [
   "matmul_channels",
   "pad_depth",
   "pad_erp",
+  "reduce_leading",
   "resolve",
   "upsample_bilinear",
   "use",
