@@ -188,13 +188,10 @@ class FileDataset:
   def _store(self, path, ex):
     """Writes `ex` to `path` whole (a temporary file, then a rename), or logs why not: a full
     cache disk slows the run down, it does not stop it."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-      with open(tmp, "wb") as f:
+      with io.atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(f, **ex)
-      os.replace(tmp, path)
     except OSError as e:
-      tmp.unlink(missing_ok=True)
       _log.warning("%s: cannot write the cache file %s: %s", self.name, path, e)
 
   def _load_checked(self, index):

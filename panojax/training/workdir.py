@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from panojax import checkpoint, metrics
+from panojax import checkpoint, io, metrics
 from panojax.data import sources
 from panojax.models import panodepth
 
@@ -163,9 +163,8 @@ def claim(
         + "; ".join(f"{k} {a!r} -> {b!r}" for k, a, b in changed),
         flush=True,
       )
-    tmp = saved.with_name("config.json.tmp")  # replaced whole: other processes read it
-    tmp.write_text(config.to_json_best_effort(indent=2))
-    tmp.replace(saved)
+    with io.atomic_path(saved) as tmp:  # replaced whole: other processes read it
+      tmp.write_text(config.to_json_best_effort(indent=2))
   return resume
 
 
@@ -222,4 +221,5 @@ def write_summary(
     lines += [
       f"Last training loss: {history[-1]['loss']:.4f} ({history[-1]['steps_per_s']:.2f} steps/s)"
     ]
-  (pathlib.Path(workdir) / "summary.md").write_text("\n".join(lines) + "\n")
+  with io.atomic_path(pathlib.Path(workdir) / "summary.md") as tmp:
+    tmp.write_text("\n".join(lines) + "\n")
