@@ -90,7 +90,10 @@ def rays_to_angles(xyz: ArrayLike) -> tuple[jax.Array, jax.Array]:
 
 
 @functools.lru_cache(maxsize=32)
-def _grid_np(height, width):
+def erp_grid_np(height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """(lat [H, W], lon [H, W], unit rays [H, W, 3]) of the pixel centres as float32 numpy
+  arrays (computed in float64; cached: do not write to them). The one definition of the ERP
+  grid: `erp_grid`, `erp_rays` and the synthetic renderer read it."""
   lat = np.pi / 2 - np.pi * (np.arange(height) + 0.5) / height
   lon = 2 * np.pi * (np.arange(width) + 0.5) / width - np.pi
   lat, lon = np.meshgrid(lat, lon, indexing="ij")
@@ -102,13 +105,13 @@ def _grid_np(height, width):
 # embedded, rather than recomputed with XLA's (scalar, slow on CPU) sin and cos on every call.
 def erp_grid(height: int, width: int) -> tuple[jax.Array, jax.Array]:
   """(lat, lon) of every pixel centre, each [H, W]."""
-  lat, lon, _ = _grid_np(int(height), int(width))
+  lat, lon, _ = erp_grid_np(int(height), int(width))
   return jnp.asarray(lat), jnp.asarray(lon)
 
 
 def erp_rays(height: int, width: int) -> jax.Array:
   """Unit rays of every pixel centre, [H, W, 3]."""
-  return jnp.asarray(_grid_np(int(height), int(width))[2])
+  return jnp.asarray(erp_grid_np(int(height), int(width))[2])
 
 
 def depth_to_points(depth: ArrayLike) -> jax.Array:

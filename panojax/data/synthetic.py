@@ -15,6 +15,8 @@ import dataclasses
 
 import numpy as np
 
+from panojax import geometry
+
 _EPS = 1e-4
 _TILE = 256
 
@@ -142,14 +144,6 @@ def make_scene(seed: int, index: int, *, doorway_probability: float = 0.5) -> "S
   )
   noise = rng.uniform(0.0, 1.0, (_TILE, _TILE)).astype(np.float32)
   return Scene(lo, hi, camera, boxes, cylinders, spheres, colours, tex, lights, noise)
-
-
-def erp_rays_np(height: int, width: int) -> np.ndarray:
-  """Unit rays [H, W, 3] (float64) of the pixel centres, the conventions of `geometry`."""
-  lat = np.pi / 2 - np.pi * (np.arange(height) + 0.5) / height
-  lon = 2 * np.pi * (np.arange(width) + 0.5) / width - np.pi
-  lat, lon = np.meshgrid(lat, lon, indexing="ij")
-  return np.stack([np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)], -1)
 
 
 def _room_exit(scene, origin, dx, dy, dz):
@@ -333,7 +327,7 @@ def render_scene(
   Returns:
     (rgb [H, W, 3] float32 in [0, 1], depth [H, W] float32 metres).
   """
-  d = erp_rays_np(height, width).reshape(-1, 3).astype(np.float32)
+  d = geometry.erp_grid_np(height, width)[2].reshape(-1, 3).astype(np.float32)  # a copy
   origin = (scene.camera + np.asarray(translation, np.float64)).astype(np.float32)
   t, ids, normals = _intersect(scene, origin, d)
   points = origin + t[:, None] * d
