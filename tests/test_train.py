@@ -207,21 +207,32 @@ def test_the_loop_reads_nothing_from_the_device_between_logs(tmp_path, monkeypat
   assert between == [3], between  # after step 3 only: its log, evaluation and checkpoint
 
 
-def test_runs_with_the_same_steps_share_their_jitted_functions():
+def test_runs_with_the_same_steps_share_their_compiled_steps():
   a, b = tiny(6), tiny(30)
   b.train.checkpoint_every, b.eval.every, b.seed = 2, 3, 5  # the steps do not depend on these
-  graphdef, _ = state_lib.create_state(a)
+  graphdef_a, state = state_lib.create_state(a)
+  graphdef_b, _ = state_lib.create_state(b)  # another run's: a graphdef of its own
+  same = lambda f, g: f.func is g.func and f.keywords == g.keywords  # one jit, equal static spec
+  steps_a, steps_b = step_lib.train_steps(graphdef_a, a), step_lib.train_steps(graphdef_b, b)
+  assert same(steps_a[False], steps_b[False]) and same(steps_a[True], steps_b[True])
+  assert not same(steps_a[False], steps_a[True])
   model_graphdef = inference.abstract_model(a.model)[0]
-  steps_a, eval_a = step_lib.train_steps(graphdef, a), step_lib.eval_step(model_graphdef, a)
-  steps_b, eval_b = step_lib.train_steps(graphdef, b), step_lib.eval_step(model_graphdef, b)
-  assert steps_a is steps_b and eval_a is eval_b
+  eval_a, eval_b = step_lib.eval_step(model_graphdef, a), step_lib.eval_step(model_graphdef, b)
+  assert same(eval_a, eval_b)
+  # What equal specs mean: b's call runs the step compiled for a's, with nothing traced again.
+  src = sources.make_source(a.data, "val")
+  batch = {k: np.stack([src[i][k] for i in range(2)]) for k in ("rgb", "depth", "mask")}
+  eval_a(state[0], batch)
+  compiled = eval_a.func._cache_size()
+  eval_b(state[0], batch)
+  assert eval_a.func._cache_size() == compiled
   c = tiny(6)
   c.optim.lr_coarse *= 2
-  assert step_lib.train_steps(graphdef, c)[False] is not steps_a[False]
-  assert step_lib.eval_step(model_graphdef, c) is eval_a  # the model alone decides it
+  assert not same(step_lib.train_steps(graphdef_a, c)[False], steps_a[False])
+  assert same(step_lib.eval_step(model_graphdef, c), eval_a)  # the model alone decides it
   d = tiny(6)
   d.eval.d_max = 5.0
-  assert step_lib.eval_step(model_graphdef, d) is not eval_a
+  assert not same(step_lib.eval_step(model_graphdef, d), eval_a)
 
 
 @pytest.mark.slow

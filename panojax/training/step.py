@@ -6,7 +6,8 @@ mode (BatchNorm's running averages), on its variables: the train state's entry 0
 training, or what `inference.load_model` restores.
 """
 
-import json
+import dataclasses
+import functools
 from collections.abc import Callable
 
 import jax
@@ -35,132 +36,162 @@ def _finite(tree):
   return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
 
 
+def _freeze(x):
+  """A hashable, comparable copy of a config value: dicts as sorted item tuples, lists and
+  arrays as tuples."""
+  if isinstance(x, dict):
+    return tuple(sorted((k, _freeze(v)) for k, v in x.items()))
+  if hasattr(x, "__array__"):
+    x = np.asarray(x).tolist()
+  if isinstance(x, (list, tuple)):
+    return tuple(_freeze(v) for v in x)
+  return x
+
+
+@dataclasses.dataclass(frozen=True)
+class StepSpec:
+  """What a step compiles from, as jit's static argument: two specs with equal `settings` (the
+  model, optimizer, loss and depth-range fields) share one compiled step. The graphdef and
+  config are carried, not compared: graphdefs of equal settings differ only in the
+  optimizer's function objects."""
+
+  settings: tuple
+  coarse_only: bool = False
+  graphdef: nnx.GraphDef = dataclasses.field(default=None, compare=False, hash=False)
+  config: ml_collections.ConfigDict = dataclasses.field(default=None, compare=False, hash=False)
+
+
+def _train_spec(graphdef, config, coarse_only):
+  fields = (config.model.to_dict(), config.optim.to_dict(), config.loss.to_dict())
+  return StepSpec(_freeze(fields), bool(coarse_only), graphdef, config)
+
+
+def _eval_spec(model_graphdef, config):
+  fields = (config.model.to_dict(), (config.eval.d_min, config.eval.d_max))
+  return StepSpec(_freeze(fields), False, model_graphdef, config)
+
+
+def _train_step(state, batch, spec):
+  """One update of `state` on `batch` (see `make_train_step`)."""
+  graphdef, config, coarse_only = spec.graphdef, spec.config, spec.coarse_only
+  d_min, d_max = config.model.d_min, config.model.d_max
+  kwargs = loss_kwargs(config)
+  # A refinement's own loss term: past the first stage only (its depth is the coarse one there).
+  refined = panodepth.MODES[config.model.mode].refined and not coarse_only
+  # The arrays before the update, to fall back on when the step is not finite (the merged
+  # modules share their Variables with `state`, so it is updated in place below).
+  old = jax.tree.leaves(state)
+  model, optimizer = nnx.merge(graphdef, state)
+
+  def loss_fn(model):
+    out = model(batch["rgb"], batch.get("views"), coarse_only=coarse_only)
+    valid = metrics.valid_depth(batch["depth"], d_min, d_max, batch.get("mask"))
+    return losses.total_loss(out, batch["depth"], valid, refined=refined, **kwargs)
+
+  (loss, terms), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
+  grad_norm = optax.tree.norm(grads)
+  optimizer.update(model, grads)
+  new_state = nnx.state((model, optimizer))
+  ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & _finite(new_state)
+  if coarse_only:
+    new_state = jax.tree_util.tree_map_with_path(
+      lambda p, new, prev: prev if in_group(p, "stereo") else new,
+      new_state,
+      jax.tree.unflatten(jax.tree.structure(new_state), old),
+    )
+  leaves, treedef = jax.tree.flatten(new_state)
+  # A conditional, not a per-leaf select: XLA fused selects into their producers and the
+  # compile time exploded (minutes) on CPU.
+  leaves = jax.lax.cond(ok, lambda: leaves, lambda: old)
+  new_state = jax.tree.unflatten(treedef, leaves)
+  return new_state, {
+    "loss": loss,
+    "grad_norm": grad_norm,
+    "skipped": (~ok).astype(jnp.int32),
+    **terms,
+  }
+
+
+def _eval_step(variables, batch, spec):
+  """(outputs, per-image metrics) of the model in inference mode (see `make_eval_step`)."""
+  ev = spec.config.eval
+  has = panodepth.MODES[spec.config.model.mode]
+  model = nnx.view(nnx.merge(spec.graphdef, variables), use_running_average=True)
+  out = model(batch["rgb"], batch.get("views"))
+  per_image = {}
+  keys = ["depth"] + (["coarse"] if has.coarse and has.refined else [])
+  for key in keys:
+    for protocol in metrics.PROTOCOLS:
+      m = metrics.batch_metrics(
+        out[key],
+        batch["depth"],
+        batch.get("mask"),
+        d_min=ev.d_min,
+        d_max=ev.d_max,
+        protocol=protocol,
+      )
+      prefix = "" if key == "depth" else "coarse/"
+      per_image.update({f"{prefix}{protocol}/{k}": v for k, v in m.items()})
+  keep = {k: out[k] for k in ("depth", "coarse", "synth", "synth_masks") if k in out}
+  return keep, per_image
+
+
+def _compiler_options(config):
+  return layers.remat_compiler_options(config.model.get("remat", "none"), jax.default_backend())
+
+
 def make_train_step(
   graphdef: nnx.GraphDef, config: ml_collections.ConfigDict, *, coarse_only: bool = False
 ) -> Callable:
-  """The pure step `(state, batch) -> (state, metrics)`, jitted with the state donated.
+  """The pure step `(state, batch) -> (state, metrics)`, freshly jitted with the state donated
+  (traced anew, e.g. under another kernel policy; `train_steps` shares compiled ones).
 
   With `coarse_only` (the paper's first stage) the stereo group's optimizer state stays as it
   was: its Adam moments, bias-correction count and learning-rate schedule start when the
   second stage does. (Advancing them on zero gradients would leave Adam's second moment
   bias-corrected for thousands of steps it never saw, and the stereo net's first updates
   up to ~30x too large.)"""
-  d_min, d_max = config.model.d_min, config.model.d_max
-  kwargs = loss_kwargs(config)
-  # A refinement's own loss term: past the first stage only (its depth is the coarse one there).
-  refined = panodepth.MODES[config.model.mode].refined and not coarse_only
-
-  def train_step(state, batch):
-    # The arrays before the update, to fall back on when the step is not finite (the merged
-    # modules share their Variables with `state`, so it is updated in place below).
-    old = jax.tree.leaves(state)
-    model, optimizer = nnx.merge(graphdef, state)
-
-    def loss_fn(model):
-      out = model(batch["rgb"], batch.get("views"), coarse_only=coarse_only)
-      valid = metrics.valid_depth(batch["depth"], d_min, d_max, batch.get("mask"))
-      return losses.total_loss(out, batch["depth"], valid, refined=refined, **kwargs)
-
-    (loss, terms), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
-    grad_norm = optax.tree.norm(grads)
-    optimizer.update(model, grads)
-    new_state = nnx.state((model, optimizer))
-    ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & _finite(new_state)
-    if coarse_only:
-      new_state = jax.tree_util.tree_map_with_path(
-        lambda p, new, prev: prev if in_group(p, "stereo") else new,
-        new_state,
-        jax.tree.unflatten(jax.tree.structure(new_state), old),
-      )
-    leaves, treedef = jax.tree.flatten(new_state)
-    # A conditional, not a per-leaf select: XLA fused selects into their producers and the
-    # compile time exploded (minutes) on CPU.
-    leaves = jax.lax.cond(ok, lambda: leaves, lambda: old)
-    new_state = jax.tree.unflatten(treedef, leaves)
-    return new_state, {
-      "loss": loss,
-      "grad_norm": grad_norm,
-      "skipped": (~ok).astype(jnp.int32),
-      **terms,
-    }
-
+  spec = _train_spec(graphdef, config, coarse_only)
   return jax.jit(
-    train_step,
+    functools.partial(_train_step, spec=spec),
     donate_argnums=0,
-    compiler_options=layers.remat_compiler_options(
-      config.model.get("remat", "none"), jax.default_backend()
-    ),
+    compiler_options=_compiler_options(config),
   )
 
 
 def make_eval_step(model_graphdef: nnx.GraphDef, config: ml_collections.ConfigDict) -> Callable:
-  """`(variables, batch) -> (outputs, per-image metrics)`, the model in inference mode.
-
-  `model_graphdef` is the model's alone (`nnx.split(model)`), `variables` its state."""
-  ev = config.eval
-  has = panodepth.MODES[config.model.mode]
-
-  def eval_step(variables, batch):
-    model = nnx.view(nnx.merge(model_graphdef, variables), use_running_average=True)
-    out = model(batch["rgb"], batch.get("views"))
-    per_image = {}
-    keys = ["depth"] + (["coarse"] if has.coarse and has.refined else [])
-    for key in keys:
-      for protocol in metrics.PROTOCOLS:
-        m = metrics.batch_metrics(
-          out[key],
-          batch["depth"],
-          batch.get("mask"),
-          d_min=ev.d_min,
-          d_max=ev.d_max,
-          protocol=protocol,
-        )
-        prefix = "" if key == "depth" else "coarse/"
-        per_image.update({f"{prefix}{protocol}/{k}": v for k, v in m.items()})
-    keep = {k: out[k] for k in ("depth", "coarse", "synth", "synth_masks") if k in out}
-    return keep, per_image
-
-  return jax.jit(eval_step)
+  """`(variables, batch) -> (outputs, per-image metrics)`, the model in inference mode, freshly
+  jitted. `model_graphdef` is the model's alone (`nnx.split(model)`), `variables` its state."""
+  return jax.jit(functools.partial(_eval_step, spec=_eval_spec(model_graphdef, config)))
 
 
-_CACHE = {}  # what the steps compile from (JSON) -> the jitted step
-_CACHE_KEPT = 12
-
-
-def _json_value(x):
-  """A config value JSON cannot write: arrays in full (numpy's repr elides long ones)."""
-  return np.asarray(x).tolist() if hasattr(x, "__array__") else repr(x)
-
-
-def _cached(kind, fields, make):
-  """`make()` once per (kind, fields) in this process: a repeated `train` call (a notebook, a
-  resume, an evaluation after training) neither traces its steps nor looks them up in the
-  compilation cache again. The last few are kept."""
-  key = json.dumps({"kind": kind, **fields}, sort_keys=True, default=_json_value)
-  if key not in _CACHE:
-    while len(_CACHE) >= _CACHE_KEPT:
-      del _CACHE[next(iter(_CACHE))]
-    _CACHE[key] = make()
-  return _CACHE[key]
+# The shared steps: module-level jits whose static `spec` keys jax's own cache, so runs with
+# the same settings in one process (a notebook, a resume, the ablation rows, an evaluation
+# after training) reuse the compiled step. Rematerialised steps on a CPU need other compiler
+# options, hence a second jit.
+_SHARED_TRAIN = {
+  remat_options: jax.jit(
+    _train_step,
+    static_argnames="spec",
+    donate_argnums=0,
+    compiler_options=layers.remat_compiler_options("blocks", "cpu") if remat_options else {},
+  )
+  for remat_options in (False, True)
+}
+_SHARED_EVAL = jax.jit(_eval_step, static_argnames="spec")
 
 
 def train_steps(graphdef: nnx.GraphDef, config: ml_collections.ConfigDict) -> dict[bool, Callable]:
-  """{coarse_only: train_step} for `config` (`graphdef` from its `create_state`), shared by
-  every call in this process with the same model, optimizer and loss."""
-  fields = {
-    "model": config.model.to_dict(),
-    "optim": config.optim.to_dict(),
-    "loss": config.loss.to_dict(),
+  """{coarse_only: train_step} for `config` (`graphdef` from its `create_state`), compiled once
+  per process for each distinct model, optimizer and loss."""
+  jitted = _SHARED_TRAIN[bool(_compiler_options(config))]
+  return {
+    only: functools.partial(jitted, spec=_train_spec(graphdef, config, only))
+    for only in (False, True)
   }
-  return _cached(
-    "train",
-    fields,
-    lambda: {only: make_train_step(graphdef, config, coarse_only=only) for only in (False, True)},
-  )
 
 
 def eval_step(model_graphdef: nnx.GraphDef, config: ml_collections.ConfigDict) -> Callable:
-  """`make_eval_step`, shared by every call in this process with the same model and
-  evaluation depth range."""
-  fields = {"model": config.model.to_dict(), "range": [config.eval.d_min, config.eval.d_max]}
-  return _cached("eval", fields, lambda: make_eval_step(model_graphdef, config))
+  """`make_eval_step`, compiled once per process for each distinct model and evaluation depth
+  range."""
+  return functools.partial(_SHARED_EVAL, spec=_eval_spec(model_graphdef, config))
