@@ -82,8 +82,8 @@ class CoordNet(nnx.Module):
     pairs: Sequence[int],
     aspp_width: int,
     aspp_dilations: Sequence[int],
-    init_depth: float = 2.5,
-    coords: bool = True,
+    init_depth: float,
+    coords: bool,
     in_channels: int = 3,
     rngs: nnx.Rngs,
   ):

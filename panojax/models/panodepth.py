@@ -95,9 +95,9 @@ class PanoDepth(nnx.Module):
     min_splat_weight: float,
     d_min: float,
     d_max: float,
-    kernels: str = "auto",
-    dtype: str = "float32",
-    remat: str = "none",
+    kernels: str,
+    dtype: str,
+    remat: str,
     rngs: nnx.Rngs,
   ):
     if mode not in MODES:
@@ -118,13 +118,13 @@ class PanoDepth(nnx.Module):
     if has.refined and not has.stereo:
       self.refine = coordnet.CoordNet(**coarse, in_channels=4, rngs=rngs)
     if has.stereo:
-      warp = stereo.get("warp", "linear")
+      warp = stereo["warp"]
       if self.baselines.ndim == 2 and warp != "exact":
         raise ValueError(
           f"views: non-vertical views {self.translations.tolist()} need "
           f"stereo.warp='exact', got {warp!r}"
         )
-      if not has.coarse and stereo.get("level1") == "prior":
+      if not has.coarse and stereo["level1"] == "prior":
         raise ValueError(
           "stereo.level1='prior' centres the stereo on the coarse depth; the "
           "stereo-only mode has none (use level1='sweep')"

@@ -63,11 +63,11 @@ class SphericalStereo(nnx.Module):
     interval_ratio: Sequence[float],
     d_min: float,
     d_max: float,
-    plane_mode: str = "inverse",
-    plane_seed: int = 0,
-    level1: str = "sweep",
-    prior_interval_ratio: float = 0.25,
-    warp: str = "linear",
+    plane_mode: str,
+    plane_seed: int,
+    level1: str,
+    prior_interval_ratio: float,
+    warp: str,
     rngs: nnx.Rngs,
   ):
     self.planes = tuple(int(d) for d in planes)
