@@ -205,32 +205,15 @@ GPU_STEP_EXAMPLES_PER_S = 8 / 0.5
 def _fake_tree(root, n, rng):
   """`n` panoramas of 3D60 (512x256 PNG + EXR) and of Stanford2D3D (4096x2048 PNGs, uint16
   depth) under root, with their split list; returns (3D60 list, Stanford2D3D root)."""
-  from panojax import io
+  from tests import fake_datasets
 
-  lines = []
-  for i in range(n):
-    prefix = root / "3d60" / "Matterport3D" / f"s{i}"
-    prefix.parent.mkdir(parents=True, exist_ok=True)
-    io.write_image(
-      f"{prefix}_color_0_Left_Down_0.0.png", rng.integers(0, 255, (256, 512, 3), dtype=np.uint8)
-    )
-    io.write_exr_depth(
-      f"{prefix}_depth_0_Left_Down_0.0.exr", rng.uniform(0.5, 8, (256, 512)).astype(np.float32)
-    )
-    lines.append(f"Matterport3D/s{i}_color_0_Left_Down_0.0.png")
-    s2 = root / "s2d3d" / "area_1" / "pano"
-    (s2 / "rgb").mkdir(parents=True, exist_ok=True)
-    (s2 / "depth").mkdir(parents=True, exist_ok=True)
-    name = f"camera_{i}_office_1_frame_equirectangular_domain"
-    # Smooth images, as photographs are: PNG's compression (and its decode) depends on it.
-    small = rng.integers(0, 255, (64, 128, 3), dtype=np.uint8)
-    io.write_image(s2 / "rgb" / f"{name}_rgb.png", io.resize(small, 2048, 4096))
-    io.write_depth_png(
-      s2 / "depth" / f"{name}_depth.png",
-      io.resize(rng.integers(500, 4000, (64, 128)).astype(np.float32), 2048, 4096),
-      scale=1.0,
-    )
+  _, lines = fake_datasets.write_3d60(
+    root / "3d60", rng, n, views=("Left_Down",), size=(256, 512), invalid=False
+  )
   (root / "3d60" / "train.txt").write_text("\n".join(lines) + "\n")
+  fake_datasets.write_stanford2d3d(
+    root / "s2d3d", rng, ("area_1",), size=(2048, 4096), per_area=n, smooth=True, blank_rows=0
+  )
   return root / "3d60" / "train.txt", root / "s2d3d"
 
 

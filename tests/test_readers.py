@@ -9,6 +9,7 @@ import pytest
 
 from panojax import io
 from panojax.data import matterport3d, readers, sources, stanford2d3d, threed60
+from tests import fake_datasets
 
 RNG = np.random.default_rng(0)
 
@@ -21,23 +22,11 @@ def _fresh_rng():
 
 
 def _rgb(h, w):
-  return np.round(RNG.uniform(size=(h, w, 3)) * 255) / 255
+  return fake_datasets.random_rgb(RNG, h, w)
 
 
 def make_3d60(root, n=2, views=("Left_Down", "Up", "Right"), size=(16, 32)):
-  h, w = size
-  truth = {}
-  for i in range(n):
-    prefix = root / "Matterport3D" / f"scene{i}"
-    prefix.parent.mkdir(parents=True, exist_ok=True)
-    for v in views:
-      rgb = _rgb(h, w).astype(np.float32)
-      depth = RNG.uniform(0.5, 8, (h, w)).astype(np.float32)
-      depth[0, :3] = np.inf  # invalid values in the file
-      io.write_image(f"{prefix}_color_0_{v}_0.0.png", rgb)
-      io.write_exr_depth(f"{prefix}_depth_0_{v}_0.0.exr", depth)
-      truth[(i, v)] = (rgb, depth)
-  return truth
+  return fake_datasets.write_3d60(root, RNG, n, views=views, size=size)[0]
 
 
 def test_exr_round_trip(tmp_path):
@@ -176,20 +165,7 @@ def test_a_missing_file_is_named_with_its_split_list_line_or_dropped_and_counted
 
 
 def make_stanford(root, areas=("area_1", "area_5a"), size=(16, 32), per_area=1):
-  h, w = size
-  truth = {}
-  for a in areas:
-    (root / a / "pano" / "rgb").mkdir(parents=True)
-    (root / a / "pano" / "depth").mkdir(parents=True)
-    for k in range(per_area):
-      name = f"camera_{a}_office_{k:02d}_frame_equirectangular_domain"
-      rgb = _rgb(h, w)
-      raw = RNG.integers(100, 4000, (h, w)).astype(np.uint16)
-      raw[:2] = 65535  # blank top rows: invalid
-      io.write_image(root / a / "pano" / "rgb" / f"{name}_rgb.png", rgb)
-      io.write_depth_png(root / a / "pano" / "depth" / f"{name}_depth.png", raw, scale=1.0)
-      truth[a] = truth.get(a, ()) + ((rgb, raw),)
-  return {a: v[0] for a, v in truth.items()}
+  return fake_datasets.write_stanford2d3d(root, RNG, areas, size=size, per_area=per_area)
 
 
 def test_stanford_units_invalid_and_nearest_resize(tmp_path):
