@@ -267,7 +267,7 @@ def load_predictor(
     if step is not None or resolution is not None:
       raise ValueError(f"{path}: an export has one step and one resolution")
     return load_exported(path)
-  if path.is_file():
+  if path.is_file() or path.suffix == model_file.SUFFIX:
     if step is not None:
       raise ValueError(f"{path}: a model file holds one step; step= is for workdirs")
     config, graphdef, variables, step, metrics = model_file.read(path, abstract_model)

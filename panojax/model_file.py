@@ -32,6 +32,7 @@ import panojax
 from panojax import io
 
 FORMAT = "panojax.model"
+SUFFIX = ".safetensors"
 _MAX_HEADER = 100 << 20  # safetensors' own bound on the JSON header
 _DTYPES = {
   "F64": "float64",

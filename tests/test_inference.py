@@ -670,6 +670,8 @@ def test_model_file_round_trip_and_refusals(workdir, predictor, tmp_path):
     (tmp_path / f"{name}.safetensors").write_bytes(data)
     with pytest.raises(model_file.ModelFileError, match=f"{name}.safetensors: not a safetensors"):
       inference.load_predictor(tmp_path / f"{name}.safetensors")
+  with pytest.raises(FileNotFoundError, match="no model file at .*gone.safetensors"):
+    inference.load_predictor(tmp_path / "gone.safetensors")
   del tensors[next(iter(tensors))]
   model_file.write_safetensors(tmp_path / "short.safetensors", tensors, meta)
   with pytest.raises(model_file.ModelFileError, match="do not match the model"):
