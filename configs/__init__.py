@@ -50,13 +50,21 @@ def load(spec):
   return module.get_config(arg or None)
 
 
+def parse_bool(text):
+  """True for true / 1 / yes, False for false / 0 / no (any case); ValueError otherwise."""
+  if text.lower() in ("true", "1", "yes"):
+    return True
+  if text.lower() in ("false", "0", "no"):
+    return False
+  raise ValueError(f"expected true or false, got {text!r}")
+
+
 def _parse(text, old, name):
   if isinstance(old, bool):
-    if text.lower() in ("true", "1", "yes"):
-      return True
-    if text.lower() in ("false", "0", "no"):
-      return False
-    raise ValueError(f"--config.{name}: expected true or false, got {text!r}")
+    try:
+      return parse_bool(text)
+    except ValueError as e:
+      raise ValueError(f"--config.{name}: {e}") from None
   if isinstance(old, (int, float)):
     kind = type(old)
     try:

@@ -5,3 +5,33 @@ checkout's `bin/*.py` wrappers). Each module's `main(argv=None) -> int` is the e
 Each `main` applies `panojax.cpu_setup` (XLA:CPU's process settings) before jax starts: a
 process that only imports panojax is left as it is.
 """
+
+import sys
+
+from panojax import configs
+
+
+def parse_with_config(parser, argv=None):
+  """(args, config) of a command line: `parser`'s flags, and the config its `--config` names
+  with the `--config.FIELD=VALUE` / `--config.FIELD VALUE` overrides (ml_collections'
+  config_flags forms) applied. A bad field or value is a usage error (exit 2)."""
+  try:
+    pairs, argv = configs.split_overrides(sys.argv[1:] if argv is None else list(argv))
+  except ValueError as e:
+    parser.error(str(e))
+  args, rest = parser.parse_known_args(argv)
+  if rest:
+    parser.error(f"unrecognized arguments {rest} (fields are set as --config.FIELD=VALUE)")
+  try:
+    config = configs.apply_overrides(configs.load(args.config), pairs)
+  except (FileNotFoundError, ValueError, TypeError) as e:
+    parser.error(str(e))
+  return args, config
+
+
+def load_errors() -> tuple:
+  """The exceptions that mean a model cannot be loaded (missing, damaged, foreign, another
+  version): a command prints them as one line."""
+  from panojax import checkpoint
+
+  return (OSError, ValueError, checkpoint.CheckpointError)

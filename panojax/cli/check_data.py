@@ -13,7 +13,7 @@ no valid depth. Exit status 1 if there was any problem.
 import argparse
 import sys
 
-from panojax import configs, cpu_setup
+from panojax import cli, cpu_setup
 
 
 def describe(ex):
@@ -61,15 +61,7 @@ def main(argv=None):
   p.add_argument("--config", default="quickstart", help="a packaged config or a config file")
   p.add_argument("--splits", nargs="+", default=["train", "val", "test"])
   p.add_argument("--max-examples", type=int, default=None, help="read only the first N")
-  try:
-    pairs, argv = configs.split_overrides(sys.argv[1:] if argv is None else list(argv))
-  except ValueError as e:
-    p.error(str(e))
-  args = p.parse_args(argv)
-  try:
-    config = configs.apply_overrides(configs.load(args.config), pairs)
-  except (FileNotFoundError, ValueError, TypeError) as e:
-    p.error(str(e))
+  args, config = cli.parse_with_config(p, argv)
   print(f"{config.data.name} at height {config.data.height} ({args.config})")
   problems = sum(check_split(config.data, s, args.max_examples) for s in args.splits)
   print(f"{problems} problems")

@@ -18,7 +18,7 @@ import argparse
 import pathlib
 import sys
 
-from panojax import cpu_setup
+from panojax import cli, cpu_setup
 
 SUFFIXES = (".safetensors", ".jaxexport")
 
@@ -52,15 +52,15 @@ def main(argv=None):
   from panojax import checkpoint, inference, model_file
 
   try:
-    config, _, variables, step = inference.load_model(args.workdir, args.step)
-    if out.suffix == ".safetensors":
+    config, graphdef, variables, step = inference.load_model(args.workdir, args.step)
+    if out.suffix == model_file.SUFFIX:
       metrics = checkpoint.eval_record(args.workdir, step)
       model_file.write(out, config, variables, step=step, metrics=metrics)
     else:
-      predictor = inference.load_predictor(args.workdir, step=step, resolution=args.resolution)
+      predictor = inference.Predictor(config, graphdef, variables, step, resolution=args.resolution)
       kwargs = {"platforms": tuple(args.platforms)} if args.platforms else {}
       predictor.export(out, batch_size=args.batch_size, **kwargs)
-  except (OSError, ValueError, checkpoint.CheckpointError) as e:
+  except cli.load_errors() as e:
     print(f"{p.prog}: {e}", file=sys.stderr)
     return 1
   size = out.stat().st_size / 2**20

@@ -17,7 +17,7 @@ a missing file, a folder or a glob with no image); the others are still predicte
 import argparse
 import sys
 
-from panojax import cpu_setup
+from panojax import cli, cpu_setup
 from panojax import predict as predict_lib
 
 
@@ -55,7 +55,7 @@ def main(argv=None):
   from absl import logging
 
   logging.set_verbosity(logging.WARNING)
-  from panojax import checkpoint, inference
+  from panojax import inference
 
   try:  # checked before the checkpoint is loaded
     opts = predict_lib.Options(
@@ -74,7 +74,7 @@ def main(argv=None):
     predictor = inference.load_predictor(
       args.checkpoint, step=args.step, resolution=args.resolution
     )
-  except (OSError, ValueError, checkpoint.CheckpointError) as e:
+  except cli.load_errors() as e:
     print(f"{p.prog}: cannot load the model: {e}", file=sys.stderr)
     return 1
   report = predict_lib.predict_files(

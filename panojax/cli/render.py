@@ -12,7 +12,7 @@ import argparse
 import pathlib
 import sys
 
-from panojax import cpu_setup
+from panojax import cli, cpu_setup
 
 
 def main(argv=None):
@@ -37,7 +37,7 @@ def main(argv=None):
 
   import numpy as np
 
-  from panojax import checkpoint, dibr, inference, io, validate
+  from panojax import dibr, inference, io, validate
 
   try:
     image = io.read_image(args.image)
@@ -47,7 +47,7 @@ def main(argv=None):
     else:
       try:
         predictor = inference.load_predictor(args.checkpoint)
-      except (OSError, ValueError, checkpoint.CheckpointError) as e:
+      except cli.load_errors() as e:
         raise ValueError(f"cannot load the model: {e}") from None
       depth = predictor(image)
   except (OSError, ValueError) as e:

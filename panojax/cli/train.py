@@ -22,15 +22,14 @@ import os
 import pathlib
 import sys
 
-from panojax import configs, cpu_setup
+from panojax import cli, configs, cpu_setup
 
 
 def _bool(text):
-  if text.lower() in ("true", "1", "yes"):
-    return True
-  if text.lower() in ("false", "0", "no"):
-    return False
-  raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+  try:
+    return configs.parse_bool(text)
+  except ValueError as e:
+    raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def parse_args(argv=None):
@@ -61,17 +60,7 @@ def parse_args(argv=None):
   p.add_argument(
     "--print-config", action="store_true", help="print the resolved config (JSON) and exit"
   )
-  try:
-    pairs, argv = configs.split_overrides(sys.argv[1:] if argv is None else list(argv))
-  except ValueError as e:
-    p.error(str(e))
-  args, rest = p.parse_known_args(argv)
-  if rest:
-    p.error(f"unrecognized arguments {rest} (fields are set as --config.FIELD=VALUE)")
-  try:
-    config = configs.apply_overrides(configs.load(args.config), pairs)
-  except (FileNotFoundError, ValueError, TypeError) as e:
-    p.error(str(e))
+  args, config = cli.parse_with_config(p, argv)
   return args, config, p.prog
 
 
