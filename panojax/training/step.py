@@ -167,24 +167,26 @@ def make_eval_step(model_graphdef: nnx.GraphDef, config: ml_collections.ConfigDi
 
 # The shared steps: module-level jits whose static `spec` keys jax's own cache, so runs with
 # the same settings in one process (a notebook, a resume, the ablation rows, an evaluation
-# after training) reuse the compiled step. Rematerialised steps on a CPU need other compiler
-# options, hence a second jit.
-_SHARED_TRAIN = {
-  remat_options: jax.jit(
+# after training) reuse the compiled step.
+@functools.cache
+def _shared_train_step(compiler_options: tuple) -> Callable:
+  """The module-level jitted `_train_step` for one set of XLA compiler options (sorted items):
+  jit takes them when it is made, and a rematerialised step on a CPU needs its own."""
+  return jax.jit(
     _train_step,
     static_argnames="spec",
     donate_argnums=0,
-    compiler_options=layers.remat_compiler_options("blocks", "cpu") if remat_options else {},
+    compiler_options=dict(compiler_options),
   )
-  for remat_options in (False, True)
-}
+
+
 _SHARED_EVAL = jax.jit(_eval_step, static_argnames="spec")
 
 
 def train_steps(graphdef: nnx.GraphDef, config: ml_collections.ConfigDict) -> dict[bool, Callable]:
   """{coarse_only: train_step} for `config` (`graphdef` from its `create_state`), compiled once
   per process for each distinct model, optimizer and loss."""
-  jitted = _SHARED_TRAIN[bool(_compiler_options(config))]
+  jitted = _shared_train_step(tuple(sorted(_compiler_options(config).items())))
   return {
     only: functools.partial(jitted, spec=_train_spec(graphdef, config, only))
     for only in (False, True)
