@@ -234,8 +234,19 @@ def predict_files(
         report["failed"].append((str(path), str(e)))
     if batch:
       size = predictor.fixed_batch or opts.batch_size  # an export runs its own batch size
-      results = predictor([im for _, im, _ in batch], outputs=outputs, batch_size=size)
+      try:
+        results = predictor([im for _, im, _ in batch], outputs=outputs, batch_size=size)
+      except ValueError:  # an image the model refuses: one by one, so that it alone fails
+        results = []
+        for path, image, _ in batch:
+          try:
+            results.append(predictor(image, outputs=outputs))
+          except ValueError as e:
+            report["failed"].append((str(path), str(e)))
+            results.append(None)
       for (path, image, todo), result in zip(batch, results, strict=True):
+        if result is None:
+          continue
         if outputs == ("depth",):  # the predictor gives the depth map itself for depth alone
           result = {"depth": result}
         try:

@@ -4,6 +4,7 @@ import pathlib
 import subprocess
 import sys
 
+import cv2
 import jax
 import numpy as np
 import pytest
@@ -602,6 +603,23 @@ def test_render_cli_and_example_script(workdir, tmp_path):
     "same depth: True" in res.stdout
     and "from a file and an array: [(64, 128), (64, 128)]" in res.stdout
   )
+
+
+def test_an_image_the_model_refuses_fails_alone_in_its_batch(predictor, tmp_path):
+  # A float TIFF in 0-3 (an HDR export) passes the file checks; the model refuses its range.
+  inp = tmp_path / "in"
+  inp.mkdir()
+  io.write_image(inp / "a.png", _images(1)[0])
+  cv2.imwrite(str(inp / "b.tif"), np.full((64, 128, 3), 3.0, np.float32))
+  io.write_image(inp / "c.png", _images(1)[0])
+  opts = predict.Options(formats=("npy",), batch_size=3)
+  report = predict.predict_files(predictor, [inp], tmp_path / "out", opts, progress=False)
+  assert [pathlib.Path(p).name for p, _ in report["failed"]] == ["b.tif"]
+  assert "float values in [3, 3]" in report["failed"][0][1]
+  assert sorted(pathlib.Path(p).name for p in report["written"]) == [
+    "a_depth.npy",
+    "c_depth.npy",
+  ]
 
 
 def test_paths_lists_and_batches(predictor, tmp_path):
