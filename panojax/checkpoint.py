@@ -1,4 +1,4 @@
-"""orbax checkpoints of a training run, and the workdir that holds them.
+"""orbax checkpoints of a training run (its workdir's checkpoints/ folder, `panojax.workdir`).
 
 A checkpoint holds the train state, `nnx.state((model, optimizer))`, as two items, "model"
 (the model's variables: parameters and BatchNorm statistics) and "optimizer", so that a
@@ -12,19 +12,14 @@ folder and renames it when complete, so the earlier ones stay restorable.
 Each state item is saved packed (`panojax.packing`): one flat array per dtype, and the item
 "layout" (JSON). Restoring checks the layout against the model's and names the first leaf that
 differs. The state is replicated (data parallelism), so every process holds all of it.
-
-A workdir (panojax-train's output) is config.json + checkpoints/ + the run's logs; the readers
-here (`find_workdir`, `load_config`, `eval_record`) are what inference and evaluation use.
 """
 
 import contextlib
-import json
 import pathlib
 import shutil
 import threading
 
 import jax
-import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -39,37 +34,6 @@ class CheckpointError(RuntimeError):
   """A checkpoint that exists but cannot be restored (corrupt, partial or incompatible)."""
 
 
-def find_workdir(path) -> pathlib.Path:
-  """The workdir holding config.json, given it or its checkpoints/ folder."""
-  path = pathlib.Path(path)
-  for cand in (path, path.parent):
-    if (cand / "config.json").is_file() and (cand / "checkpoints").is_dir():
-      return cand
-  raise FileNotFoundError(
-    f"{path}: not a panojax workdir (expected config.json and checkpoints/ from panojax-train)"
-  )
-
-
-def load_config(workdir) -> ml_collections.ConfigDict:
-  return ml_collections.ConfigDict(json.loads((pathlib.Path(workdir) / "config.json").read_text()))
-
-
-def eval_record(workdir, step) -> dict:
-  """The validation metrics ("metric/..." and the other protocols' keys) that the run logged
-  at `step` in metrics.jsonl; {} if it logged none there."""
-  path = find_workdir(workdir) / "metrics.jsonl"
-  found = {}
-  if path.is_file():
-    for line in path.read_text().splitlines():
-      try:
-        rec = json.loads(line)
-      except json.JSONDecodeError:  # a line cut by a kill
-        continue
-      if rec.get("kind") == "eval" and rec.get("step") == step:
-        found = {k: v for k, v in rec.items() if "/" in k}
-  return found
-
-
 def step_choice(step):
   """None or "latest" -> None; "best" -> "best"; an int or its digits -> the int."""
   if step is None or step == "latest":
@@ -79,21 +43,6 @@ def step_choice(step):
   if isinstance(step, (int, np.integer)) or (isinstance(step, str) and step.isdigit()):
     return int(step)
   raise ValueError(f"step: expected 'latest', 'best' or a step number, got {step!r}")
-
-
-@contextlib.contextmanager
-def open_run(path, step=None):
-  """Yields (config, Checkpoints, the chosen step) of a workdir (or its checkpoints/ folder);
-  `step` as `Checkpoints.choose` takes it, checked before anything is read. The manager is
-  closed after the block."""
-  step = step_choice(step)
-  workdir = find_workdir(path)
-  config = load_config(workdir)
-  ck = Checkpoints(workdir / "checkpoints", save_every=1)
-  try:
-    yield config, ck, ck.choose(step)
-  finally:
-    ck.close()
 
 
 def saved_steps(directory):

@@ -23,7 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from panojax import checkpoint, io, model_file, ops
+from panojax import io, model_file, ops
+from panojax import workdir as wd
 from panojax.models import panodepth
 
 OUTPUTS = ("depth", "coarse", "levels", "synth", "confidence")
@@ -105,7 +106,7 @@ def load_model(path, step: int | str | None = None):
   (best validation AbsRel; the latest when none was recorded), or a step number (an int, or its
   digits as a string, as a command line gives it).
   """
-  with checkpoint.open_run(path, step) as (config, ck, step):
+  with wd.open_run(path, step) as (config, ck, step):
     graphdef, abstract = abstract_model(config.model)
     variables = ck.restore_model(step, abstract)
   return config, graphdef, variables, int(step)
@@ -273,5 +274,5 @@ def load_predictor(
     config, graphdef, variables, step, metrics = model_file.read(path, abstract_model)
     return Predictor(config, graphdef, variables, step, resolution=resolution, metrics=metrics)
   config, graphdef, variables, step = load_model(path, step)
-  metrics = checkpoint.eval_record(path, step)
+  metrics = wd.eval_record(path, step)
   return Predictor(config, graphdef, variables, step, resolution=resolution, metrics=metrics)

@@ -15,9 +15,9 @@ from experiments import ablations, runner, stats, suites
 from panojax.configs import models
 from panojax.data import sources
 from panojax.models import panodepth
+from panojax.training import checks
 from panojax.training import state as state_lib
 from panojax.training import step as step_lib
-from panojax.training import workdir as wd
 
 
 def tiny_row(row, steps=2):
@@ -45,13 +45,14 @@ def test_every_row_builds(row):
     np.asarray(c.data.views).reshape(-1, 3), np.asarray(c.model.views).reshape(-1, 3)
   )
   assert c.data.with_views == (c.model.mode == "stereo")
-  wd.check_config(c)
+  checks.check_config(c)
 
 
 def test_rows_of_a_table_share_budget_data_and_seed():
   for name, suite in suites.SUITES.items():
     cs = [ablations.row_config(r) for r in suite["rows"]]
-    starts = {c.get("ablation_from") for c in cs} - {"", None}  # a long run's starting point
+    # the long and joint runs' starting points
+    starts = {r for c in cs for r in (c.get("ablation_from") or "").split(",")} - {""}
     cs = [c for r, c in zip(suite["rows"], cs, strict=True) if r not in starts]
     for key in (
       "train.num_steps",

@@ -11,7 +11,7 @@ from flax import nnx
 
 from panojax import configs
 from panojax.models import panodepth
-from panojax.training import workdir as wd
+from panojax.training import checks
 
 CONFIGS = [
   ("quickstart", None),
@@ -37,7 +37,7 @@ def test_config_builds(name, arg):
     np.asarray(c.data.views, np.float32).reshape(-1, 3),
     np.asarray(c.model.views, np.float32).reshape(-1, 3),
   )
-  wd.check_config(c)
+  checks.check_config(c)
   assert c.train.num_steps > 0
 
 

@@ -72,10 +72,10 @@ def main(argv=None):
     other = [name for name, _ in pairs if not name.startswith("data.")]
     if other:
       p.error(f"--config.{other[0]}: evaluate takes --config.data.FIELD overrides only")
-    from panojax import checkpoint
+    from panojax import workdir as wd
 
     try:
-      config = checkpoint.load_config(checkpoint.find_workdir(args.workdir))
+      config = wd.load_config(wd.find_workdir(args.workdir))
       configs.apply_overrides(config, pairs)
     except (OSError, ValueError) as e:
       print(f"{p.prog}: {e}", file=sys.stderr)

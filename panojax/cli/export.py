@@ -49,12 +49,13 @@ def main(argv=None):
   from absl import logging
 
   logging.set_verbosity(logging.WARNING)
-  from panojax import checkpoint, inference, model_file
+  from panojax import inference, model_file
+  from panojax import workdir as wd
 
   try:
     config, graphdef, variables, step = inference.load_model(args.workdir, args.step)
     if out.suffix == model_file.SUFFIX:
-      metrics = checkpoint.eval_record(args.workdir, step)
+      metrics = wd.eval_record(args.workdir, step)
       model_file.write(out, config, variables, step=step, metrics=metrics)
     else:
       predictor = inference.Predictor(config, graphdef, variables, step, resolution=args.resolution)

@@ -13,7 +13,8 @@ from collections.abc import Iterator
 import jax
 import numpy as np
 
-from panojax import checkpoint, inference, io, metrics, parallel, viz
+from panojax import inference, io, metrics, parallel, viz
+from panojax import workdir as wd
 from panojax.data import pipeline, sources
 from panojax.training import step as step_lib
 
@@ -141,7 +142,7 @@ def evaluate_workdir(
   (Markdown) and "path". Existing outputs are an error unless `overwrite` (checked first);
   every file is written whole or not at all.
   """
-  workdir = checkpoint.find_workdir(workdir)
+  workdir = wd.find_workdir(workdir)
   out = pathlib.Path(out) if out else workdir
   existing = [
     p
@@ -154,7 +155,7 @@ def evaluate_workdir(
       "overwrite=True (--overwrite) to replace it, or choose another out"
     )
   if data_overrides:  # checked before the checkpoint is restored
-    known = checkpoint.load_config(workdir).data.keys()
+    known = wd.load_config(workdir).data.keys()
     unknown = sorted(set(data_overrides) - set(known))
     if unknown:  # ConfigDict.update would add them, and a misspelt key would do nothing
       raise ValueError(f"data overrides: unknown keys {unknown}; config.data has {sorted(known)}")

@@ -27,12 +27,12 @@ import ml_collections
 from flax import nnx
 
 from panojax import checkpoint, io, parallel, viz
+from panojax import workdir as wd
 from panojax.data import pipeline, sources
 from panojax.models import panodepth
-from panojax.training import evaluation, preemption, writers
+from panojax.training import checks, evaluation, preemption, writers
 from panojax.training import state as state_lib
 from panojax.training import step as step_lib
-from panojax.training import workdir as wd
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -102,7 +102,7 @@ def train(
 
   resume: None resumes where there are checkpoints; False refuses a workdir that has some (a
   fresh run would mix with them); True resumes if there are any. A resumed run may change any
-  setting but config.model (see `workdir.resume_changes`). Writes the files `training.workdir`
+  setting but config.model (see `workdir.resume_changes`). Writes the files `panojax.workdir`
   lists; returns a `RunResult`. Each evaluation prints one summary line; without `progress`
   (a tqdm bar) each log step prints a plain line. `callback(event, step)`, if given, is
   called with "step" after each step is dispatched, "eval" as an evaluation starts and "save"
@@ -112,7 +112,7 @@ def train(
   waits for the save (at most `train.save_on_signal_timeout` seconds, if set) and raises
   `preemption.Preempted`; running `train` again resumes from that step.
   """
-  wd.check_config(config)  # nothing is written before the config and data are checked
+  checks.check_config(config)  # nothing is written before the config and data are checked
   tc = config.train
   if tc.batch_size % jax.device_count():
     raise ValueError(

@@ -12,6 +12,7 @@ import ml_collections
 import optax
 from flax import nnx
 
+from panojax import workdir as wd
 from panojax.models import panodepth
 
 
@@ -122,9 +123,7 @@ def load_state(
   """(config, graphdef, state, step): a workdir's whole train state at a checkpoint (`step` as
   `checkpoint.Checkpoints.choose` takes it). A predictor needs the model only:
   `inference.load_model`."""
-  from panojax import checkpoint
-
-  with checkpoint.open_run(path, step) as (config, ck, step):
+  with wd.open_run(path, step) as (config, ck, step):
     graphdef, _ = create_state(config)
     state, _ = ck.restore(step, abstract_state(config))
   return config, graphdef, state, int(step)

@@ -1,6 +1,6 @@
 """Where a run's numbers go besides metrics.jsonl: a small writer interface, and TensorBoard.
 
-metrics.jsonl (training.workdir) is always written and is what resuming and the tools read.
+metrics.jsonl (`panojax.workdir`) is always written and is what resuming and the tools read.
 `train.tensorboard = True` also writes TensorBoard event files to workdir/tensorboard/ through
 tensorboardX (`pip install "panojax[tensorboard]"`): it needs no TensorFlow or PyTorch, only
 protobuf, which the core already installs. Only process 0 writes.
@@ -10,7 +10,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from panojax.training.workdir import flat_keys
+from panojax.workdir import flat_keys
 
 
 class Writer:

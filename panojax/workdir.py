@@ -1,5 +1,5 @@
-"""A training run's workdir: claiming it (fresh or resumed, consistent with its checkpoints),
-the loop's settings checked before anything is written, metrics.jsonl and summary.md.
+"""A training run's workdir (panojax-train's output): finding and reading one (what
+inference, evaluation and export use), and claiming and writing one (the training loop).
 
   workdir/config.json      the resolved config (what the predictor and evaluation build from)
   workdir/checkpoints/     orbax, `panojax.checkpoint`
@@ -8,6 +8,7 @@ the loop's settings checked before anything is written, metrics.jsonl and summar
   workdir/summary.md       the last evaluation's tables
 """
 
+import contextlib
 import json
 import pathlib
 from typing import TextIO
@@ -18,7 +19,52 @@ import numpy as np
 
 from panojax import checkpoint, io, metrics
 from panojax.data import sources
-from panojax.models import panodepth
+
+
+def find_workdir(path) -> pathlib.Path:
+  """The workdir holding config.json, given it or its checkpoints/ folder."""
+  path = pathlib.Path(path)
+  for cand in (path, path.parent):
+    if (cand / "config.json").is_file() and (cand / "checkpoints").is_dir():
+      return cand
+  raise FileNotFoundError(
+    f"{path}: not a panojax workdir (expected config.json and checkpoints/ from panojax-train)"
+  )
+
+
+def load_config(workdir) -> ml_collections.ConfigDict:
+  return ml_collections.ConfigDict(json.loads((pathlib.Path(workdir) / "config.json").read_text()))
+
+
+def eval_record(workdir, step) -> dict:
+  """The validation metrics ("metric/..." and the other protocols' keys) that the run logged
+  at `step` in metrics.jsonl; {} if it logged none there."""
+  path = find_workdir(workdir) / "metrics.jsonl"
+  found = {}
+  if path.is_file():
+    for line in path.read_text().splitlines():
+      try:
+        rec = json.loads(line)
+      except json.JSONDecodeError:  # a line cut by a kill
+        continue
+      if rec.get("kind") == "eval" and rec.get("step") == step:
+        found = {k: v for k, v in rec.items() if "/" in k}
+  return found
+
+
+@contextlib.contextmanager
+def open_run(path, step=None):
+  """Yields (config, Checkpoints, the chosen step) of a workdir (or its checkpoints/ folder);
+  `step` as `Checkpoints.choose` takes it, checked before anything is read. The manager is
+  closed after the block."""
+  step = checkpoint.step_choice(step)
+  workdir = find_workdir(path)
+  config = load_config(workdir)
+  ck = checkpoint.Checkpoints(workdir / "checkpoints", save_every=1)
+  try:
+    yield config, ck, ck.choose(step)
+  finally:
+    ck.close()
 
 
 def jsonable(d: dict) -> dict:
@@ -30,72 +76,6 @@ def jsonable(d: dict) -> dict:
     )
     for k, v in d.items()
   }
-
-
-def check_loop_config(config: ml_collections.ConfigDict) -> None:
-  """Raises ValueError naming the first bad field of the loop's settings (config.train,
-  config.eval).
-
-  Checked before anything is written: a zero interval would stop the run with a
-  ZeroDivisionError after its first step, and a misspelt on_nonfinite would skip bad steps.
-  """
-  tc, ev = config.train, config.eval
-  fields = (
-    ("train.batch_size", tc.batch_size, 1),
-    ("train.num_steps", tc.num_steps, 0),
-    ("train.coarse_only_steps", tc.coarse_only_steps, 0),
-    ("train.log_every", tc.log_every, 1),
-    ("train.checkpoint_every", tc.checkpoint_every, 1),
-    ("eval.every", ev.every, 1),
-    ("eval.batch_size", ev.batch_size, 1),
-  )
-  if ev.max_batches is not None:
-    fields += (("eval.max_batches", ev.max_batches, 1),)
-  for name, value, least in fields:
-    if isinstance(value, bool) or not isinstance(value, int) or value < least:
-      raise ValueError(f"{name}: need an integer >= {least}, got {value!r}")
-  timeout = tc.get("save_on_signal_timeout")
-  if timeout is not None and (
-    isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not timeout > 0
-  ):
-    raise ValueError(f"train.save_on_signal_timeout: need seconds > 0 or None, got {timeout!r}")
-  if tc.on_nonfinite not in ("stop", "skip"):
-    raise ValueError(f"train.on_nonfinite: expected 'stop' or 'skip', got {tc.on_nonfinite!r}")
-  if not 0 <= ev.d_min < ev.d_max:
-    raise ValueError(f"eval.d_min, eval.d_max: need 0 <= d_min < d_max, got {ev.d_min}, {ev.d_max}")
-
-
-def check_config(config: ml_collections.ConfigDict) -> None:
-  """Raises ValueError naming the first bad field of `config`, before a run writes anything:
-  the loop's settings (`check_loop_config`), the model (built abstractly, so every
-  constructor's check runs) and the input size the network can take."""
-  from panojax import inference
-
-  check_loop_config(config)
-  m, tc, h = config.model, config.train, config.data.height
-  try:
-    inference.abstract_model(m)
-  except (ValueError, TypeError) as e:
-    raise ValueError(f"config.model: {e}") from None
-  has = panodepth.MODES[m.mode]  # a known mode: abstract_model checked it
-  if has.stereo and h % 16:
-    raise ValueError(f"data.height: the stereo network needs a multiple of 16, got {h}")
-  if has.coarse:
-    if h % 4:
-      raise ValueError(f"data.height: CoordNet needs a multiple of 4, got {h}")
-    if max(m.coarse.aspp_dilations) > h // 2:  # wider than the 1/4-resolution map's width
-      raise ValueError(
-        f"model.coarse.aspp_dilations: {tuple(m.coarse.aspp_dilations)} need a "
-        f"1/4-resolution map at least {max(m.coarse.aspp_dilations)} pixels "
-        f"wide; data.height {h} gives {h // 2} (use a larger height or smaller "
-        "dilations)"
-      )
-  if has.staged and 0 < tc.num_steps <= tc.coarse_only_steps:
-    raise ValueError(
-      f"train.coarse_only_steps ({tc.coarse_only_steps}) >= train.num_steps "
-      f"({tc.num_steps}): the run would train the coarse stage only; lower "
-      "train.coarse_only_steps, or train model.mode='coarse'"
-    )
 
 
 def flat_keys(d: dict, prefix: str = "") -> dict:
