@@ -1,5 +1,6 @@
 import json
 import os
+import pathlib
 import shutil
 import signal
 import subprocess
@@ -7,6 +8,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -170,41 +172,22 @@ def test_a_full_disk_stops_the_run_and_resuming_continues_exactly(tmp_path, monk
     np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
 
 
-def test_the_loop_reads_nothing_from_the_device_between_logs(tmp_path, monkeypatch):
+def test_the_loop_reads_nothing_from_the_device_between_logs(tmp_path):
   # A read (int(), np.asarray, device_get) of any jax array between two steps would make the
-  # host wait for the step, instead of reading and transferring the next batch meanwhile. On a
-  # CPU jax's transfer guard sees no transfers, so the reads are counted where arrays give up
-  # their values.
-  from jax._src import array
-
-  c = tiny(6)
-  c.train.log_every = c.train.checkpoint_every = c.eval.every = 3
-  calls, reads = [0], []
-  value, to_numpy = array.ArrayImpl._value, array.ArrayImpl.__array__
-  monkeypatch.setattr(
-    array.ArrayImpl, "_value", property(lambda a: (reads.append(calls[0]), value.fget(a))[1])
+  # host wait for the step, instead of reading and transferring the next batch meanwhile.
+  script = pathlib.Path(__file__).with_name("host_reads.py")
+  env = {k: v for k, v in os.environ.items() if k != "PANOJAX_CPU_SETUP"}
+  out = subprocess.run(
+    [sys.executable, str(script), str(tmp_path)],
+    capture_output=True,
+    text=True,
+    env=env,
+    timeout=600,
   )
-  monkeypatch.setattr(
-    array.ArrayImpl,
-    "__array__",
-    lambda a, *args, **kw: (reads.append(calls[0]), to_numpy(a, *args, **kw))[1],
-  )
-  real = step_lib.train_steps
-
-  def counted(step):
-    def run(*args):
-      calls[0] += 1
-      return step(*args)
-
-    return run
-
-  monkeypatch.setattr(
-    step_lib, "train_steps", lambda g, cfg: {k: counted(f) for k, f in real(g, cfg).items()}
-  )
-  reads.clear()
-  training.train(c, tmp_path / "run", progress=False)
-  between = sorted({n for n in reads if 0 < n < 6})
-  assert between == [3], between  # after step 3 only: its log, evaluation and checkpoint
+  assert out.returncode == 0, out.stderr[-3000:]
+  res = json.loads(out.stdout.strip().splitlines()[-1])
+  assert res["steps"] == 6
+  assert res["waited"] == [3], res  # after step 3 only: its log, evaluation and checkpoint
 
 
 def test_runs_with_the_same_steps_share_their_compiled_steps():
@@ -348,7 +331,6 @@ def test_first_stage_leaves_the_stereo_optimizer_untouched():
   """The coarse-alone stage must not advance the stereo group's Adam count, moments or
   schedule, so the second stage starts it fresh; the coarse group does advance. (The
   "refine" mode has the same two groups and compiles in a fraction of the two-stage time.)"""
-  import jax.numpy as jnp
 
   c = tiny(mode="refine")
   graphdef, state = state_lib.create_state(c)
