@@ -41,12 +41,13 @@ def stereo(width="paper"):
   c = ml_collections.ConfigDict()
   c.width = 32  # PSMNet's firstconv width; layers use 1x, 2x, 4x
   c.blocks = (3, 16, 3, 3)  # BasicBlocks in layer1..layer4
-  c.feature_channels = (32, 16, 8)  # cost-volume features at levels 1, 2, 3
+  c.feature_channels = (32, 16, 8)  # cost-volume features at 1/4, 1/2 and full resolution
   c.spp_scales = (64, 32, 16, 8)
-  # The 3D aggregation's width per level.
+  # The 3D aggregation's width per resolution.
   c.volume_channels = (56, 28, 14) if width == "paper" else (32, 16, 8)
-  c.hourglasses = (3, 3, 3)  # stacked hourglasses per level (PSMNet: 3)
+  c.hourglasses = (3, 3, 3)  # stacked hourglasses per resolution (PSMNet: 3)
   c.planes = (48, 24)  # D_l; len = number of levels (1 to 3)
+  c.first_scale = 4  # level 1 at 1/4 resolution (paper); 2: at 1/2
   c.interval_ratio = (0.5, 0.25)  # level l > 1 interval / level-1 spacing (inverse depth)
   c.plane_mode = "inverse"  # inverse | uniform | random (level 1)
   c.plane_seed = 0  # for plane_mode = random

@@ -219,6 +219,36 @@ def test_stereo_rejects_bad_shapes():
     panodepth.PanoDepth.from_config(bad, rngs=nnx.Rngs(0))
 
 
+def test_first_scale_starts_the_cascade_at_half_resolution(monkeypatch):
+  """first_scale=2: one level matching at 1/2 resolution with the 1/2-resolution widths (the
+  two-level cascade's output resolution), against 1/4 for the default."""
+  from panojax import swl
+
+  volumes = []
+  real = swl.variance_cost_volume
+  monkeypatch.setattr(
+    swl,
+    "variance_cost_volume",
+    lambda ref, *a, **kw: (volumes.append(ref.shape), real(ref, *a, **kw))[1],
+  )
+  images, sources = jnp.zeros((1, 32, 64, 3)), jnp.zeros((1, 2, 32, 64, 3))
+  for first_scale, size in [(4, (8, 16)), (2, (16, 32))]:
+    c = models.tiny().stereo
+    c.planes, c.first_scale = (8,), first_scale
+    net = stereo_net(c)
+    volumes.clear()
+    out = net(images, sources, jnp.array([-0.24, 0.24]))
+    assert [v[:2] for v in volumes] == [size] and out["levels"][0].shape == (1, 32, 64)
+    channels = c.feature_channels[{4: 0, 2: 1}[first_scale]]
+    assert volumes[0][-1] == channels == net.aggregations[0].dres0[0].conv.kernel.shape[-2]
+  c.planes = (8, 8, 4)
+  with pytest.raises(ValueError, match="1 to 2 cascade levels from 1/2"):
+    stereo_net(c)
+  c.first_scale = 8
+  with pytest.raises(ValueError, match="first_scale"):
+    stereo_net(c)
+
+
 def test_yaw_roll_of_input_rolls_output(batch):
   """Seam padding makes both stages yaw-equivariant, for rolls by multiples of the total
   stride (32 columns here: the SPP's coarsest pooling window at 1/4 resolution).

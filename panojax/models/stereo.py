@@ -3,10 +3,12 @@ with SPP, shared over the M + 1 views; per cascade level an SWL cost volume (var
 views), PSMNet's stacked 3D hourglass and softmax regression in inverse depth.
 
 Levels run coarse to fine at 1/4, 1/2 and full resolution (an FPN-style upsampling path gives
-the finer features). Level 1 sweeps `planes[0]` hypothesis planes over [d_min, d_max]; level
-l > 1 re-centres `planes[l-1]` per-pixel planes on the previous level's (upsampled,
-stop-gradient) depth with `swl.cascade_planes`, at an inverse-depth interval of
-`interval_ratio[l-2]` times level 1's plane spacing.
+the finer features); `first_scale=2` starts them at 1/2 instead (a one-level cascade at the
+two-level one's output resolution, the control of the paper's level ablation). Level 1 sweeps
+`planes[0]` hypothesis planes over [d_min, d_max]; level l > 1 re-centres `planes[l-1]`
+per-pixel planes on the previous level's (upsampled, stop-gradient) depth with
+`swl.cascade_planes`, at an inverse-depth interval of `interval_ratio[l-2]` times level 1's
+plane spacing.
 
 `level1="prior"` (a panojax option, not the paper's) treats a given depth map -- in PanoDepth
 the coarse network's -- as level 0 of the cascade: level 1's planes are re-centred on it
@@ -39,10 +41,11 @@ class SphericalStereo(nnx.Module):
 
   Args (the paper's values are in configs/models.py):
     width, blocks: PSMNet's first width (its layers use 1x, 2x, 4x) and BasicBlocks per layer.
-    feature_channels, volume_channels, hourglasses: per level, the cost volume's features, the
-      3D aggregation's width and its stacked hourglasses.
+    feature_channels, volume_channels, hourglasses: per resolution (1/4, 1/2, full), the cost
+      volume's features, the 3D aggregation's width and its stacked hourglasses.
+    first_scale: level 1's resolution, 1/4 (4, paper) or 1/2 (2).
     spp_scales: SPP pooling windows (pixels of the 1/4-resolution map).
-    planes: D_l per level (1 to 3 levels, each divisible by 4).
+    planes: D_l per level (1 to 3 levels from 1/4, 1 or 2 from 1/2; each divisible by 4).
     interval_ratio: level l > 1's inverse-depth interval over level 1's plane spacing.
     d_min, d_max: metres, the sweep's range.
     plane_mode, plane_seed: level 1's planes ("inverse", "uniform" or "random").
@@ -68,12 +71,19 @@ class SphericalStereo(nnx.Module):
     level1: str,
     prior_interval_ratio: float,
     warp: str,
+    first_scale: int,
     rngs: nnx.Rngs,
   ):
     self.planes = tuple(int(d) for d in planes)
     self.num_levels = len(self.planes)
-    if not 1 <= self.num_levels <= 3:
-      raise ValueError(f"planes: 1 to 3 cascade levels, got {self.planes}")
+    if first_scale not in (4, 2):
+      raise ValueError(f"first_scale: level 1 at 1/4 (4) or 1/2 (2), got {first_scale!r}")
+    self.skipped = {4: 0, 2: 1}[first_scale]  # resolutions coarser than level 1's
+    if not 1 <= self.num_levels <= 3 - self.skipped:
+      raise ValueError(
+        f"planes: 1 to {3 - self.skipped} cascade levels from 1/{first_scale} resolution, "
+        f"got {self.planes}"
+      )
     if warp not in swl.WARP_MODES:
       raise ValueError(f"warp: expected one of {swl.WARP_MODES}, got {warp!r}")
     if level1 not in LEVEL1_MODES:
@@ -91,7 +101,7 @@ class SphericalStereo(nnx.Module):
       blocks=blocks,
       spp_scales=spp_scales,
       feature_channels=feature_channels,
-      num_levels=self.num_levels,
+      num_levels=self.skipped + self.num_levels,
       rngs=rngs,
     )
     # With the prior, zero final cost convolutions: flat logits, so the untrained net returns
@@ -99,13 +109,13 @@ class SphericalStereo(nnx.Module):
     self.aggregations = nnx.List(
       [
         aggregation.Aggregation(
-          feature_channels[l],
-          volume_channels[l],
-          hourglasses[l],
+          feature_channels[r],
+          volume_channels[r],
+          hourglasses[r],
           zero_heads=self.use_prior,
           rngs=rngs,
         )
-        for l in range(self.num_levels)
+        for r in range(self.skipped, self.skipped + self.num_levels)
       ]
     )
     key = jax.random.key(plane_seed)
@@ -117,7 +127,8 @@ class SphericalStereo(nnx.Module):
     b, h, w, _ = images.shape
     m = sources.shape[1]
     baselines = self._check_inputs(images, sources, baselines, prior)
-    feats = self.features(jnp.concatenate([images[:, None], sources], 1).reshape(-1, h, w, 3))
+    views = jnp.concatenate([images[:, None], sources], 1).reshape(-1, h, w, 3)
+    feats = self.features(views)[self.skipped :]
     spacing = (1 / self.d_min - 1 / self.d_max) / (self.planes[0] - 1)
     estimate = None  # with the prior: the inverse depth so far, full resolution
     if self.use_prior:
