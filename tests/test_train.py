@@ -389,6 +389,41 @@ def test_warm_start_takes_the_coarse_net_and_its_adam_state_only():
     state_lib.warm_start(fresh, {"other": np.zeros(3)})
 
 
+def test_init_from_takes_each_stage_from_its_own_run(tmp_path):
+  """`train.init_from="a,b"`: a two-stage model's CoordNet from a coarse run, its stereo net
+  from a stereo run (as saved: no training is needed to check what is copied)."""
+  from panojax.training import loop
+
+  saved = {}
+  for mode, seed in (("coarse", 1), ("stereo", 2)):
+    c = get_config()
+    c.model.mode, c.seed = mode, seed
+    _, saved[mode] = state_lib.create_state(c)
+    (tmp_path / mode).mkdir()
+    (tmp_path / mode / "config.json").write_text(c.to_json_best_effort())
+    ck = checkpoint.Checkpoints(tmp_path / mode / "checkpoints", save_every=1, writer=True)
+    ck.save(1, saved[mode], {}, force=True)
+    ck.close()
+  c = get_config()
+  c.train.init_from = f"{tmp_path / 'coarse'},{tmp_path / 'stereo'}"
+
+  class Empty:
+    def latest_step(self):
+      return None
+
+  _, state, start = loop._initial_state(c, Empty(), None, resume=False)
+  flat = lambda t: {
+    jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_flatten_with_path(t)[0]
+  }
+  out, coarse, stereo = flat(state[0]), flat(saved["coarse"][0]), flat(saved["stereo"][0])
+  assert start == 0
+  for stage, source in (("coarse", coarse), ("stereo", stereo)):
+    keys = [k for k in out if k.startswith(f"['{stage}']")]
+    assert keys
+    for k in keys:
+      np.testing.assert_array_equal(out[k], source[k])
+
+
 def _logged_step(workdir):
   """The last training step metrics.jsonl records (0 before any)."""
   path = workdir / "metrics.jsonl"

@@ -79,12 +79,11 @@ def _initial_state(config, ckpt, it, resume):
     state, data_state = ckpt.restore(latest, state_lib.abstract_state(config))
     it.set_state(data_state)
     return graphdef, state, latest
-  if config.train.init_from:
-    _, _, source, source_step = state_lib.load_state(config.train.init_from)
+  for source_dir in filter(None, config.train.init_from.split(",")):  # later ones win
+    _, _, source, source_step = state_lib.load_state(source_dir)
     state, copied, n = state_lib.warm_start(state, source)
     print(
-      f"init_from: {copied} of {n} state arrays from {config.train.init_from} (step {source_step})",
-      flush=True,
+      f"init_from: {copied} of {n} state arrays from {source_dir} (step {source_step})", flush=True
     )
   return graphdef, state, 0
 
