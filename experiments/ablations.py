@@ -19,6 +19,7 @@ from panojax.configs.base import base_config
 STEREO_STEPS = 160
 STAGES_STEPS = 240
 LONG_PRETRAIN_STEPS, LONG_STEPS = 1000, 3000  # the long end-to-end phase, from a trained CoordNet
+JOINT_STEREO_STEPS, JOINT_STEPS = 500, 500  # the stereo net's pretraining; the joint phase
 STEREO_SEEDS = (0, 1, 2, 3, 4)  # the stereo rows are cheap: 5 seeds
 STAGES_SEEDS = (0, 1, 2)
 VERTICAL = ((0.0, -0.24, 0.0), (0.0, 0.24, 0.0))
@@ -32,6 +33,10 @@ STEREO_ROWS = {
     {"warp": "disparity", "planes": (24,)},
   ),
   "swl_1level": ("SWL (linear), one level, D=24", {"planes": (24,)}),
+  "swl_1level_half": (
+    "SWL (linear), one level at 1/2 resolution (the two-level output's), D=24",
+    {"planes": (24,), "first_scale": 2},
+  ),
   "planes_1x16": ("one level, D=16", {"planes": (16,)}),
   "planes_1x32": ("one level, D=32", {"planes": (32,)}),
   "planes_2x16_8": ("two levels, D1=16, D2=8", {"planes": (16, 8)}),
@@ -106,7 +111,7 @@ STAGES_ROWS = {
   ),
 }
 # A trained CoordNet, then a long phase from it (each `from` row starts from that row's latest
-# checkpoint at the same seed: the runner sets train.init_from).
+# checkpoint at the same seed, several rows joined by commas: the runner sets train.init_from).
 LONG_ROWS = {
   "long_pretrain": ("CoordNet alone, the long rows' starting point", {"mode": "coarse"}),
   "long_coarse": (
@@ -122,7 +127,39 @@ LONG_ROWS = {
     {"mode": "two_stage", "level1": "prior", "from": "long_pretrain"},
   ),
 }
-ROWS = {**STEREO_ROWS, **STAGES_ROWS, **LONG_ROWS}
+# Both stages pretrained, then joint: the long rows' CoordNet and a stereo net trained alone on
+# exact renders of the pipeline's views, then end to end; against the CoordNet continued alone
+# for as many steps, and for as long (`wall_time_of`: its steps are set by the runner from the
+# two rows' times, measured in the same piece of work).
+JOINT_ROWS = {
+  "joint_stereo_pre": (
+    "the stereo stage alone on exact renders of the pipeline's 3 views (the joint row's start)",
+    {"mode": "stereo"},
+  ),
+  "joint_panodepth": (
+    "PanoDepth end to end from the trained CoordNet and the trained stereo net",
+    {"mode": "two_stage", "from": "long_pretrain,joint_stereo_pre"},
+  ),
+  "joint_coarse": (
+    "CoordNet continued alone, as many steps",
+    {"mode": "coarse", "from": "long_pretrain"},
+  ),
+  "joint_coarse_time": (
+    "CoordNet continued alone for the joint row's training time",
+    {"mode": "coarse", "from": "long_pretrain", "wall_time_of": "joint_panodepth"},
+  ),
+}
+ROWS = {**STEREO_ROWS, **STAGES_ROWS, **LONG_ROWS, **JOINT_ROWS}
+
+
+def with_steps(c, steps):
+  """`c` trained for `steps`: the learning rates halved and a checkpoint at half the run,
+  validation once at the end (the test evaluation follows)."""
+  c.optim.decay_every = max(steps // 2, 1)
+  c.train.num_steps = steps
+  c.train.checkpoint_every = max(steps // 2, 1)
+  c.eval.every = steps
+  return c
 
 
 def _cpu_base(steps):
@@ -138,14 +175,19 @@ def _cpu_base(steps):
   c.data.height = 64
   c.data.num_train, c.data.num_val, c.data.num_test = 2000, 16, 64
   c.optim.lr_coarse = c.optim.lr_stereo = 1e-3
-  c.optim.decay_every = steps // 2
   c.train.batch_size = 4
-  c.train.num_steps = steps
   c.train.log_every = 25
-  c.train.checkpoint_every = steps // 2
   c.train.keep_best = 1
-  c.eval.every = steps  # validation once, at the end (test eval follows)
   c.eval.batch_size = 8
+  return with_steps(c, steps)
+
+
+def _stereo_stage_alone(c):
+  """The pipeline's stereo stage alone, on given views (the exact renders, or DIBR of the
+  ground truth where data.views_from says so)."""
+  c.model.views = PIPELINE_VIEWS
+  c.data.with_views = True
+  c.loss.stereo_weight = 1.0
   return c
 
 
@@ -178,11 +220,14 @@ def row_config(row):
       elif k != "mode":
         c.model.stereo[k] = v
     c.train.coarse_only_steps = STAGES_STEPS // 4 if c.model.mode == "two_stage" else 0
-    if c.model.mode == "stereo":  # the pipeline's stereo stage alone, on given views
-      c.model.views = PIPELINE_VIEWS
-      c.data.with_views = True
-      c.loss.stereo_weight = 1.0
-    return c
+    return _stereo_stage_alone(c) if c.model.mode == "stereo" else c
+  if row in JOINT_ROWS:
+    c = _cpu_base(JOINT_STEREO_STEPS if row == "joint_stereo_pre" else JOINT_STEPS)
+    c.model.mode = overrides["mode"]
+    c.train.coarse_only_steps = 0
+    c.ablation_from = overrides.get("from", "")
+    c.ablation_wall_time_of = overrides.get("wall_time_of", "")
+    return _stereo_stage_alone(c) if c.model.mode == "stereo" else c
   c = _cpu_base(STEREO_STEPS)
   c.model.mode = "stereo"
   c.model.views = VERTICAL

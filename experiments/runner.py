@@ -18,7 +18,10 @@ import time
 
 import numpy as np
 
+from experiments.ablations import with_steps
+
 PAIR = 2  # the paper's evaluation batch: the median scale is shared by 2 images
+PIECE = f"{platform.node()}-{os.getpid()}-{int(time.time())}"  # this run of the suites
 
 
 def result_path(results, row, seed):
@@ -121,21 +124,52 @@ def training_curve(row_workdir):
   return {"train": train, "val": val}
 
 
+def step_seconds(result):
+  """The training time of a result's steps (from its curve; evaluations left out)."""
+  return result["curve"]["train"][-1][2]
+
+
+def wall_time_steps(row, seed, other, results):
+  """The steps that give `row` the training time of row `other` at `seed`: its time over the
+  step time of the row that `row` equals but for its length (`row` less its "_time" suffix).
+  Both results must come from this piece of work (this process), so the pair is timed on one
+  machine with nothing between; otherwise ValueError says which results to remove."""
+  base = row.removesuffix("_time")
+  found = {r: load_result(results, r, seed) for r in (other, base)}
+  stale = [r for r, res in found.items() if res is None or res.get("piece") != PIECE]
+  if stale:
+    raise ValueError(
+      f"{row} seed {seed}: an equal-wall-time row needs {' and '.join(found)} timed in the "
+      f"same run of the suite; remove "
+      + ", ".join(str(result_path(results, r, seed)) for r in stale)
+      + " and run the suite again"
+    )
+  per_step = step_seconds(found[base]) / found[base]["steps"]
+  return max(1, round(step_seconds(found[other]) / per_step))
+
+
 def run_row(row, seed, config, workdir, results, *, progress=True):
   """Trains `row` at `seed` (resuming a partial run), evaluates it on the test split and
   writes its result file; returns the result."""
   from flax import nnx
 
-  from panojax import io, training
+  from panojax import checkpoint, io, training
   from panojax.models import panodepth
 
   config = config.copy_and_resolve_references()
   config.seed = seed  # the initialisation and the data order
   d = pathlib.Path(workdir) / "rows" / row / f"seed{seed}"
   start = config.get("ablation_from")
-  if start:  # a row that continues another row's run at the same seed
-    config.train.init_from = str(pathlib.Path(workdir) / "rows" / start / f"seed{seed}")
-  t0 = time.perf_counter()
+  if start:  # a row that continues other rows' runs at the same seed
+    rows = pathlib.Path(workdir) / "rows"
+    config.train.init_from = ",".join(str(rows / r / f"seed{seed}") for r in start.split(","))
+  if config.get("ablation_wall_time_of"):
+    with_steps(config, wall_time_steps(row, seed, config.ablation_wall_time_of, results))
+  # A resumed run's steps up to its checkpoint count too (their time from its log).
+  saved = checkpoint.saved_steps(d / "checkpoints")
+  log = (d / "metrics.jsonl").is_file()
+  earlier = [r for r in training_curve(d)["train"] if r[0] <= saved[-1]] if saved and log else []
+  t0 = time.perf_counter() - (earlier[-1][2] if earlier else 0.0)
   training.train(config, d, progress=progress)
   t1 = time.perf_counter()
   test = test_metrics(d)
@@ -149,6 +183,7 @@ def run_row(row, seed, config, workdir, results, *, progress=True):
     "train_seconds": round(t1 - t0, 1),
     "eval_seconds": round(t2 - t1, 1),
     "machine": machine(),
+    "piece": PIECE,
     "curve": training_curve(d),
     **test,
   }

@@ -65,7 +65,9 @@ SUITES = {
     claims=[("swl_1level", "disparity_1level"), ("stereo_base", "swl_1level")],
   ),
   "cascade": dict(
-    title="Claim 3: two cascade levels beat one, more planes help (paper Table 6)",
+    title="Claim 3: two cascade levels beat one, more planes help (paper Table 6); "
+    "`swl_1level_half` is one level at the two-level output's 1/2 resolution (the paper's "
+    "one-level rows output at 1/4)",
     paper_table="Table 6",
     seeds=STEREO_SEEDS,
     rows={
@@ -87,6 +89,7 @@ SUITES = {
       "planes_2x32_16": _paper(
         0.0166, 0.0062, 0.1419, 0.0513, 0.9933, 0.9976, 0.9989, label="2 levels, D1=64, D2=32"
       ),
+      "swl_1level_half": None,
     },
     claims=[
       ("planes_2x16_8", "planes_1x16"),
@@ -96,6 +99,7 @@ SUITES = {
       ("planes_1x32", "swl_1level"),
       ("stereo_base", "planes_2x16_8"),
       ("planes_2x32_16", "stereo_base"),
+      ("stereo_base", "swl_1level_half"),  # two levels beat one at equal output resolution
     ],
   ),
   "directions": dict(
@@ -241,4 +245,21 @@ SUITES["long"] = dict(
   seeds=(0,),
   rows={"long_pretrain": None, "long_coarse": None, "long_panodepth": None, "long_prior": None},
   claims=[("long_panodepth", "long_coarse"), ("long_prior", "long_coarse")],
+)
+
+
+SUITES["joint"] = dict(
+  title="Both stages pretrained, then joint: the long rows' CoordNet and a stereo net trained "
+  "alone on exact renders, then end to end, against the CoordNet continued alone for as many "
+  "steps and for as long (`joint_coarse_time`, timed in the same piece of work)",
+  paper_table=None,
+  seeds=STAGES_SEEDS,
+  rows={
+    "long_pretrain": None,
+    "joint_stereo_pre": None,
+    "joint_panodepth": None,
+    "joint_coarse": None,
+    "joint_coarse_time": None,
+  },
+  claims=[("joint_panodepth", "joint_coarse"), ("joint_panodepth", "joint_coarse_time")],
 )

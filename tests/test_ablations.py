@@ -165,6 +165,28 @@ def test_two_level_bootstrap_matches_a_numpy_reference():
   assert low < diff.mean() < high
 
 
+def test_an_equal_wall_time_row_takes_its_steps_from_a_pair_timed_together(tmp_path):
+  c = ablations.row_config("joint_coarse_time")
+  assert c.ablation_wall_time_of == "joint_panodepth" and c.ablation_from == "long_pretrain"
+  assert ablations.row_config("joint_panodepth").ablation_from == "long_pretrain,joint_stereo_pre"
+  for row, steps, seconds in (("joint_panodepth", 500, 400.0), ("joint_coarse", 500, 80.0)):
+    write_fake(tmp_path, row, 0, 0.1)
+    rec = json.loads(runner.result_path(tmp_path, row, 0).read_text())
+    rec |= {"steps": steps, "piece": runner.PIECE}
+    rec["curve"]["train"] = [[250, 0.5, seconds / 2], [500, 0.4, seconds]]
+    runner.result_path(tmp_path, row, 0).write_text(json.dumps(rec))
+  steps = runner.wall_time_steps("joint_coarse_time", 0, "joint_panodepth", tmp_path)
+  assert steps == 2500  # 400 s at 0.16 s per CoordNet step
+  cfg = ablations.with_steps(c, steps)
+  assert (cfg.train.num_steps, cfg.optim.decay_every, cfg.eval.every) == (2500, 1250, 2500)
+  rec["piece"] = "an earlier piece"
+  runner.result_path(tmp_path, "joint_coarse", 0).write_text(json.dumps(rec))
+  with pytest.raises(
+    ValueError, match="timed in the same run of the suite; remove .*joint_coarse/seed0.json "
+  ):
+    runner.wall_time_steps("joint_coarse_time", 0, "joint_panodepth", tmp_path)
+
+
 def test_runner_resumes_seed_major_and_never_reruns(tmp_path):
   suite = suites.SUITES["swl"]
   write_fake(tmp_path, "stereo_base", 0, 0.1)  # a result left by an earlier piece
