@@ -18,6 +18,7 @@ import ml_collections
 import numpy as np
 
 from panojax import checkpoint, io, metrics
+from panojax.configs.base import base_config
 from panojax.data import sources
 
 
@@ -32,8 +33,23 @@ def find_workdir(path) -> pathlib.Path:
   )
 
 
+def saved_config(path: pathlib.Path) -> dict:
+  """A run's config.json as a dict, with the fields panojax gained since the run was made at
+  their defaults (a new field's default keeps the behaviour from before it)."""
+
+  def fill(saved, defaults):
+    for k, v in defaults.items():
+      if k not in saved:
+        saved[k] = v
+      elif isinstance(v, dict) and isinstance(saved[k], dict):
+        fill(saved[k], v)
+    return saved
+
+  return fill(json.loads(path.read_text()), json.loads(base_config().to_json_best_effort()))
+
+
 def load_config(workdir) -> ml_collections.ConfigDict:
-  return ml_collections.ConfigDict(json.loads((pathlib.Path(workdir) / "config.json").read_text()))
+  return ml_collections.ConfigDict(saved_config(pathlib.Path(workdir) / "config.json"))
 
 
 def eval_record(workdir, step) -> dict:
@@ -133,9 +149,7 @@ def claim(
       "num_steps beyond it to train on, or evaluate that checkpoint"
     )
   saved = workdir / "config.json"
-  changed = (
-    resume_changes(json.loads(saved.read_text()), config) if steps_there and saved.is_file() else []
-  )
+  changed = resume_changes(saved_config(saved), config) if steps_there and saved.is_file() else []
   if write:
     if changed:
       print(

@@ -218,6 +218,20 @@ def test_runs_with_the_same_steps_share_their_compiled_steps():
   assert not same(step_lib.eval_step(model_graphdef, d), eval_a)
 
 
+def test_a_run_from_before_a_new_field_loads_and_resumes_with_its_default(tmp_path):
+  from panojax import workdir as wd
+
+  c = tiny(6)
+  saved = json.loads(c.to_json_best_effort())
+  del saved["model"]["stereo"]["first_scale"], saved["train"]["init_from"]  # fields added later
+  (tmp_path / "config.json").write_text(json.dumps(saved))
+  (tmp_path / "checkpoints" / "2").mkdir(parents=True)
+  loaded = wd.load_config(tmp_path)
+  assert loaded.model.stereo.first_scale == 4 and loaded.train.init_from == ""
+  assert loaded.model.to_dict() == json.loads(c.model.to_json_best_effort())
+  assert wd.claim(tmp_path, c, None, write=False)  # resumes: the same model as before
+
+
 @pytest.mark.slow
 def test_corrupt_checkpoint_is_a_clear_error_and_newer_good_one_resumes(tmp_path):
   c = tiny(4)
