@@ -40,7 +40,8 @@ def draw_curves(path, name, suite, results):
 
 def draw_validation(path, name, suite, results):
   """Validation Abs Rel of each row against steps and against training seconds (seed 0's
-  curve, for suites whose rows evaluate during training); False where there is none."""
+  curve, for suites whose rows evaluate during training), and dashed, a pipeline's own coarse
+  depth; False where there is none."""
   curves = {}
   for row in suite["rows"]:
     rec = results.get(row, {}).get(suite["seeds"][0])
@@ -49,7 +50,9 @@ def draw_validation(path, name, suite, results):
       train_seconds = np.array([p[2] for p in rec["curve"]["train"]])
       steps = np.array([p[0] for p in rec["curve"]["val"]])
       abs_rel = np.array([p[1] for p in rec["curve"]["val"]])
-      curves[row] = steps, np.interp(steps, train_steps, train_seconds), abs_rel
+      coarse = [p[2] for p in rec["curve"]["val"]]
+      coarse = None if None in coarse else np.array(coarse)
+      curves[row] = steps, np.interp(steps, train_steps, train_seconds), abs_rel, coarse
   if not curves:
     return False
   try:
@@ -60,9 +63,13 @@ def draw_validation(path, name, suite, results):
   from matplotlib import pyplot as plt
 
   fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=110, sharey=True)
-  for row, (steps, seconds, abs_rel) in curves.items():
-    axes[0].plot(steps, abs_rel, marker=".", label=row)
-    axes[1].plot(seconds / 60, abs_rel, marker=".", label=row)
+  for row, (steps, seconds, abs_rel, coarse) in curves.items():
+    (line,) = axes[0].plot(steps, abs_rel, marker=".", label=row)
+    axes[1].plot(seconds / 60, abs_rel, marker=".", color=line.get_color())
+    if coarse is not None:
+      style = dict(linestyle="--", color=line.get_color())
+      axes[0].plot(steps, coarse, label=f"{row}, its coarse depth", **style)
+      axes[1].plot(seconds / 60, coarse, **style)
   axes[0].set(xlabel="step", ylabel="validation Abs Rel (metric protocol)")
   axes[1].set(xlabel="training minutes (this machine)")
   for ax in axes:
