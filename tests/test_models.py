@@ -235,9 +235,9 @@ def test_first_scale_starts_the_cascade_at_half_resolution(monkeypatch):
   for first_scale, size in [(4, (8, 16)), (2, (16, 32))]:
     c = models.tiny().stereo
     c.planes, c.first_scale = (8,), first_scale
-    net = stereo_net(c)
+    net = nnx.eval_shape(lambda c=c: stereo_net(c))  # shapes only: traced, never run
     volumes.clear()
-    out = net(images, sources, jnp.array([-0.24, 0.24]))
+    out = nnx.eval_shape(lambda m: m(images, sources, jnp.array([-0.24, 0.24])), net)
     assert [v[:2] for v in volumes] == [size] and out["levels"][0].shape == (1, 32, 64)
     channels = c.feature_channels[{4: 0, 2: 1}[first_scale]]
     assert volumes[0][-1] == channels == net.aggregations[0].dres0[0].conv.kernel.shape[-2]
