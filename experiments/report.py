@@ -190,6 +190,50 @@ def findings(suite, results, claims):
   return text + "."
 
 
+def second_stage(suites, results, rows):
+  """Every row with a coarse head: its final depth against its own coarse depth (test Abs Rel,
+  metric protocol), the paired per-seed difference and its 95% t-interval. A description of
+  what the second stage adds, not one of the planned claims, so it is not Holm-adjusted."""
+  lines = [
+    "| row | what | steps | seeds | Abs Rel | its coarse depth | Δ = final − coarse | 95% t |",
+    "|---|---|---:|---:|---:|---:|---:|---|",
+  ]
+  tally = {"better": [], "worse": [], "within": [], "one seed": []}
+  means = []
+  for row in dict.fromkeys(r for s in suites.values() for r in s["rows"]):
+    recs = {
+      s: r for s, r in results.get(row, {}).items() if "coarse/metric/abs_rel" in r["per_image"]
+    }
+    if not recs:
+      continue
+    final = seed_means(recs, "metric/abs_rel")
+    coarse = seed_means(recs, "coarse/metric/abs_rel")
+    mean, low, high, _ = stats.paired_t([final[s] - coarse[s] for s in sorted(recs)])
+    if len(recs) < 2:
+      interval, side = "–", "one seed"
+    else:
+      interval = f"[{low:+.4f}, {high:+.4f}]"
+      side = "better" if high < 0 else "worse" if low > 0 else "within"
+    tally[side].append(f"`{row}`")
+    means.append(mean)
+    steps = ", ".join(str(n) for n in sorted({r["steps"] for r in recs.values()}))
+    lines.append(
+      f"| `{row}` | {rows[row][0]} | {steps} | {len(recs)} | {_pm(list(final.values()))} | "
+      f"{_pm(list(coarse.values()))} | {mean:+.4f} | {interval} |"
+    )
+  if len(lines) == 2:
+    return None
+  said = {
+    "better": "better than its own coarse depth beyond the interval",
+    "worse": "worse than it beyond the interval",
+    "within": "within the interval of it",
+    "one seed": "run at one seed only",
+  }
+  parts = [f"{', '.join(v)} {said[k]}" for k, v in tally.items() if v]
+  spread = f"mean Δ from {min(means):+.4f} to {max(means):+.4f}"
+  return "\n".join(lines) + f"\n\nFinal depth ({spread}): " + "; ".join(parts) + "."
+
+
 def suite_cost(suite, results):
   recs = [
     r for row in suite["rows"] for s, r in results.get(row, {}).items() if s in suite["seeds"]
@@ -215,6 +259,7 @@ def machines(results):
 
 
 INTRO = (pathlib.Path(__file__).parent / "report_intro.md").read_text()  # the preface
+SECOND_STAGE = (pathlib.Path(__file__).parent / "report_second_stage.md").read_text().strip()
 
 
 def write_report(results, suites, rows, *, out=None, command="python bin/report.py"):
@@ -241,6 +286,9 @@ def write_report(results, suites, rows, *, out=None, command="python bin/report.
   ]
   if not_run:
     body += ["Not judged yet (fewer than 2 seeds of both rows): " + "; ".join(not_run) + ".", ""]
+  table = second_stage(suites, results, rows)
+  if table:
+    body += ["## What the second stage adds", "", SECOND_STAGE, "", table, ""]
   for name, suite in suites.items():
     n, seconds, steps = suite_cost(suite, results)
     body += [f"## {name}", "", f"**{suite['title']}**", ""]

@@ -244,6 +244,13 @@ def test_report_judges_by_interval_and_is_rebuilt_byte_for_byte(tmp_path):
   assert "| 5 |" in claims["`stereo_base` < `swl_1level`"]
   assert "| 3 | -0.05" in claims["`panodepth@coarse` < `coarse_only`"]  # the coarse head
   assert "The same rows' coarse depth, metric protocol" in first
+  # Each pipeline against its own coarse depth: final - coarse is +0.01 on every image.
+  assert (
+    "| `panodepth` | PanoDepth: CoordNet -> DIBR (3 views) -> two-level SWL stereo | 10 | 3 |"
+    in first
+  )
+  assert "| +0.0100 | [+0.0100, +0.0100] |" in first
+  assert "(mean Δ from +0.0100 to +0.0100): `panodepth` worse than it beyond" in first
   assert "`panodepth` < `coarse_refine` (stages)" in first  # one row missing: not judged
   assert (
     "| `stereo_base` | two-level SWL (linear), D1=24, D2=12, inverse depth, V ±0.24 m | 12k | 5 | 0.10"
