@@ -240,9 +240,9 @@ SUITES |= {
 SUITES["long"] = dict(
   title="Does a long end-to-end phase let the second stage help? 3000 steps from a CoordNet "
   "trained for 1000, against the CoordNet continued alone (validation curves against steps "
-  "and wall time; one seed)",
+  "and wall time of the first seed; the end points at every seed)",
   paper_table=None,
-  seeds=(0,),
+  seeds=STAGES_SEEDS,
   rows={"long_pretrain": None, "long_coarse": None, "long_panodepth": None, "long_prior": None},
   claims=[("long_panodepth", "long_coarse"), ("long_prior", "long_coarse")],
 )
