@@ -238,10 +238,12 @@ def suite_cost(suite, results):
   recs = [
     r for row in suite["rows"] for s, r in results.get(row, {}).items() if s in suite["seeds"]
   ]
+  steal = [r["cpu_steal"] for r in recs if r.get("cpu_steal") is not None]
   return (
     len(recs),
     sum(r["train_seconds"] + r["eval_seconds"] for r in recs),
     sorted({r["steps"] for r in recs}),
+    (min(steal), max(steal), len(steal)) if steal else None,
   )
 
 
@@ -290,17 +292,23 @@ def write_report(results, suites, rows, *, out=None, command="python bin/report.
   if table:
     body += ["## What the second stage adds", "", SECOND_STAGE, "", table, ""]
   for name, suite in suites.items():
-    n, seconds, steps = suite_cost(suite, results)
+    n, seconds, steps, steal = suite_cost(suite, results)
     body += [f"## {name}", "", f"**{suite['title']}**", ""]
     if not n:
       body += ["Not run yet.", ""]
       continue
-    body += [
+    line = (
       f"{n} row/seeds, {', '.join(map(str, steps))} steps each, "
       f"{seconds / 60:.1f} min of training and evaluation (rows shared with other "
-      "suites counted in each).",
-      "",
-    ]
+      "suites counted in each)."
+    )
+    if steal:
+      low, high, k = steal
+      line += (
+        f" The virtual machine's host took {100 * low:.0f}–{100 * high:.0f}% of the CPU time "
+        f"(steal) while {k} of them trained, which stretches their times."
+      )
+    body += [line, ""]
     for protocol, text in PROTOCOLS:
       body += [f"Test split, {text}:", "", row_table(suite, results, rows, "", protocol), ""]
       if any(

@@ -4,9 +4,10 @@ A suite (experiments/ablations.py `SUITES`) names its rows and seeds. One row at
 trains in `workdir/rows/ROW/seedS/` (a bin/train.py workdir, resumed if cut off), is evaluated
 on the test split, and leaves `results/ROW/seedS.json`: the per-image test metrics (both
 protocols, the final and the coarse depth), the median protocol pooled over pairs of images as
-the paper's code computes it, the training curve, the steps, the seconds and the machine. A
-row/seed whose result exists is never run again, so the suites run in pieces; a row shared by
-several suites is trained once. `python bin/report.py` builds REPORT.md from the results alone.
+the paper's code computes it, the training curve, the steps, the seconds, the machine and the
+share of its CPU time that a virtual machine's host stole. A row/seed whose result exists is
+never run again, so the suites run in pieces; a row shared by several suites is trained once.
+`python bin/report.py` builds REPORT.md from the results alone.
 """
 
 import importlib.metadata
@@ -50,6 +51,27 @@ def machine():
     except importlib.metadata.PackageNotFoundError:
       versions[name] = None
   return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), **versions}
+
+
+def cpu_ticks():
+  """(steal, total) clock ticks of all CPUs since boot (Linux /proc/stat), or None elsewhere.
+  Steal is the time a virtual machine's host ran something else: it stretches wall time
+  without the run doing less work, so the results record its share."""
+  try:
+    fields = pathlib.Path("/proc/stat").read_text().split("\n", 1)[0].split()
+  except OSError:
+    return None
+  if fields[:1] != ["cpu"] or len(fields) < 9:
+    return None
+  ticks = [int(v) for v in fields[1:9]]  # user nice system idle iowait irq softirq steal
+  return ticks[7], sum(ticks)
+
+
+def steal_share(before, after):
+  """The share of CPU time stolen by the host between two `cpu_ticks()` (None if unknown)."""
+  if before is None or after is None or after[1] <= before[1]:
+    return None
+  return round((after[0] - before[0]) / (after[1] - before[1]), 3)
 
 
 def _rounded(values):
@@ -170,8 +192,10 @@ def run_row(row, seed, config, workdir, results, *, progress=True):
   log = (d / "metrics.jsonl").is_file()
   earlier = [r for r in training_curve(d)["train"] if r[0] <= saved[-1]] if saved and log else []
   t0 = time.perf_counter() - (earlier[-1][2] if earlier else 0.0)
+  ticks = cpu_ticks()
   training.train(config, d, progress=progress)
   t1 = time.perf_counter()
+  steal = steal_share(ticks, cpu_ticks())
   test = test_metrics(d)
   t2 = time.perf_counter()
   model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(config.model, rngs=nnx.Rngs(0)))
@@ -183,6 +207,7 @@ def run_row(row, seed, config, workdir, results, *, progress=True):
     "train_seconds": round(t1 - t0, 1),
     "eval_seconds": round(t2 - t1, 1),
     "machine": machine(),
+    "cpu_steal": steal,  # of this run's training (after a resume: of its last part)
     "piece": PIECE,
     "curve": training_curve(d),
     **test,

@@ -96,7 +96,7 @@ def test_every_row_trains_one_step(row):
   one_step(row)
 
 
-def fake_result(row, seed, abs_rel, n=8, noise=0.0, coarse=None):
+def fake_result(row, seed, abs_rel, n=8, noise=0.0, coarse=None, steal=None):
   rng = np.random.default_rng([seed, len(row)])
   base = abs_rel + noise * rng.standard_normal() + 0.01 * np.linspace(-1, 1, n)
   names = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
@@ -127,6 +127,7 @@ def fake_result(row, seed, abs_rel, n=8, noise=0.0, coarse=None):
       "flax": "0.0",
     },
     "curve": {"train": [[s, 1.0 / s, s * 0.5] for s in (1, 5, 10)], "val": []},
+    "cpu_steal": steal,
   }
 
 
@@ -187,6 +188,14 @@ def test_an_equal_wall_time_row_takes_its_steps_from_a_pair_timed_together(tmp_p
     runner.wall_time_steps("joint_coarse_time", 0, "joint_panodepth", tmp_path)
 
 
+def test_steal_share_is_the_stolen_part_of_the_cpu_ticks():
+  assert runner.steal_share((10, 1000), (60, 1500)) == 0.1
+  assert runner.steal_share(None, (60, 1500)) is None
+  assert runner.steal_share((10, 1000), (10, 1000)) is None
+  ticks = runner.cpu_ticks()  # None where there is no /proc/stat
+  assert ticks is None or 0 <= ticks[0] <= ticks[1]
+
+
 def test_runner_resumes_seed_major_and_never_reruns(tmp_path):
   suite = suites.SUITES["swl"]
   write_fake(tmp_path, "stereo_base", 0, 0.1)  # a result left by an earlier piece
@@ -227,7 +236,7 @@ def report(tmp_path):
 def test_report_judges_by_interval_and_is_rebuilt_byte_for_byte(tmp_path):
   res = tmp_path / "results"
   for seed in ablations.STEREO_SEEDS:
-    write_fake(res, "stereo_base", seed, 0.10, noise=0.002)
+    write_fake(res, "stereo_base", seed, 0.10, noise=0.002, steal=0.05 * seed)
     write_fake(res, "swl_1level", seed, 0.15, noise=0.002)  # clearly worse: holds
     write_fake(res, "disparity_1level", seed, 0.13, noise=0.002)  # better than swl: fails
   for seed in ablations.STAGES_SEEDS:
@@ -259,6 +268,7 @@ def test_report_judges_by_interval_and_is_rebuilt_byte_for_byte(tmp_path):
   assert "0.1264" in first and "CoordNet with Refinement" in first  # the paper's numbers
   assert "## directions\n\n**Claim 4" in first and "Not run yet." in first
   assert "- 21 row/seeds: test CPU, 2 cores" in first
+  assert "host took 0–20% of the CPU time (steal) while 5 of them trained" in first
   # The figures, by matplotlib: each judged suite's loss curves over seeds.
   from panojax import io
 
