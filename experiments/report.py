@@ -306,7 +306,7 @@ def write_report(results, suites, rows, *, out=None, command="python bin/report.
       low, high, k = steal
       line += (
         f" The virtual machine's host took {100 * low:.0f}–{100 * high:.0f}% of the CPU time "
-        f"(steal) while {k} of them trained, which stretches their times."
+        f"while {k} of them trained (steal, which stretches a row's time)."
       )
     body += [line, ""]
     for protocol, text in PROTOCOLS:

@@ -268,7 +268,7 @@ def test_report_judges_by_interval_and_is_rebuilt_byte_for_byte(tmp_path):
   assert "0.1264" in first and "CoordNet with Refinement" in first  # the paper's numbers
   assert "## directions\n\n**Claim 4" in first and "Not run yet." in first
   assert "- 21 row/seeds: test CPU, 2 cores" in first
-  assert "host took 0–20% of the CPU time (steal) while 5 of them trained" in first
+  assert "host took 0–20% of the CPU time while 5 of them trained (steal" in first
   # The figures, by matplotlib: each judged suite's loss curves over seeds.
   from panojax import io
 
