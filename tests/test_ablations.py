@@ -288,6 +288,7 @@ def test_run_row_trains_evaluates_and_records_a_row(tmp_path):
   assert len(rec["per_image"]["metric/abs_rel"]) == 2 == 2 * len(rec["pair_median"]["abs_rel"])
   assert np.isfinite(rec["per_image"]["median/rmse"]).all()
   assert [p[0] for p in rec["curve"]["train"]] == [1, 2]
+  assert rec["cpu_steal"] is None or 0 <= rec["cpu_steal"] <= 1
   assert (
     json.loads((tmp_path / "wd" / "rows" / "swl_1level" / "seed7" / "config.json").read_text())[
       "seed"
