@@ -221,7 +221,7 @@ def second_stage(suites, results, rows):
       f"| `{row}` | {rows[row][0]} | {steps} | {len(recs)} | {_pm(list(final.values()))} | "
       f"{_pm(list(coarse.values()))} | {mean:+.4f} | {interval} |"
     )
-  if len(lines) == 2:
+  if not means:  # no row has a coarse head yet
     return None
   said = {
     "better": "better than its own coarse depth beyond the interval",
