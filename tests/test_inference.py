@@ -549,45 +549,17 @@ def test_render_cli_and_example_script(workdir, tmp_path):
   img = tmp_path / "p.png"
   io.write_image(img, _images(1)[0])
   np.save(tmp_path / "d.npy", np.full((64, 128), 2.0, np.float32))
-  res = subprocess.run(
-    [
-      sys.executable,
-      "bin/render.py",
-      str(img),
-      "--depth",
-      str(tmp_path / "d.npy"),
-      "--translation",
-      "0",
-      "0.1",
-      "0",
-      "--out",
-      str(tmp_path / "m.png"),
-    ],
-    capture_output=True,
-    text=True,
-    timeout=300,
-  )
+
+  def render(dy):
+    cmd = [sys.executable, "bin/render.py", str(img), "--depth", str(tmp_path / "d.npy")]
+    cmd += ["--translation", "0", str(dy), "0", "--out", str(tmp_path / "m.png")]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+
+  res = render(0.1)
   assert res.returncode == 0, res.stderr[-2000:]
   assert io.read_image(tmp_path / "m.png").shape == (64, 128, 3)
   before = (tmp_path / "m.png").read_bytes()  # an existing output is not replaced
-  res = subprocess.run(
-    [
-      sys.executable,
-      "bin/render.py",
-      str(img),
-      "--depth",
-      str(tmp_path / "d.npy"),
-      "--translation",
-      "0",
-      "0.2",
-      "0",
-      "--out",
-      str(tmp_path / "m.png"),
-    ],
-    capture_output=True,
-    text=True,
-    timeout=300,
-  )
+  res = render(0.2)
   assert res.returncode == 2 and "m.png exists; --overwrite replaces it" in res.stderr
   assert (tmp_path / "m.png").read_bytes() == before
   res = subprocess.run(
