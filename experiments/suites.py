@@ -240,7 +240,9 @@ SUITES |= {
 SUITES["long"] = dict(
   title="Does a long end-to-end phase let the second stage help? 3000 steps from a CoordNet "
   "trained for 1000, against the CoordNet continued alone (validation curves against steps "
-  "and wall time of the first seed; the end points at every seed)",
+  "and wall time of the first seed; the end points at every seed). Seeds 1 and 2 continue a "
+  "rerun of `long_pretrain` on another machine (Abs Rel 0.1055 and 0.1096, against the "
+  "0.1046 and 0.1043 of the runs the joint suite continues)",
   paper_table=None,
   seeds=STAGES_SEEDS,
   rows={"long_pretrain": None, "long_coarse": None, "long_panodepth": None, "long_prior": None},
