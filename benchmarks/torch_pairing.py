@@ -102,9 +102,9 @@ def _paired_result(name, calls, **extra):
 def torch_suite(python, rounds=None):
   """The reference-equivalent model, panojax against the same layers in eager PyTorch
   (`benchmarks/torch_reference.py`, run by `python`), call for call in alternation: 9 rounds of the
-  forward (BatchNorm on the batch's statistics, both sides; about 7 s a round), 9 of inference
-  (eval mode, both sides) and 3 of the training step (about 30 s). Refuses a PyTorch model with
-  another parameter count."""
+  forward (BatchNorm on the batch's statistics, both sides), 9 of inference (eval mode, both
+  sides) and 3 of the training step, the slowest. Refuses a PyTorch model with another
+  parameter count."""
   rounds = rounds or {"forward": 9, "inference": 9, "step": 3}
   fns, (state, images, gt), params = model_suites.model_functions("reference-equivalent")
   args = {"forward": (state, images), "inference": (state, images), "step": (state, images, gt)}

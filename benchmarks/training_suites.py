@@ -27,15 +27,25 @@ def time_train_step(step, state, batch, *, repeat):
   return 1e3 * float(np.median(times))
 
 
-def training_suite():
+def training_suite(quick=False):
   """Training throughput (examples/s) of the quickstart config, the input pipeline, and
   checkpoint saves (the quickstart and the paper models' train states)."""
-  from panojax.configs import panodepth_3d60, quickstart
-  from panojax.data import pipeline, sources
-  from panojax.training import state as state_lib
-  from panojax.training import step as step_lib
+  from panojax.configs import panodepth_3d60, quickstart, tiny
 
-  qs = quickstart.get_config()
+  qs = tiny.get_config("coarse") if quick else quickstart.get_config()
+  spec = "tiny:coarse" if quick else "quickstart"
+  out = _input_rows(qs, spec, batches=1 if quick else 10)
+  out += _train_step_rows(qs, spec, repeat=1 if quick else 5)
+  out += data_parallel_speedup(config=spec, repeat=1 if quick else 4)
+  states = {spec: qs} if quick else {spec: qs, "paper": panodepth_3d60.get_config()}
+  out += checkpoint_rows(states, repeat=1 if quick else 3)
+  return out
+
+
+def _input_rows(qs, name, batches):
+  """The training pipeline's time per batch of `qs`'s data, with 0 and 2 grain workers."""
+  from panojax.data import pipeline, sources
+
   out = []
   src = sources.make_source(qs.data, "train")
   for workers in (0, 2):
@@ -47,35 +57,40 @@ def training_suite():
     )
     next(it)
     t0 = time.perf_counter()
-    n = 10
-    for _ in range(n):
+    for _ in range(batches):
       next(it)
     dt = time.perf_counter() - t0
     out.append(
       Result(
-        f"input pipeline quickstart ({workers} workers)",
-        1e3 * dt / n,
-        extra={"examples_per_s": round(n * qs.train.batch_size / dt, 1)},
+        f"input pipeline {name} ({workers} workers)",
+        1e3 * dt / batches,
+        extra={"examples_per_s": round(batches * qs.train.batch_size / dt, 1)},
       )
     )
+  return out
+
+
+def _train_step_rows(qs, name, repeat):
+  from panojax.data import pipeline, sources
+  from panojax.training import state as state_lib
+  from panojax.training import step as step_lib
+
+  src = sources.make_source(qs.data, "train")
   graphdef, state = state_lib.create_state(qs)
   step = step_lib.make_train_step(graphdef, qs)
   batch = next(
     pipeline.to_iterator(pipeline.train_dataset(src, batch_size=qs.train.batch_size, seed=0))
   )
   batch = {k: jnp.asarray(v) for k, v in batch.items() if k in ("rgb", "depth", "mask")}
-  ms = time_train_step(step, state, batch, repeat=5)
-  out.append(
+  ms = time_train_step(step, state, batch, repeat=repeat)
+  h, b = qs.data.height, qs.train.batch_size
+  return [
     Result(
-      "train step quickstart (two-stage, 64x128, batch 4)",
+      f"train step {name} ({qs.model.mode}, {h}x{2 * h}, batch {b})",
       ms,
-      extra={"examples_per_s": round(qs.train.batch_size / (ms / 1e3), 2)},
+      extra={"examples_per_s": round(b / (ms / 1e3), 2)},
     )
-  )
-  out += data_parallel_speedup()
-  paper = panodepth_3d60.get_config()
-  out += checkpoint_rows({"quickstart": qs, "paper": paper})
-  return out
+  ]
 
 
 def checkpoint_rows(configs, repeat=3):
@@ -137,9 +152,10 @@ def _checkpoint_rows(name, state, repeat):
   ]
 
 
-def data_parallel_speedup(devices=2):
-  """The quickstart train step on a 1-device and a `devices`-device mesh of forced host
-  devices (a child process: the device count is fixed at jax start-up), same global batch."""
+def data_parallel_speedup(devices=2, config="quickstart", repeat=4):
+  """The train step of the packaged `config` on a 1-device and a `devices`-device mesh of
+  forced host devices (a child process: the device count is fixed at jax start-up), same
+  global batch."""
   import subprocess
 
   env = dict(
@@ -147,7 +163,10 @@ def data_parallel_speedup(devices=2):
     XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
     + f" --xla_force_host_platform_device_count={devices}",
   )
-  code = "from benchmarks import suites; suites._data_parallel_child()"
+  code = (
+    "from benchmarks import training_suites; "
+    f"training_suites._data_parallel_child({config!r}, {repeat})"
+  )
   r = subprocess.run(
     [sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=str(_repo_root())
   )
@@ -156,9 +175,9 @@ def data_parallel_speedup(devices=2):
   res = json.loads(r.stdout.strip().splitlines()[-1])
   one, many = res["1"], res[str(devices)]
   return [
-    Result("train step quickstart, 1 host device", one),
+    Result(f"train step {config}, 1 host device", one),
     Result(
-      f"train step quickstart, {devices} host devices (data parallel)",
+      f"train step {config}, {devices} host devices (data parallel)",
       many,
       extra={"speedup": round(one / many, 2)},
     ),
@@ -169,17 +188,16 @@ def _repo_root():
   return pathlib.Path(__file__).resolve().parents[1]
 
 
-def _data_parallel_child():
+def _data_parallel_child(config, repeat):
   from panojax import cpu_setup
 
   cpu_setup.apply()
-  from panojax import parallel
-  from panojax.configs import quickstart
+  from panojax import configs, parallel
   from panojax.data import synthetic
   from panojax.training import state as state_lib
   from panojax.training import step as step_lib
 
-  qs = quickstart.get_config()
+  qs = configs.load(config)
   ds = synthetic.SyntheticScenes(
     seed=5, height=qs.data.height, width=2 * qs.data.height, length=qs.train.batch_size
   )
@@ -192,7 +210,7 @@ def _data_parallel_child():
     graphdef, state = state_lib.create_state(qs)
     state = parallel.replicate(state, mesh)
     step = step_lib.make_train_step(graphdef, qs)
-    res[str(n)] = time_train_step(step, state, parallel.shard_batch(batch, mesh), repeat=4)
+    res[str(n)] = time_train_step(step, state, parallel.shard_batch(batch, mesh), repeat=repeat)
   print(json.dumps(res))
 
 
@@ -202,22 +220,24 @@ def _data_parallel_child():
 GPU_STEP_EXAMPLES_PER_S = 8 / 0.5
 
 
-def _fake_tree(root, n, rng):
+def _fake_tree(root, n, rng, small=False):
   """`n` panoramas of 3D60 (512x256 PNG + EXR) and of Stanford2D3D (4096x2048 PNGs, uint16
-  depth) under root, with their split list; returns (3D60 list, Stanford2D3D root)."""
+  depth) under root, with their split list (`small`: 64x128 files); returns (3D60 list,
+  Stanford2D3D root)."""
   from tests import fake_datasets
 
+  size_3d60, size_s2d3d = ((32, 64), (32, 64)) if small else ((256, 512), (2048, 4096))
   _, lines = fake_datasets.write_3d60(
-    root / "3d60", rng, n, views=("Left_Down",), size=(256, 512), invalid=False
+    root / "3d60", rng, n, views=("Left_Down",), size=size_3d60, invalid=False
   )
   (root / "3d60" / "train.txt").write_text("\n".join(lines) + "\n")
   fake_datasets.write_stanford2d3d(
-    root / "s2d3d", rng, ("area_1",), size=(2048, 4096), per_area=n, smooth=True, blank_rows=0
+    root / "s2d3d", rng, ("area_1",), size=size_s2d3d, per_area=n, smooth=True, blank_rows=0
   )
   return root / "3d60" / "train.txt", root / "s2d3d"
 
 
-def input_suite(n=12, batch_size=8):
+def input_suite(quick=False, n=12, batch_size=8):
   """Examples/s of each real reader through the training pipeline (decode, resize to 256x512,
   augment, batch) on a fake tree of real-sized files, with 0 and 2 grain workers, next to what
   one paper-scale GPU step would consume (`GPU_STEP_EXAMPLES_PER_S`, an assumption); and
@@ -226,13 +246,16 @@ def input_suite(n=12, batch_size=8):
 
   from panojax.data import pipeline, stanford2d3d, threed60
 
+  if quick:
+    n, batch_size = 2, 1
   out = []
   with tempfile.TemporaryDirectory() as tmp:
-    split, s2d3d = _fake_tree(pathlib.Path(tmp), n, np.random.default_rng(0))
+    split, s2d3d = _fake_tree(pathlib.Path(tmp), n, np.random.default_rng(0), small=quick)
     cache = pathlib.Path(tmp) / "cache"
+    small, large = ("64x32", "64x32") if quick else ("512x256", "4096x2048")
     readers = {
-      "3D60 (512x256 PNG + EXR)": lambda: threed60.ThreeD60(split.parent, split),
-      "Stanford2D3D (4096x2048 PNGs)": lambda: stanford2d3d.Stanford2D3D(
+      f"3D60 ({small} PNG + EXR)": lambda: threed60.ThreeD60(split.parent, split),
+      f"Stanford2D3D ({large} PNGs)": lambda: stanford2d3d.Stanford2D3D(
         s2d3d, "all", areas=("area_1",)
       ),
       "Stanford2D3D, data.cache_dir warm": lambda: stanford2d3d.Stanford2D3D(
@@ -249,7 +272,7 @@ def input_suite(n=12, batch_size=8):
         it = pipeline.to_iterator(ds, num_workers=workers)
         next(it)  # workers started, first batch decoded
         t0 = time.perf_counter()
-        batches = 6  # beyond the batches decoded ahead (`to_iterator`'s prefetch)
+        batches = 1 if quick else 6  # beyond the batches decoded ahead (the prefetch)
         for _ in range(batches):
           next(it)
         dt = time.perf_counter() - t0

@@ -5,6 +5,7 @@ extra), bench.png; prints the table.
   python bin/bench.py                      # every suite
   python bin/bench.py --suite foundation   # one suite (repeatable flag)
   python bin/bench.py --suite torch --torch python   # against PyTorch (not in "every")
+  python bin/bench.py --quick              # every suite at its smallest size: a smoke test
 
 The torch suite times the reference-equivalent model against the same layers in eager PyTorch
 (benchmarks/torch_reference.py, run by the interpreter `--torch` names, which has torch installed),
@@ -36,6 +37,11 @@ def main():
   )
   parser.add_argument("--out", default=".", help="folder for bench.json and bench.md")
   parser.add_argument(
+    "--quick",
+    action="store_true",
+    help="tiny models and inputs, one call each (numbers mean nothing)",
+  )
+  parser.add_argument(
     "--torch", metavar="PYTHON", help="the interpreter (with torch installed) for --suite torch"
   )
   args = parser.parse_args()
@@ -53,7 +59,10 @@ def main():
   results = [harness.matmul_peak()]
   for name in chosen:
     print(f"running suite {name} ...", flush=True)
-    results += torch_pairing.torch_suite(args.torch) if name == "torch" else suites.SUITES[name]()
+    if name == "torch":
+      results += torch_pairing.torch_suite(args.torch)
+    else:
+      results += suites.SUITES[name](quick=args.quick)
     # Written after every suite, so a long run that is stopped keeps what it measured.
     (out / "bench.json").write_text(harness.to_json(results, env))
     (out / "bench.md").write_text(harness.to_markdown(results, env))

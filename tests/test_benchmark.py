@@ -1,4 +1,5 @@
 import json
+import subprocess
 import sys
 import time
 
@@ -157,3 +158,24 @@ def test_the_pytorch_comparison_alternates_its_calls(tmp_path):
     ValueError, match="cannot import torch .ModuleNotFoundError: No module named 'torch'"
   ):
     torch_pairing.check_torch_python(str(no_torch))
+
+
+@pytest.mark.slow
+def test_every_suite_runs_at_its_smallest_size(tmp_path):
+  """bin/bench.py --quick runs every suite end to end, so a moved function cannot break one
+  unseen; its rows are written to bench.json."""
+  from benchmarks import suites
+
+  out = subprocess.run(
+    [sys.executable, "bin/bench.py", "--quick", "--out", str(tmp_path)],
+    capture_output=True,
+    text=True,
+    timeout=900,
+  )
+  assert out.returncode == 0, out.stderr[-3000:]
+  names = [r["name"] for r in json.loads((tmp_path / "bench.json").read_text())["results"]]
+  for suite in suites.SUITES:
+    assert f"running suite {suite} ..." in out.stdout
+  assert any(n.startswith("train step tiny:coarse, 2 host devices") for n in names), names
+  assert any(n.startswith("input Stanford2D3D") for n in names), names
+  assert len(names) > 2 * len(suites.SUITES)
