@@ -15,42 +15,19 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from panojax import sampling, validate
-
-
-def pixel_to_angles(
-  i: ArrayLike, j: ArrayLike, height: int, width: int
-) -> tuple[jax.Array, jax.Array]:
-  """Continuous pixel coordinates -> (lat, lon) radians.
-
-  Args:
-    i, j: [...] row and column, pixel centre of row i at i.
-    height, width: ERP size.
-  Returns:
-    (lat, lon), each [...].
-  """
-  lat = jnp.pi / 2 - jnp.pi * (validate.as_float(i) + 0.5) / height
-  lon = 2 * jnp.pi * (validate.as_float(j) + 0.5) / width - jnp.pi
-  return lat, lon
+from panojax import validate
 
 
 def angles_to_pixel(
   lat: ArrayLike, lon: ArrayLike, height: int, width: int
 ) -> tuple[jax.Array, jax.Array]:
-  """(lat, lon) radians -> continuous (i, j); the inverse of `pixel_to_angles`.
+  """(lat, lon) radians -> continuous (i, j), the inverse of the module docstring's pixel map.
 
   Columns are not wrapped: lon in [-pi, pi) gives j in [-0.5, W - 0.5).
   """
   i = (jnp.pi / 2 - lat) * height / jnp.pi - 0.5
   j = (lon + jnp.pi) * width / (2 * jnp.pi) - 0.5
   return i, j
-
-
-def angles_to_rays(lat: ArrayLike, lon: ArrayLike) -> jax.Array:
-  """(lat, lon) [...] -> unit rays [..., 3]."""
-  lat, lon = validate.as_float(lat), validate.as_float(lon)
-  c = jnp.cos(lat)
-  return jnp.stack([c * jnp.sin(lon), jnp.sin(lat), c * jnp.cos(lon)], axis=-1)
 
 
 def _atan(t):
@@ -67,8 +44,8 @@ def _atan(t):
   return jnp.sign(t) * (base + poly)
 
 
-def atan2(y, x):
-  """arctan2 that vectorises on CPU (XLA's is a scalar libm call, ~20x slower here).
+def atan2(y: ArrayLike, x: ArrayLike) -> jax.Array:
+  """arctan2 that vectorises on CPU (XLA's is a scalar libm call there).
 
   Same accuracy as XLA's for float32 (max error ~2.5e-7 rad); float64 inputs use jnp.arctan2.
   """
@@ -126,38 +103,3 @@ def points_to_pixel(points: ArrayLike, height: int, width: int) -> tuple[jax.Arr
   lat, lon = rays_to_angles(points)
   i, j = angles_to_pixel(lat, lon, height, width)
   return i, j, jnp.sqrt(jnp.sum(points * points, axis=-1))
-
-
-def yaw_matrix(angle):
-  """Rotation about +y that maps longitude lon to lon + angle. [3, 3]."""
-  c, s = jnp.cos(angle), jnp.sin(angle)
-  z, o = jnp.zeros_like(c), jnp.ones_like(c)
-  return jnp.stack([jnp.stack([c, z, s]), jnp.stack([z, o, z]), jnp.stack([-s, z, c])])
-
-
-def rotate_panorama(image, rotation, *, interpolation="bilinear"):
-  """Resamples a panorama as seen by a rotated camera.
-
-  A point p in the old camera frame is at `rotation @ p` in the new one, so output pixel with
-  ray r shows what the old image showed along `rotation.T @ r`.
-
-  Args:
-    image: [H, W, C] float.
-    rotation: [3, 3] rotation matrix.
-    interpolation: "bilinear" (colours) or "nearest" (depth, labels: no mixing of values).
-  Returns:
-    [H, W, C].
-  """
-  validate.check_image(image)
-  if rotation.shape != (3, 3):
-    raise ValueError(f"rotation: expected [3, 3], got {tuple(rotation.shape)}")
-  h, w = image.shape[:2]
-  src = erp_rays(h, w) @ jnp.asarray(rotation, jnp.float32)  # row-vector form of R^T r
-  i, j = angles_to_pixel(*rays_to_angles(src), h, w)
-  if interpolation == "nearest":
-    i = jnp.clip(jnp.round(i), 0, h - 1).astype(jnp.int32)
-    j = jnp.round(j).astype(jnp.int32) % w
-    return image[i, j]
-  if interpolation != "bilinear":
-    raise ValueError(f"interpolation: expected 'bilinear' or 'nearest', got {interpolation!r}")
-  return sampling.sample_bilinear(image, i, j)

@@ -7,11 +7,10 @@ import pytest
 
 from panojax import geometry
 from tests import reference as ref
+from tests.rotation import rotate_panorama, yaw_matrix
 
 H, W = 32, 64
-pixel_to_angles = jax.jit(geometry.pixel_to_angles, static_argnums=(2, 3))
 angles_to_pixel = jax.jit(geometry.angles_to_pixel, static_argnums=(2, 3))
-angles_to_rays = jax.jit(geometry.angles_to_rays)
 rays_to_angles = jax.jit(geometry.rays_to_angles)
 depth_to_points = jax.jit(geometry.depth_to_points)
 points_to_pixel = jax.jit(geometry.points_to_pixel, static_argnums=(1, 2))
@@ -21,10 +20,10 @@ cols = st.floats(-0.5, W - 0.5 - 1e-3, allow_nan=False)
 
 
 @hypothesis.given(i=rows, j=cols)
-def test_pixel_to_angles_matches_reference(i, j):
-  lat, lon = pixel_to_angles(np.float32(i), np.float32(j), H, W)
-  rlat, rlon = ref.pixel_to_angles(i, j, H, W)
-  np.testing.assert_allclose([lat, lon], [rlat, rlon], atol=2e-6)
+def test_angles_to_pixel_inverts_the_reference_pixel_map(i, j):
+  lat, lon = ref.pixel_to_angles(i, j, H, W)
+  i2, j2 = angles_to_pixel(np.float32(lat), np.float32(lon), H, W)
+  np.testing.assert_allclose([i2, j2], [i, j], atol=2e-5 * W)
 
 
 def test_pixel_centres_and_extremes():
@@ -35,16 +34,16 @@ def test_pixel_centres_and_extremes():
   # lon = 0 lies between the two central columns, the top row is up, column 0 is the back.
   assert lon[0, W // 2 - 1] < 0 < lon[0, W // 2]
   assert lat[0, 0] > 0 > lat[-1, 0]
-  np.testing.assert_allclose(geometry.angles_to_rays(0.0, 0.0), [0, 0, 1], atol=1e-7)
-  np.testing.assert_allclose(geometry.angles_to_rays(0.0, np.pi / 2), [1, 0, 0], atol=1e-7)
-  np.testing.assert_allclose(geometry.angles_to_rays(np.pi / 2, 0.0), [0, 1, 0], atol=1e-7)
+  rays = geometry.erp_rays(H, W)
+  np.testing.assert_allclose(rays, ref.rays(rlat, rlon), atol=1e-6)
+  # Forward (+z) and right (+x) between the central columns, up (+y) towards the top row.
+  np.testing.assert_allclose(rays[H // 2, W // 2 - 1 : W // 2 + 1].mean(0), [0, 0, 1], atol=0.1)
+  assert rays[0, 0, 1] > 0.99 and rays[H // 2, 3 * W // 4, 0] > 0.99
 
 
 @hypothesis.given(lat=st.floats(-1.56, 1.56), lon=st.floats(-3.14, 3.14))
-def test_rays_match_reference_and_round_trip(lat, lon):
-  r = angles_to_rays(np.float32(lat), np.float32(lon))
-  np.testing.assert_allclose(r, ref.rays(lat, lon), atol=2e-6)
-  np.testing.assert_allclose(np.linalg.norm(r), 1.0, atol=1e-6)
+def test_rays_to_angles_inverts_the_reference_rays(lat, lon):
+  r = ref.rays(lat, lon).astype(np.float32)
   lat2, lon2 = rays_to_angles(r)
   np.testing.assert_allclose(lat2, lat, atol=1e-5)
   # Longitude is only defined modulo 2 pi (and not at all at the poles).
@@ -53,8 +52,8 @@ def test_rays_match_reference_and_round_trip(lat, lon):
 
 @hypothesis.given(i=rows, j=cols)
 def test_pixel_ray_pixel_round_trip_including_seam(i, j):
-  lat, lon = pixel_to_angles(np.float32(i), np.float32(j), H, W)
-  i2, j2 = angles_to_pixel(*rays_to_angles(angles_to_rays(lat, lon)), H, W)
+  ray = ref.rays(*ref.pixel_to_angles(i, j, H, W)).astype(np.float32)
+  i2, j2 = angles_to_pixel(*rays_to_angles(ray), H, W)
   np.testing.assert_allclose(i2, i, atol=2e-3)
   dj = (float(j2) - j + W / 2) % W - W / 2  # equal modulo W: the seam
   assert abs(dj) < 2e-3
@@ -87,11 +86,9 @@ def test_yaw_roll_equals_rotation_by_whole_columns():
   image = rng.uniform(size=(H, W, 3)).astype(np.float32)
   for k in (1, 5, -3):
     rolled = np.roll(image, k, axis=1)  # content moves right: increasing longitude
-    rotated = geometry.rotate_panorama(image, geometry.yaw_matrix(2 * np.pi * k / W))
+    rotated = rotate_panorama(image, yaw_matrix(2 * np.pi * k / W))
     np.testing.assert_allclose(rotated, rolled, atol=1e-3)
-    nearest = geometry.rotate_panorama(
-      image, geometry.yaw_matrix(2 * np.pi * k / W), interpolation="nearest"
-    )
+    nearest = rotate_panorama(image, yaw_matrix(2 * np.pi * k / W), interpolation="nearest")
     np.testing.assert_array_equal(nearest, rolled)
 
 
@@ -100,7 +97,7 @@ def test_arbitrary_rotation_matches_reference_and_inverts():
   image = np.stack([np.sin(lat), np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon)], -1)
   a = 0.4
   rot = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
-  out = np.asarray(geometry.rotate_panorama(image.astype(np.float32), rot.astype(np.float32)))
+  out = np.asarray(rotate_panorama(image.astype(np.float32), rot.astype(np.float32)))
   # The image stores (y, z, x) of each pixel's ray: the rotated panorama stores them of R^T r.
   src = ref.rays(lat, lon) @ rot
   expect = np.stack([src[..., 1], src[..., 2], src[..., 0]], -1)
@@ -118,9 +115,9 @@ def test_bad_input_names_the_argument():
   with pytest.raises(ValueError, match="depth.*negative"):
     geometry.depth_to_points(-np.ones((4, 8), np.float32))
   with pytest.raises(ValueError, match="rotation"):
-    geometry.rotate_panorama(np.ones((4, 8, 3), np.float32), jnp.eye(2))
+    rotate_panorama(np.ones((4, 8, 3), np.float32), jnp.eye(2))
   with pytest.raises(ValueError, match="image.*W == 2H"):
-    geometry.rotate_panorama(np.ones((4, 4, 3), np.float32), jnp.eye(3))
+    rotate_panorama(np.ones((4, 4, 3), np.float32), jnp.eye(3))
 
 
 def test_fast_atan2_matches_numpy_everywhere():
