@@ -11,6 +11,7 @@ import pathlib
 import numpy as np
 
 from experiments import stats
+from experiments.claims import claims_table, findings, judge_claims, seed_means
 from experiments.figures import draw_curves, draw_validation
 from panojax.metrics import HEADERS, NAMES
 
@@ -27,12 +28,6 @@ def load_results(results):
     rec = json.loads(path.read_text())
     out.setdefault(rec["row"], {})[int(rec["seed"])] = rec
   return out
-
-
-def seed_means(records, key, *, pairs=False):
-  """{seed: mean over test images of `key`} (pairs: of the pair-median values)."""
-  field = "pair_median" if pairs else "per_image"
-  return {s: float(np.mean(r[field][key])) for s, r in records.items() if key in r[field]}
 
 
 def _pm(values, spec=".4f"):
@@ -96,98 +91,6 @@ def paper_table(suite):
       + " |"
     )
   return "\n".join(lines)
-
-
-def _side(results, name, key):
-  """(the row's results, the per-image key) of a claim's side: `row`, or `row@coarse` for the
-  row's coarse depth."""
-  row, _, head = name.partition("@")
-  return results.get(row, {}), (f"{head}/{key}" if head else key)
-
-
-def judge_claims(suites, results, *, key="metric/abs_rel"):
-  """[claim dict] for every distinct claim (a pair in several suites is one test) whose two
-  rows share at least 2 seeds, with the t-interval, the two-level bootstrap, the
-  Holm-adjusted p (over all of them) and the verdict."""
-  claims = {}
-  for name, suite in suites.items():
-    for better, worse in suite["claims"]:
-      if (better, worse) in claims:
-        claims[better, worse]["suites"].append(name)
-        continue
-      (a, ka), (b, kb) = (_side(results, better, key), _side(results, worse, key))
-      seeds = sorted(
-        s
-        for s in suite["seeds"]
-        if s in a and s in b and ka in a[s]["per_image"] and kb in b[s]["per_image"]
-      )
-      if len(seeds) < 2:
-        continue
-      diff = np.array([np.subtract(a[s]["per_image"][ka], b[s]["per_image"][kb]) for s in seeds])
-      mean, low, high, p = stats.paired_t(diff.mean(axis=1))
-      boot = stats.two_level_bootstrap(diff, seed=len(claims))
-      pa = seed_means({s: a[s] for s in seeds}, ka.replace("metric/", ""), pairs=True)
-      pb = seed_means({s: b[s] for s in seeds}, kb.replace("metric/", ""), pairs=True)
-      pair = stats.paired_t([pa[s] - pb[s] for s in seeds if s in pa and s in pb])
-      claims[better, worse] = dict(
-        suites=[name],
-        better=better,
-        worse=worse,
-        seeds=seeds,
-        mean=mean,
-        low=low,
-        high=high,
-        p=p,
-        boot=boot,
-        pair=pair,
-      )
-  claims = list(claims.values())
-  planned = {pair for suite in suites.values() for pair in suite["claims"]}
-  adjusted = stats.holm([c["p"] for c in claims], num_tests=len(planned))
-  for c, pa in zip(claims, adjusted, strict=True):
-    c["p_holm"] = float(pa)
-    c["verdict"] = stats.verdict(c["mean"], c["p_holm"])
-  return claims
-
-
-def claims_table(claims):
-  lines = [
-    "| suite | claim: A beats B | seeds | Δ = A − B | 95% t-interval | "
-    "95% bootstrap | Holm p | verdict | Δ, paper's protocol (95% t) |",
-    "|---|---|---:|---:|---|---|---:|---|---|",
-  ]
-  for c in claims:
-    pm, plo, phi, _ = c["pair"]
-    paper_way = "–" if np.isnan(plo) else f"{pm:+.4f} [{plo:+.4f}, {phi:+.4f}]"
-    lines.append(
-      f"| {', '.join(f'[{s}](#{s})' for s in c['suites'])} | "
-      f"`{c['better']}` < `{c['worse']}` | "
-      f"{len(c['seeds'])} | {c['mean']:+.4f} | [{c['low']:+.4f}, {c['high']:+.4f}] | "
-      f"[{c['boot'][0]:+.4f}, {c['boot'][1]:+.4f}] | {c['p_holm']:.3f} | "
-      f"**{c['verdict']}** | {paper_way} |"
-    )
-  return "\n".join(lines)
-
-
-def findings(suite, results, claims):
-  """The suite's rows ranked by mean test Abs Rel (metric protocol), and its claims' verdicts,
-  in one paragraph: what the tables say, stated no stronger than the intervals."""
-  means = {}
-  for row in suite["rows"]:
-    recs = {s: r for s, r in results.get(row, {}).items() if s in suite["seeds"]}
-    values = list(seed_means(recs, "metric/abs_rel").values())
-    if values:
-      means[row] = (float(np.mean(values)), len(values))
-  ranked = sorted(means.items(), key=lambda kv: kv[1][0])
-  text = "Ranked by mean test Abs Rel: " + ", ".join(
-    f"`{row}` {m:.4f} ({n} seed{'s' * (n != 1)})" for row, (m, n) in ranked
-  )
-  mine = [c for c in claims if suite["claims"] and (c["better"], c["worse"]) in suite["claims"]]
-  if mine:
-    text += ". Verdicts: " + "; ".join(
-      f"`{c['better']}` < `{c['worse']}` {c['verdict']}" for c in mine
-    )
-  return text + "."
 
 
 def second_stage(suites, results, rows):
