@@ -200,6 +200,14 @@ def test_a_full_disk_is_a_clear_error_and_the_previous_checkpoint_stays(tmp_path
   assert sorted(p.name for p in tmp_path.iterdir()) == ["1"]  # its leftovers are removed
 
 
+# A refused restore leaves orbax's sibling tensorstore reads in flight: orbax runs the restore
+# in `asyncio.run`, which closes its loop once the first read fails, and the reads that finish
+# afterwards call `loop.call_soon_threadsafe` from tensorstore's threads on the closed loop
+# ("RuntimeError: Event loop is closed", reported unraisable as "Exception ignored in: None").
+# Nothing is lost: the restore was already refused with a CheckpointError.
+@pytest.mark.filterwarnings(
+  "ignore:Exception ignored in. None:pytest.PytestUnraisableExceptionWarning"
+)
 def test_every_truncated_or_missing_file_restores_exactly_or_is_a_checkpoint_error(tmp_path):
   tree = train_state()
   ck = checkpoint.Checkpoints(tmp_path / "ck", save_every=1, async_save=False)
