@@ -26,6 +26,8 @@ import ctypes.util
 import importlib.metadata
 import os
 import sys
+from collections.abc import MutableMapping
+from typing import Any
 
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
 _TESTED = ((0, 10), (0, 13))  # jaxlib [0.10, 0.13): an unknown flag aborts XLA
@@ -76,7 +78,7 @@ def _glibc():
   return libc if hasattr(libc, "gnu_get_libc_version") else None
 
 
-def set_xla_flags(environ=None) -> bool:
+def set_xla_flags(environ: MutableMapping[str, str] | None = None) -> bool:
   """Adds the YNNPACK-dot flag to environ["XLA_FLAGS"] (os.environ) unless the user set it or
   the jaxlib is not one it was tested on; returns whether it is there now as panojax's."""
   env = os.environ if environ is None else environ
@@ -90,7 +92,7 @@ def set_xla_flags(environ=None) -> bool:
   return True
 
 
-def keep_freed_memory(libc=None, config=None) -> bool:
+def keep_freed_memory(libc: ctypes.CDLL | None = None, config: Any = None) -> bool:
   """Two malloc arenas, no mmap'ed blocks, no trimming, a top pad of one heap and, once glibc
   took all four, computations on the calling thread (`config` is jax.config). Returns whether
   glibc took all four."""
@@ -114,7 +116,7 @@ def keep_freed_memory(libc=None, config=None) -> bool:
   return took
 
 
-def apply(environ=None) -> dict:
+def apply(environ: MutableMapping[str, str] | None = None) -> dict:
   """Applies the settings of the module docstring to this process; call it before the first
   jax computation (arenas are per thread, and XLA reads its flags when the backend starts).
   Returns {"xla_flags": bool, "allocator": bool}: what was applied."""

@@ -96,7 +96,7 @@ def render_views(
   return jnp.stack([v[0] for v in views]), jnp.stack([v[1] for v in views])
 
 
-def vertical_translations(baselines):
+def vertical_translations(baselines: ArrayLike) -> jax.Array:
   """[M] vertical baselines (metres, + = up) -> [M, 3] translations."""
   b = jnp.asarray(baselines, jnp.float32)
   return jnp.stack([jnp.zeros_like(b), b, jnp.zeros_like(b)], axis=-1)

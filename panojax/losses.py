@@ -1,10 +1,12 @@
 """berHu with validity masks, and the two-stage total loss (paper section 4.3)."""
 
+from collections.abc import Sequence
+
 import jax
 import jax.numpy as jnp
 
 
-def berhu(pred, gt, valid):
+def berhu(pred: jax.Array, gt: jax.Array, valid: jax.Array) -> jax.Array:
   """Reverse Huber over the valid pixels of the batch (Laina et al. 2016).
 
   c = 0.2 max |e| over the valid pixels, without gradient through c:
@@ -22,17 +24,17 @@ def berhu(pred, gt, valid):
 
 
 def total_loss(
-  outputs,
-  gt,
-  valid,
+  outputs: dict,
+  gt: jax.Array,
+  valid: jax.Array,
   *,
-  coarse_weight=1.0,
-  stereo_weight=0.02,
-  level_weights=(1.0, 1.0, 1.0),
-  intermediate_weights=(0.5, 0.7, 1.0),
-  refine_weight=1.0,
-  refined=False,
-):
+  coarse_weight: float = 1.0,
+  stereo_weight: float = 0.02,
+  level_weights: Sequence[float] = (1.0, 1.0, 1.0),
+  intermediate_weights: Sequence[float] = (0.5, 0.7, 1.0),
+  refine_weight: float = 1.0,
+  refined: bool = False,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
   """omega1 L_coarse + omega2 sum_l lambda_l sum_k mu_k L_berHu(level l, hourglass k).
 
   The hourglass weights mu are applied to the last len(mu) intermediate outputs of a level

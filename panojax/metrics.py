@@ -9,6 +9,9 @@ averaged with equal weight; an image without valid pixels gives NaN and is skipp
 are inf, and so is their average, so that a diverged model cannot look better by losing images.
 """
 
+from collections.abc import Sequence
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -41,8 +44,15 @@ def _finite_or_inf(x):
 
 
 def image_metrics(
-  pred, gt, *, d_min=0.1, d_max=10.0, mask=None, protocol="metric", lat_weighted=False
-):
+  pred: ArrayLike,
+  gt: ArrayLike,
+  *,
+  d_min: float = 0.1,
+  d_max: float = 10.0,
+  mask: ArrayLike | None = None,
+  protocol: str = "metric",
+  lat_weighted: bool = False,
+) -> dict[str, jax.Array]:
   """Metrics of one image. pred, gt: [H, W] metres. Returns a dict of scalars."""
   if protocol not in PROTOCOLS:
     raise ValueError(f"protocol: expected one of {PROTOCOLS}, got {protocol!r}")
@@ -71,7 +81,9 @@ def image_metrics(
   }
 
 
-def batch_metrics(pred, gt, mask=None, **kwargs):
+def batch_metrics(
+  pred: ArrayLike, gt: ArrayLike, mask: ArrayLike | None = None, **kwargs: Any
+) -> dict[str, jax.Array]:
   """Per-image metrics of a batch [B, H, W]: dict of [B] arrays."""
   if mask is None:
     return jax.vmap(lambda p, g: image_metrics(p, g, **kwargs))(pred, gt)
@@ -84,11 +96,11 @@ class Accumulator:
   def __init__(self):
     self.values = {}
 
-  def add(self, per_image, prefix=""):
+  def add(self, per_image: dict, prefix: str = "") -> None:
     for k, v in per_image.items():
       self.values.setdefault(prefix + k, []).extend(np.asarray(v, np.float64).ravel().tolist())
 
-  def result(self):
+  def result(self) -> dict:
     out = {}
     skipped = 0
     for k, v in self.values.items():
@@ -101,7 +113,7 @@ class Accumulator:
     return out
 
 
-def table(results, *, protocols=PROTOCOLS, prefix=""):
+def table(results: dict, *, protocols: Sequence[str] = PROTOCOLS, prefix: str = "") -> str:
   """A Markdown table, one row per protocol, in the paper's column order."""
   lines = ["| protocol | " + " | ".join(HEADERS) + " |", "|---|" + "---:|" * len(HEADERS)]
   for p in protocols:

@@ -7,13 +7,14 @@ dtype in order; unpacking checks it against the target structure.
 """
 
 import math
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 
-def pack(state):
+def pack(state: Any) -> tuple[dict, dict]:
   """({dtype name: 1-D numpy array}, layout) of a pytree of arrays: the leaves in tree order,
   flattened and concatenated per dtype (dtypes with no values left out); layout lists
   [path, shape, dtype name] per leaf."""
@@ -43,7 +44,7 @@ def pack(state):
   return {k: v for k, v in packed.items() if v.size}, layout  # orbax refuses empty arrays
 
 
-def unpack(packed, layout, abstract_state):
+def unpack(packed: dict, layout: dict, abstract_state: Any) -> Any:
   """The pytree of `abstract_state` (arrays or ShapeDtypeStructs) from `pack`'s output; raises
   ValueError naming the first leaf whose path, shape or dtype differs from the layout's."""
   packed = {k: np.asarray(v) for k, v in packed.items()}

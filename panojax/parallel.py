@@ -7,12 +7,13 @@ feeds its own rows of the global batch (`shard_batch`) and reads its own rows ba
 """
 
 import os
+from typing import Any
 
 import jax
 import numpy as np
 
 
-def maybe_initialize_distributed():
+def maybe_initialize_distributed() -> None:
   """Calls jax.distributed.initialize() when the environment describes several processes.
 
   Recognised: JAX_COORDINATOR_ADDRESS + JAX_NUM_PROCESSES + JAX_PROCESS_ID (explicit), or a
@@ -35,7 +36,7 @@ def make_mesh() -> jax.sharding.Mesh:
   return jax.make_mesh((jax.device_count(),), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
 
 
-def shard_batch(batch, mesh):
+def shard_batch(batch: Any, mesh: jax.sharding.Mesh) -> Any:
   """Host-local numpy batch -> global jax arrays sharded over the `data` axis."""
   sharding = jax.NamedSharding(mesh, jax.P("data"))
   return jax.tree.map(
@@ -43,11 +44,12 @@ def shard_batch(batch, mesh):
   )
 
 
-def replicate(tree, mesh):
+def replicate(tree: Any, mesh: jax.sharding.Mesh) -> Any:
+  """`tree`'s arrays placed whole on every device of `mesh`."""
   return jax.device_put(tree, jax.NamedSharding(mesh, jax.P()))
 
 
-def process_rows(x):
+def process_rows(x: jax.Array) -> np.ndarray:
   """This process's rows of a global array sharded on axis 0 over the `data` axis (what it fed
   `shard_batch`), as numpy; the whole array when one process holds all of it."""
   if x.is_fully_addressable:

@@ -80,7 +80,7 @@ def sample_rows(image: ArrayLike, rows: ArrayLike, *, poles: str = "clamp") -> j
   return a * wr0[..., None] + b * wr1[..., None]
 
 
-def sample_whole_rows(image, rows, *, poles="clamp"):
+def sample_whole_rows(image: ArrayLike, rows: ArrayLike, *, poles: str = "clamp") -> jax.Array:
   """Samples whole image rows at continuous positions shared by every column.
 
   The vertical warp at depth planes shared by all pixels: the source row depends on the

@@ -18,7 +18,15 @@ PLANE_MODES = ("inverse", "uniform", "random")
 WARP_MODES = ("linear", "exact", "disparity")
 
 
-def hypothesis_planes(d_min, d_max, num, mode="inverse", *, key=None, noise=0.25):
+def hypothesis_planes(
+  d_min: float,
+  d_max: float,
+  num: int,
+  mode: str = "inverse",
+  *,
+  key: jax.Array | None = None,
+  noise: float = 0.25,
+) -> jax.Array:
   """Depth hypotheses [num], far (d_max) to near (d_min).
 
   Args:

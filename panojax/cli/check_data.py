@@ -12,11 +12,14 @@ no valid depth. Exit status 1 if there was any problem.
 
 import argparse
 import sys
+from collections.abc import Callable
+
+import ml_collections
 
 from panojax import cli, cpu_setup
 
 
-def describe(ex):
+def describe(ex: dict) -> str:
   """One line: the shapes and dtypes of an example, its valid depth range and coverage."""
   depth, mask = ex["depth"], ex["mask"]
   shapes = ", ".join(f"{k} {tuple(v.shape)} {v.dtype}" for k, v in ex.items())
@@ -25,7 +28,12 @@ def describe(ex):
   return f"{shapes}; valid depth {span} on {100 * mask.mean():.1f}% of the pixels"
 
 
-def check_split(cfg, split, max_examples, out=print):
+def check_split(
+  cfg: ml_collections.ConfigDict,
+  split: str,
+  max_examples: int | None,
+  out: Callable[[str], None] = print,
+) -> int:
   """Prints one split's report; returns its number of problems."""
   from panojax.data import readers, sources
 
@@ -53,7 +61,7 @@ def check_split(cfg, split, max_examples, out=print):
   return len(missing) + found
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
   cpu_setup.apply()
   p = argparse.ArgumentParser(
     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter

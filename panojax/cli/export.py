@@ -23,7 +23,7 @@ from panojax import cli, cpu_setup
 SUFFIXES = (".safetensors", ".jaxexport")
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
   cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (nothing on GPU/TPU)
   p = argparse.ArgumentParser(
     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter

@@ -15,7 +15,7 @@ import sys
 from panojax import cli, cpu_setup
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
   cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (nothing on GPU/TPU)
   p = argparse.ArgumentParser(
     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter

@@ -1,6 +1,8 @@
 """Matterport3D panoramas in the UniFuse layout: a split list of "rgb depth" path pairs
 (relative to the root), depth as 16-bit PNG with metres = value / 4000 (0 = invalid)."""
 
+import pathlib
+
 from panojax import io
 from panojax.data import readers
 
@@ -11,7 +13,14 @@ class Matterport3D(readers.FileDataset):
   name = "Matterport3D"
 
   def __init__(
-    self, root, split_list, *, height=256, max_depth=None, on_error="raise", cache_dir=None
+    self,
+    root: str | pathlib.Path,
+    split_list: str | pathlib.Path,
+    *,
+    height: int = 256,
+    max_depth: float | None = None,
+    on_error: str = "raise",
+    cache_dir: str | pathlib.Path | None = None,
   ):
     super().__init__(height=height, on_error=on_error, cache_dir=cache_dir)
     rows = readers.read_split_list(split_list, root)

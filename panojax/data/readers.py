@@ -94,7 +94,9 @@ class FileDataset:
 
   name = "dataset"
 
-  def __init__(self, *, height, on_error="raise", cache_dir=None):
+  def __init__(
+    self, *, height: int, on_error: str = "raise", cache_dir: str | pathlib.Path | None = None
+  ):
     if on_error not in ("raise", "skip"):
       raise ValueError(f"on_error: expected 'raise' or 'skip', got {on_error!r}")
     self.height = height

@@ -1,6 +1,7 @@
 """Builds the data source named by a config (`config.data`), for every supported dataset."""
 
 import pathlib
+from collections.abc import Sequence
 
 import ml_collections
 import numpy as np
@@ -21,7 +22,7 @@ class DibrViews:
   depth (`dibr.render_views`, holes black) instead of exact renders: the paper's setting for
   its view ablations, and an upper bound for views synthesised from a predicted depth."""
 
-  def __init__(self, source):
+  def __init__(self, source: Sequence[dict]):
     import jax
 
     from panojax import dibr
@@ -39,7 +40,7 @@ class DibrViews:
     return ex
 
 
-def synthetic_split(cfg: ml_collections.ConfigDict, split: str):
+def synthetic_split(cfg: ml_collections.ConfigDict, split: str) -> Sequence[dict]:
   """Train / val / test index ranges that never overlap: [0, n_train), then val, then test."""
   check_split(split)
   n = {"train": cfg.num_train, "val": cfg.num_val, "test": cfg.num_test}
@@ -91,7 +92,7 @@ def describe_validation(cfg: ml_collections.ConfigDict) -> str:
   return f"the list {cfg.val_list}"
 
 
-def make_source(cfg: ml_collections.ConfigDict, split: str):
+def make_source(cfg: ml_collections.ConfigDict, split: str) -> Sequence[dict]:
   """The random-access source for `split` of `cfg.name` (synthetic | 3d60 | stanford2d3d |
   matterport3d)."""
   name = cfg.name

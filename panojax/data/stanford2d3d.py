@@ -13,6 +13,7 @@ rows of the panoramas have invalid depth, so they stay masked.
 """
 
 import pathlib
+from collections.abc import Sequence
 
 from panojax import io
 from panojax.data import readers
@@ -29,15 +30,15 @@ class Stanford2D3D(readers.FileDataset):
 
   def __init__(
     self,
-    root,
-    split,
+    root: str | pathlib.Path,
+    split: str,
     *,
-    split_list=None,
-    hold_out=False,
-    height=256,
-    areas=None,
-    on_error="raise",
-    cache_dir=None,
+    split_list: str | pathlib.Path | None = None,
+    hold_out: bool = False,
+    height: int = 256,
+    areas: Sequence[str] | None = None,
+    on_error: str = "raise",
+    cache_dir: str | pathlib.Path | None = None,
   ):
     """split_list: read the entries from this list instead of the area folders; hold_out: the
     list is the training list, and `split` ("train" or "val") takes its held-out rows or the

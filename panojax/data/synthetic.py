@@ -12,6 +12,7 @@ Everything here is numpy (it is input data); scenes are deterministic in (seed, 
 """
 
 import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -320,7 +321,7 @@ def _shade(scene, points, normals):
 
 
 def render_scene(
-  scene: "Scene", height: int, width: int, translation=(0.0, 0.0, 0.0)
+  scene: "Scene", height: int, width: int, translation: Sequence[float] = (0.0, 0.0, 0.0)
 ) -> tuple[np.ndarray, np.ndarray]:
   """Ray casts the scene from `scene.camera + translation`.
 
@@ -352,13 +353,13 @@ class SyntheticScenes:
   def __init__(
     self,
     *,
-    seed=0,
-    height=256,
-    width=512,
-    start=0,
-    length=1000,
-    translations=(),
-    doorway_probability=0.5,
+    seed: int = 0,
+    height: int = 256,
+    width: int = 512,
+    start: int = 0,
+    length: int = 1000,
+    translations: Sequence[Sequence[float]] | np.ndarray = (),
+    doorway_probability: float = 0.5,
   ):
     if width != 2 * height:
       raise ValueError(f"height, width: need W == 2H, got {height}x{width}")

@@ -10,7 +10,9 @@ Extra views for the stereo ablations: "Up" sits 0.26 m above Left_Down (translat
 0)); "Right" 0.26 m to its right ((0.26, 0, 0)).
 """
 
+import pathlib
 import re
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -44,14 +46,14 @@ class ThreeD60(readers.FileDataset):
 
   def __init__(
     self,
-    root,
-    split_list,
+    root: str | pathlib.Path,
+    split_list: str | pathlib.Path,
     *,
-    height=256,
-    views=(),
-    on_error="raise",
-    max_depth=None,
-    cache_dir=None,
+    height: int = 256,
+    views: Sequence[str] = (),
+    on_error: str = "raise",
+    max_depth: float | None = None,
+    cache_dir: str | pathlib.Path | None = None,
   ):
     super().__init__(height=height, on_error=on_error, cache_dir=cache_dir)
     for v in views:

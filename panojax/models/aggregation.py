@@ -11,7 +11,7 @@ from panojax.models import layers
 class Hourglass(nnx.Module):
   """PSMNet's 3D hourglass (with its pre/post connections between stacked hourglasses)."""
 
-  def __init__(self, c, *, rngs: nnx.Rngs):
+  def __init__(self, c: int, *, rngs: nnx.Rngs):
     self.conv1 = layers.Conv3dBN(c, 2 * c, stride=2, rngs=rngs)
     self.conv2 = layers.Conv3dBN(2 * c, 2 * c, relu=False, rngs=rngs)
     self.conv3 = layers.Conv3dBN(2 * c, 2 * c, stride=2, rngs=rngs)
@@ -21,7 +21,9 @@ class Hourglass(nnx.Module):
     self.conv6 = layers.ConvTranspose3d(2 * c, c, rngs=rngs)
     self.bn6 = layers.BatchNorm(c, momentum=0.9, rngs=rngs)
 
-  def __call__(self, x, presqu=None, postsqu=None):
+  def __call__(
+    self, x: jax.Array, presqu: jax.Array | None = None, postsqu: jax.Array | None = None
+  ) -> tuple[jax.Array, jax.Array, jax.Array]:
     out = self.conv2(self.conv1(x))
     pre = jax.nn.relu(out + postsqu) if postsqu is not None else jax.nn.relu(out)
     out = self.conv4(self.conv3(pre))
@@ -33,7 +35,9 @@ class Hourglass(nnx.Module):
 class Aggregation(nnx.Module):
   """PSMNet stacked hourglass: cost volume [B, D, h, w, C] -> list of logits [B, D, h, w]."""
 
-  def __init__(self, cin, c, num_hourglasses, *, zero_heads=False, rngs: nnx.Rngs):
+  def __init__(
+    self, cin: int, c: int, num_hourglasses: int, *, zero_heads: bool = False, rngs: nnx.Rngs
+  ):
     """zero_heads: the final cost convolutions start at zero (flat logits)."""
     head_init = nnx.initializers.zeros_init() if zero_heads else layers.he_normal
     self.dres0 = nnx.List([layers.Conv3dBN(cin, c, rngs=rngs), layers.Conv3dBN(c, c, rngs=rngs)])
@@ -53,7 +57,7 @@ class Aggregation(nnx.Module):
       ]
     )
 
-  def __call__(self, volume):
+  def __call__(self, volume: jax.Array) -> list[jax.Array]:
     cost0 = self.dres0[1](self.dres0[0](volume))
     cost0 = self.dres1[1](self.dres1[0](cost0)) + cost0
     logits, out, pre, post, total = [], cost0, None, None, None

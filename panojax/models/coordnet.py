@@ -34,14 +34,14 @@ from panojax import geometry
 from panojax.models import layers
 
 
-def sphere_coords(batch, height, width):
+def sphere_coords(batch: int, height: int, width: int) -> jax.Array:
   """[B, H, W, 2]: (lat / (pi/2), lon / pi) of the pixel centres."""
   lat, lon = geometry.erp_grid(height, width)
   coords = jnp.stack([lat / (jnp.pi / 2), lon / jnp.pi], axis=-1)
   return jnp.broadcast_to(coords, (batch, height, width, 2))
 
 
-def add_coords(x):
+def add_coords(x: jax.Array) -> jax.Array:
   b, h, w, _ = x.shape
   return jnp.concatenate([x, sphere_coords(b, h, w).astype(x.dtype)], axis=-1)
 
@@ -51,13 +51,13 @@ def _identity(x):
 
 
 class ResidualPair(nnx.Module):
-  def __init__(self, channels, *, coords=True, rngs: nnx.Rngs):
+  def __init__(self, channels: int, *, coords: bool = True, rngs: nnx.Rngs):
     extra = 2 if coords else 0
     self.coords = coords
     self.a = layers.ConvBN(channels + extra, channels, 3, rngs=rngs)
     self.b = layers.ConvBN(channels + extra, channels, 3, relu=False, rngs=rngs)
 
-  def __call__(self, x):
+  def __call__(self, x: jax.Array) -> jax.Array:
     f = add_coords if self.coords else _identity
     return x + self.b(f(self.a(f(x))))
 
@@ -108,7 +108,7 @@ class CoordNet(nnx.Module):
       w1 + e, 1, 7, use_bias=True, kernel_init=jax.nn.initializers.normal(1e-3), rngs=rngs
     )
 
-  def __call__(self, x):
+  def __call__(self, x: jax.Array) -> jax.Array:
     b, h, w, cin = x.shape
     if cin != self.in_channels:
       raise ValueError(f"image: expected {self.in_channels} channels, got shape {x.shape}")
@@ -133,6 +133,6 @@ class CoordNet(nnx.Module):
     return jnp.exp(jnp.clip(log_depth, -6.0, 4.0) + jnp.log(self.init_depth))
 
 
-def clamped_depth(depth, d_min, d_max):
+def clamped_depth(depth: jax.Array, d_min: float, d_max: float) -> jax.Array:
   """The coarse depth as DIBR uses it: clamped to [d_min, d_max]."""
   return jnp.clip(depth, d_min, d_max)

@@ -3,6 +3,7 @@ an FPN-style upsampling path that gives each cascade level its features, shared 
 
 from collections.abc import Sequence
 
+import jax
 import jax.numpy as jnp
 from flax import nnx
 
@@ -13,7 +14,7 @@ from panojax.models import layers
 class BasicBlock(nnx.Module):
   """PSMNet's residual block: convbn-relu, convbn, + (projected) input; no ReLU after the sum."""
 
-  def __init__(self, cin, cout, *, stride=1, dilation=1, rngs: nnx.Rngs):
+  def __init__(self, cin: int, cout: int, *, stride: int = 1, dilation: int = 1, rngs: nnx.Rngs):
     self.a = layers.ConvBN(cin, cout, 3, stride=stride, dilation=dilation, rngs=rngs)
     self.b = layers.ConvBN(cout, cout, 3, dilation=dilation, relu=False, rngs=rngs)
     self.proj = (
@@ -22,7 +23,7 @@ class BasicBlock(nnx.Module):
       else None
     )
 
-  def __call__(self, x):
+  def __call__(self, x: jax.Array) -> jax.Array:
     skip = x if self.proj is None else self.proj(x)
     return self.b(self.a(x)) + skip
 
@@ -84,7 +85,7 @@ class FeatureExtractor(nnx.Module):
       self.stem3 = layers.ConvBN(3, feature_channels[1], 3, rngs=rngs)
       self.out3 = layers.ConvBN(feature_channels[1], feature_channels[2], 3, rngs=rngs)
 
-  def __call__(self, x):
+  def __call__(self, x: jax.Array) -> jax.Array:
     image = (x - 0.5) / 0.25
     y = image
     for conv in self.first:

@@ -6,8 +6,11 @@ Parameters are float32; a layer computes in its input's dtype (float32, or bfloa
 `model.dtype`), its weights cast to it. BatchNorm's statistics are float32 whatever the input.
 """
 
+import contextlib
 import contextvars
 import math
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -20,19 +23,19 @@ REMAT = ("none", "blocks")
 _remat = contextvars.ContextVar("panojax_remat", default="none")
 
 
-def check_remat(mode):
+def check_remat(mode: str) -> str:
   """`mode` if it is one of `REMAT`, else a ValueError naming the choices."""
   if mode not in REMAT:
     raise ValueError(f"remat: expected one of {REMAT}, got {mode!r}")
   return mode
 
 
-def rematerialise(mode):
+def rematerialise(mode: str) -> contextlib.AbstractContextManager:
   """Blocks called through `block_call` inside are rematerialised ("blocks") or not ("none")."""
   return ops.policy.scoped(_remat, check_remat(mode))
 
 
-def remat_compiler_options(mode, platform) -> dict:
+def remat_compiler_options(mode: str, platform: str) -> dict:
   """The XLA options a step rematerialised with `mode` needs when compiled for `platform`.
   XLA:CPU removes optimization barriers before its CSE (the pass `cse_barrier_expander`), which
   then merges `jax.checkpoint`'s recomputation back into the forward pass: remat would save
@@ -42,7 +45,7 @@ def remat_compiler_options(mode, platform) -> dict:
   return {"xla_disable_hlo_passes": "cse_barrier_expander"}
 
 
-def block_call(block, *args):
+def block_call(block: nnx.Module, *args: jax.Array) -> Any:
   """`block(*args)`; under `rematerialise("blocks")` its activations are not kept for the
   backward pass but recomputed from its input (`jax.checkpoint`, saving nothing): a residual
   block or hourglass then holds one feature map instead of each of its layers'."""
@@ -59,7 +62,7 @@ def block_call(block, *args):
   return out
 
 
-def he_normal(key, shape, dtype=jnp.float32):
+def he_normal(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) -> jax.Array:
   """He initialisation as flax's `he_normal`: a normal truncated at two standard deviations,
   scaled to variance 2 / fan_in (fan_in = the product of all axes but the last).
 
@@ -90,7 +93,7 @@ class BatchNorm(nnx.BatchNorm):
   """nnx.BatchNorm over the last axis (same variables, `nnx.view(use_running_average=...)`),
   training mode through the fused `batch_norm`, with an optional ReLU."""
 
-  def __call__(self, x, *, relu=False):
+  def __call__(self, x: jax.Array, *, relu: bool = False) -> jax.Array:
     if self.use_running_average:
       y = super().__call__(x).astype(x.dtype)
       return jax.nn.relu(y) if relu else y
@@ -108,14 +111,14 @@ class Conv2d(nnx.Module):
 
   def __init__(
     self,
-    cin,
-    cout,
-    kernel=3,
+    cin: int,
+    cout: int,
+    kernel: int = 3,
     *,
-    stride=1,
-    dilation=1,
-    use_bias=False,
-    kernel_init=he_normal,
+    stride: int = 1,
+    dilation: int = 1,
+    use_bias: bool = False,
+    kernel_init: Callable = he_normal,
     rngs: nnx.Rngs,
   ):
     self.kernel = nnx.Param(kernel_init(rngs.params(), (kernel, kernel, cin, cout), jnp.float32))
@@ -123,7 +126,7 @@ class Conv2d(nnx.Module):
     self.stride, self.dilation = stride, dilation
     self.pad = dilation * (kernel - 1) // 2
 
-  def __call__(self, x):
+  def __call__(self, x: jax.Array) -> jax.Array:
     y = ops.conv2d(
       ops.pad_erp(x, self.pad, self.pad),
       self.kernel[...].astype(x.dtype),
@@ -136,24 +139,43 @@ class Conv2d(nnx.Module):
 class ConvBN(nnx.Module):
   """Conv2d + BatchNorm (+ ReLU)."""
 
-  def __init__(self, cin, cout, kernel=3, *, stride=1, dilation=1, relu=True, rngs: nnx.Rngs):
+  def __init__(
+    self,
+    cin: int,
+    cout: int,
+    kernel: int = 3,
+    *,
+    stride: int = 1,
+    dilation: int = 1,
+    relu: bool = True,
+    rngs: nnx.Rngs,
+  ):
     self.conv = Conv2d(cin, cout, kernel, stride=stride, dilation=dilation, rngs=rngs)
     self.bn = BatchNorm(cout, momentum=0.9, rngs=rngs)
     self.relu = relu
 
-  def __call__(self, x):
+  def __call__(self, x: jax.Array) -> jax.Array:
     return self.bn(self.conv(x), relu=self.relu)
 
 
 class Conv3d(nnx.Module):
   """3x3x3 convolution of cost volumes [B, D, H, W, C], stride 1 or 2, ERP padding."""
 
-  def __init__(self, cin, cout, *, stride=1, use_bias=False, kernel_init=he_normal, rngs: nnx.Rngs):
+  def __init__(
+    self,
+    cin: int,
+    cout: int,
+    *,
+    stride: int = 1,
+    use_bias: bool = False,
+    kernel_init: Callable = he_normal,
+    rngs: nnx.Rngs,
+  ):
     self.kernel = nnx.Param(kernel_init(rngs.params(), (3, 3, 3, cin, cout), jnp.float32))
     self.bias = nnx.Param(jnp.zeros((cout,), jnp.float32)) if use_bias else None
     self.stride = stride
 
-  def __call__(self, x):
+  def __call__(self, x: jax.Array) -> jax.Array:
     y = ops.conv3d_erp(x, self.kernel[...].astype(x.dtype), stride=self.stride)
     return y if self.bias is None else y + self.bias[...].astype(y.dtype)
 
@@ -161,27 +183,28 @@ class Conv3d(nnx.Module):
 class ConvTranspose3d(nnx.Module):
   """x2 transposed 3x3x3 convolution of cost volumes (PSMNet's hourglass decoder)."""
 
-  def __init__(self, cin, cout, *, rngs: nnx.Rngs):
+  def __init__(self, cin: int, cout: int, *, rngs: nnx.Rngs):
     self.kernel = nnx.Param(he_normal(rngs.params(), (3, 3, 3, cin, cout)))
 
-  def __call__(self, x):
+  def __call__(self, x: jax.Array) -> jax.Array:
     return ops.conv_transpose3d_x2(x, self.kernel[...].astype(x.dtype))
 
 
 class Conv3dBN(nnx.Module):
-  def __init__(self, cin, cout, *, stride=1, relu=True, rngs: nnx.Rngs):
+  def __init__(self, cin: int, cout: int, *, stride: int = 1, relu: bool = True, rngs: nnx.Rngs):
     self.conv = Conv3d(cin, cout, stride=stride, rngs=rngs)
     self.bn = BatchNorm(cout, momentum=0.9, rngs=rngs)
     self.relu = relu
 
-  def __call__(self, x):
+  def __call__(self, x: jax.Array) -> jax.Array:
     return self.bn(self.conv(x), relu=self.relu)
 
 
 class ASPP(nnx.Module):
-  """Atrous spatial pyramid pooling: 1x1, three dilated 3x3 (6/12/18), image pooling, fuse."""
+  """Atrous spatial pyramid pooling: 1x1, a dilated 3x3 per dilation (the paper: 6, 12, 18;
+  configs/models.py holds the defaults), image pooling, fuse."""
 
-  def __init__(self, cin, width, cout, dilations=(6, 12, 18), *, rngs: nnx.Rngs):
+  def __init__(self, cin: int, width: int, cout: int, dilations: Sequence[int], *, rngs: nnx.Rngs):
     self.branches = nnx.List(
       [ConvBN(cin, width, 1, relu=False, rngs=rngs)]
       + [ConvBN(cin, width, 3, dilation=d, relu=False, rngs=rngs) for d in dilations]
@@ -189,7 +212,7 @@ class ASPP(nnx.Module):
     self.pool = ConvBN(cin, width, 1, relu=False, rngs=rngs)
     self.fuse = ConvBN(width * (len(dilations) + 2), cout, 1, relu=False, rngs=rngs)
 
-  def __call__(self, x):
+  def __call__(self, x: jax.Array) -> jax.Array:
     feats = [branch(x) for branch in self.branches]
     pooled = self.pool(jnp.mean(x, axis=(1, 2), keepdims=True))
     feats.append(jnp.broadcast_to(pooled, feats[0].shape))
@@ -197,13 +220,14 @@ class ASPP(nnx.Module):
 
 
 class SPP(nnx.Module):
-  """PSMNet's spatial pyramid pooling: average pools at several scales, conv, upsample."""
+  """PSMNet's spatial pyramid pooling: average pools at `scales` (pixels; the defaults are in
+  configs/models.py), conv, upsample."""
 
-  def __init__(self, cin, width, scales=(64, 32, 16, 8), *, rngs: nnx.Rngs):
+  def __init__(self, cin: int, width: int, scales: Sequence[int], *, rngs: nnx.Rngs):
     self.scales = scales
     self.convs = nnx.List([ConvBN(cin, width, 1, rngs=rngs) for _ in scales])
 
-  def __call__(self, x):
+  def __call__(self, x: jax.Array) -> jax.Array:
     b, h, w, c = x.shape
     out = []
     for s, conv in zip(self.scales, self.convs, strict=True):

@@ -13,6 +13,7 @@ stereo net gets scalar baselines and any warp mode works, otherwise warp must be
 
 import dataclasses
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -53,7 +54,7 @@ def _unit_range(images, dtype):
   return images.astype(dtype)
 
 
-def view_baselines(views):
+def view_baselines(views: Sequence[Sequence[float]]) -> tuple[float, ...]:
   """[M, 3] translations -> [M] vertical baselines if all are vertical, else [M, 3]."""
   t = np.asarray(views, np.float32).reshape(-1, 3)
   if np.all(t[:, 0] == 0) and np.all(t[:, 2] == 0):
@@ -137,7 +138,9 @@ class PanoDepth(nnx.Module):
     c = config.to_dict() if hasattr(config, "to_dict") else dict(config)
     return cls(**c, rngs=rngs)
 
-  def __call__(self, images, views=None, *, coarse_only=False):
+  def __call__(
+    self, images: jax.Array, views: jax.Array | None = None, *, coarse_only: bool = False
+  ) -> dict[str, Any]:
     """images [B, H, W, 3] in [0, 1], or uint8 in [0, 255]; views [B, M, H, W, 3] (stereo mode
     only), likewise. They are cast to the parameters' dtype (float32; float64 with x64 enabled),
     and the networks' inputs to `dtype`; the outputs are in the parameters' dtype.

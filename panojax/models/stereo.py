@@ -20,6 +20,7 @@ cost convolutions start at zero, so the untrained net (flat logits) returns the 
 
 import functools
 from collections.abc import Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -123,7 +124,13 @@ class SphericalStereo(nnx.Module):
       swl.hypothesis_planes(self.d_min, self.d_max, self.planes[0], plane_mode, key=key)
     )
 
-  def __call__(self, images, sources, baselines, prior=None):
+  def __call__(
+    self,
+    images: jax.Array,
+    sources: jax.Array,
+    baselines: jax.Array,
+    prior: jax.Array | None = None,
+  ) -> dict[str, Any]:
     b, h, w, _ = images.shape
     m = sources.shape[1]
     baselines = self._check_inputs(images, sources, baselines, prior)

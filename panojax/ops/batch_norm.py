@@ -17,7 +17,7 @@ def batch_norm(
   relu: bool = False,
   *,
   kernels: str | None = None,
-):
+) -> tuple[jax.Array, jax.Array, jax.Array]:
   """Training-mode BatchNorm over all axes but the last, optionally followed by ReLU.
 
   Args:

@@ -91,7 +91,11 @@ def conv2d_stride2_s2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
 
 
 def conv3d_valid(
-  x: jax.Array, kernel: jax.Array, *, stride=(1, 1, 1), kernels: str | None = None
+  x: jax.Array,
+  kernel: jax.Array,
+  *,
+  stride: tuple[int, int, int] = (1, 1, 1),
+  kernels: str | None = None,
 ) -> jax.Array:
   """VALID 3D convolution of x [B, D, H, W, Cin] with kernel [kd, kh, kw, Cin, Cout].
 

@@ -19,6 +19,8 @@ a model's policy is part of its static config, so jit's cache sees it.
 import contextlib
 import contextvars
 import functools
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 import jax
 
@@ -28,14 +30,14 @@ _current = contextvars.ContextVar("panojax_kernels", default="auto")
 _target = contextvars.ContextVar("panojax_target_platform", default=None)
 
 
-def check(kernels):
+def check(kernels: str) -> str:
   if kernels not in KERNELS:
     raise ValueError(f"kernels: expected one of {KERNELS}, got {kernels!r}")
   return kernels
 
 
 @contextlib.contextmanager
-def scoped(var, value):
+def scoped(var: contextvars.ContextVar, value: Any) -> Iterator[None]:
   """Sets the context variable `var` to `value` inside the block (a trace-time setting)."""
   token = var.set(value)
   try:
@@ -44,12 +46,12 @@ def scoped(var, value):
     var.reset(token)
 
 
-def use(kernels):
+def use(kernels: str) -> contextlib.AbstractContextManager:
   """Traces the ops called inside with `kernels` ("auto", "xla" or "cpu")."""
   return scoped(_current, check(kernels))
 
 
-def resolve(kernels=None):
+def resolve(kernels: str | None = None) -> str:
   """ "xla" or "cpu": `kernels` (None: the innermost `use`, else "auto") with "auto" resolved for
   the default backend."""
   kernels = check(_current.get() if kernels is None else kernels)
@@ -58,13 +60,13 @@ def resolve(kernels=None):
   return kernels
 
 
-def target(platform):
+def target(platform: str) -> contextlib.AbstractContextManager:
   """Resolves "auto" for `platform` ("cpu", "cuda", "rocm", "tpu") rather than the default
   backend, while a function is traced for lowering there (jax.export)."""
   return scoped(_target, platform)
 
 
-def for_platforms(fn, platforms):
+def for_platforms(fn: Callable, platforms: Sequence[str]) -> Callable:
   """`fn` traced so that "auto" resolves for each of `platforms` it is lowered for: one trace
   when they all take the same forms, else the CPU's and the others' chosen by
   `jax.lax.platform_dependent` (the compiler on each platform sees only its own)."""

@@ -3,6 +3,8 @@ the "cpu" kernel policy: BatchNorm's channel sums, and a cost volume's reduction
 Same maths as `jnp.sum` / `jnp.max` (tested for equality); "xla" keeps the one reduce.
 """
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 
@@ -33,7 +35,7 @@ def channel_sum(a: jax.Array, kernels: str = "xla") -> jax.Array:
   return rows.sum(axis=(0, 1)).reshape(-1, c).sum(axis=0)
 
 
-def reduce_leading(op, a: jax.Array) -> jax.Array:
+def reduce_leading(op: Callable, a: jax.Array) -> jax.Array:
   """`op` (jnp.maximum or jnp.add) of [D, ...] over its leading axis D (a cost volume's
   planes).
 

@@ -20,6 +20,8 @@ cotangent with the flipped, transposed kernel; the kernel gradient is XLA's (a t
 would need a different tiling).
 """
 
+from collections.abc import Sequence
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,7 +33,9 @@ OUT, TAPS = 4, 3  # F(OUT, TAPS); tiles of OUT + TAPS - 1 = 6
 _DN2 = ("NHWC", "HWIO", "NHWC")
 
 
-def transforms(points=POINTS, out=OUT, taps=TAPS):
+def transforms(
+  points: Sequence[float] = POINTS, out: int = OUT, taps: int = TAPS
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """Toom-Cook matrices (B^T [n, n], G [n, taps], A^T [out, n]), n = out + taps - 1, for the
   correlation y[p] = sum_j d[p + j] g[j] of a length-n tile d with a length-`taps` filter g:
   y = A^T ((G g) * (B^T d)).
@@ -104,7 +108,7 @@ def _conv_valid(x, kernel):
 
 
 @jax.custom_vjp
-def conv2d(x, kernel):
+def conv2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
   """VALID 3x3 stride-1 convolution of x [B, H, W, Cin] (H, W >= 3) with kernel
   [3, 3, Cin, Cout]: [B, H - 2, W - 2, Cout]."""
   if x.ndim != 4 or kernel.shape[:3] != (TAPS, TAPS, x.shape[-1]) or min(x.shape[1:3]) < TAPS:
@@ -132,7 +136,7 @@ def _conv2d_bwd(residuals, g):
 conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
 
 
-def conv2d_dilated2(x, kernel):
+def conv2d_dilated2(x: jax.Array, kernel: jax.Array) -> jax.Array:
   """VALID 3x3 convolution with dilation 2: the four (row, column) parity phases of x are
   independent dilation-1 convolutions, run as one batch of 4 B half-size images."""
   b, h, w, c = x.shape
@@ -145,7 +149,9 @@ def conv2d_dilated2(x, kernel):
   return y.reshape(b, 2 * (hs - 2), 2 * (ws - 2), -1)[:, :oh, :ow]
 
 
-def applies(x_shape, kernel_shape, stride, dilation):
+def applies(
+  x_shape: Sequence[int], kernel_shape: Sequence[int], stride: int, dilation: int
+) -> bool:
   """Whether `ops.conv2d` takes the Winograd form for a VALID convolution of x_shape
   [B, H, W, Cin] with kernel_shape [kh, kw, Cin, Cout] (see the module docstring)."""
   b, h, w, _ = x_shape

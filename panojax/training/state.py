@@ -5,6 +5,7 @@ them as two items, so the model restores alone.
 """
 
 import pathlib
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -16,13 +17,13 @@ from panojax import workdir as wd
 from panojax.models import panodepth
 
 
-def param_group(module_key) -> str:
+def param_group(module_key: Any) -> str:
   """The optimizer group of a parameter under the model's submodule `module_key`: 'coarse'
   for the first-stage network, 'stereo' for everything else."""
   return "coarse" if getattr(module_key, "key", None) == "coarse" else "stereo"
 
 
-def param_labels(params: nnx.State):
+def param_labels(params: nnx.State) -> nnx.State:
   return jax.tree_util.tree_map_with_path(lambda path, _: param_group(path[0]), params)
 
 
@@ -33,7 +34,7 @@ def in_group(path: tuple, group: str) -> bool:
   return any(a == "inner_states" and b == group for a, b in zip(keys[:-1], keys[1:], strict=True))
 
 
-def make_optimizer(optim) -> optax.GradientTransformation:
+def make_optimizer(optim: ml_collections.ConfigDict) -> optax.GradientTransformation:
   """Adam (beta 0.9/0.999) with two parameter groups, each halved every `decay_every` steps."""
 
   def adam(lr):
@@ -73,7 +74,9 @@ def abstract_state(config: ml_collections.ConfigDict) -> nnx.State:
   return nnx.eval_shape(lambda: create_state(config)[1])
 
 
-def abstract_batch(config: ml_collections.ConfigDict, sharding=None) -> dict:
+def abstract_batch(
+  config: ml_collections.ConfigDict, sharding: jax.sharding.Sharding | None = None
+) -> dict:
   """The train step's batch as ShapeDtypeStructs (config.train.batch_size at data.height), for
   lowering it without data: rgb (uint8, as the pipeline gives it), depth and mask."""
   b, h = config.train.batch_size, config.data.height
