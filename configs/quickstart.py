@@ -53,7 +53,7 @@ def get_config(arg=None):
   elif arg == "coarse_only":
     m.mode = "coarse"
     c.train.coarse_only_steps = 0
-    c.train.num_steps = 4000  # about the wall time of the two-stage run (README)
+    c.train.num_steps = 4000  # a coarse step is cheaper: more of them in a comparable time
     c.optim.decay_every = 2000  # the same schedule shape over the run
     c.train.checkpoint_every = 1000
     c.eval.every = 2000

@@ -85,28 +85,23 @@ def test_metrics(row_workdir):
   over their valid pixels together (a pair's two images stacked into one image)."""
   import jax.numpy as jnp
 
-  from panojax import inference, metrics, parallel
-  from panojax.data import pipeline, sources
+  from panojax import metrics
   from panojax.training import evaluation
   from panojax.training import step as step_lib
 
-  config, graphdef, variables, _ = inference.load_model(row_workdir)
-  mesh = parallel.make_mesh()
-  variables = parallel.replicate(variables, mesh)
-  bs = config.eval.batch_size
-  if bs % PAIR:
-    raise ValueError(f"eval.batch_size {bs}: the pair protocol needs a multiple of {PAIR}")
-  ds = pipeline.eval_dataset(sources.make_source(config.data, "test"), batch_size=bs)
+  run = evaluation.open_for_eval(row_workdir)
+  config = run.config
+  if config.eval.batch_size % PAIR:
+    raise ValueError(
+      f"eval.batch_size {config.eval.batch_size}: the pair protocol needs a multiple of {PAIR}"
+    )
   per_image, pairs = {}, {}
-  eval_step = step_lib.eval_step(graphdef, config)
-  for inputs, outputs, values in evaluation.eval_batches(eval_step, variables, ds, mesh, bs):
+  for inputs, outputs, values in run.batches("test"):
     for k, v in values.items():
       per_image.setdefault(k, []).extend(_rounded(v))
     out = outputs()
-    keys = ["depth"] + (["coarse"] if "coarse" in out and "coarse/metric/abs_rel" in values else [])
     n = len(inputs["rgb"]) // PAIR * PAIR
-    for key in keys:
-      prefix = "" if key == "depth" else "coarse/"
+    for key, prefix in step_lib.scored_outputs(config.model.mode).items():
       for i in range(0, n, PAIR):
         stack = lambda x, i=i: jnp.concatenate(list(x[i : i + PAIR]), axis=0)
         mask = inputs.get("mask")
@@ -175,7 +170,7 @@ def run_row(row, seed, config, workdir, results, *, progress=True):
   writes its result file; returns the result."""
   from flax import nnx
 
-  from panojax import checkpoint, io, training
+  from panojax import checkpoint, inference, io, training
   from panojax.models import panodepth
 
   config = config.copy_and_resolve_references()
@@ -198,7 +193,7 @@ def run_row(row, seed, config, workdir, results, *, progress=True):
   steal = steal_share(ticks, cpu_ticks())
   test = test_metrics(d)
   t2 = time.perf_counter()
-  model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(config.model, rngs=nnx.Rngs(0)))
+  model = nnx.merge(*inference.abstract_model(config.model))
   result = {
     "row": row,
     "seed": seed,

@@ -15,9 +15,11 @@ differs. The state is replicated (data parallelism), so every process holds all 
 """
 
 import contextlib
+import json
 import pathlib
 import shutil
 import threading
+from typing import Any
 
 import jax
 import numpy as np
@@ -34,7 +36,20 @@ class CheckpointError(RuntimeError):
   """A checkpoint that exists but cannot be restored (corrupt, partial or incompatible)."""
 
 
-def step_choice(step):
+def _differences(saved: dict, now: dict, prefix: str = "") -> list[tuple[str, Any, Any]]:
+  """(dotted key, saved, now) of each setting `saved` holds that `now` sets otherwise: a
+  field added to panojax since the checkpoint was saved is not a difference."""
+  out = []
+  for k, v in saved.items():
+    w = now.get(k)
+    if isinstance(v, dict) and isinstance(w, dict):
+      out += _differences(v, w, f"{prefix}{k}.")
+    elif v != w:
+      out.append((f"{prefix}{k}", v, w))
+  return out
+
+
+def step_choice(step: int | str | None) -> int | str | None:
   """None or "latest" -> None; "best" -> "best"; an int or its digits -> the int."""
   if step is None or step == "latest":
     return None
@@ -45,17 +60,30 @@ def step_choice(step):
   raise ValueError(f"step: expected 'latest', 'best' or a step number, got {step!r}")
 
 
-def saved_steps(directory):
+def saved_steps(directory: str | pathlib.Path) -> list[int]:
   """The sorted steps of the complete checkpoints in `directory` ([] if it does not exist).
 
   Read from the folder names (orbax renames a save's temporary folder to its step when it is
   complete), not through an orbax manager: opening one runs a collective, and the processes
   of a multi-process run, racing process 0's creation of the folder, would not all open one.
+  One listing for panojax and orbax: a step folder is named by its step's digits as orbax
+  writes them ("6", never "0006"), and any other folder but a save in progress is refused by
+  name (a CheckpointError), since orbax would not see it as a step while panojax did.
   """
   directory = pathlib.Path(directory)
   if not directory.is_dir():
     return []
-  return sorted(int(p.name) for p in directory.iterdir() if p.name.isdigit() and p.is_dir())
+  steps = []
+  for p in directory.iterdir():
+    if not p.is_dir() or _TMP_SUFFIX in p.name:
+      continue
+    if not (p.name.isdigit() and str(int(p.name)) == p.name):
+      raise CheckpointError(
+        f"{p}: not a checkpoint folder (steps are named 2, 4, ...; orbax would not read this "
+        "one): move it out of the checkpoints folder"
+      )
+    steps.append(int(p.name))
+  return sorted(steps)
 
 
 class Checkpoints:
@@ -65,17 +93,21 @@ class Checkpoints:
 
   def __init__(
     self,
-    directory,
+    directory: str | pathlib.Path,
     *,
-    save_every,
-    keep_latest=2,
-    keep_best=3,
-    metric="abs_rel",
-    async_save=True,
-    writer=False,
+    save_every: int,
+    keep_latest: int = 2,
+    keep_best: int = 3,
+    metric: str = "abs_rel",
+    async_save: bool = True,
+    writer: bool = False,
+    model_config: dict | None = None,
   ):
     self.directory = pathlib.Path(directory).absolute()
     self.metric = metric
+    # Saved into each checkpoint, and compared with the checkpoint's on restore.
+    self.model_config = None if model_config is None else json.loads(json.dumps(model_config))
+    saved_steps(self.directory)  # an odd folder is refused before orbax lists it
     if writer and jax.process_index() == 0:
       # orbax's own clean-up (cleanup_tmp_directories) ran a collective that processes of a
       # multi-process run did not match; the leftovers are plain folders, removed here.
@@ -106,16 +138,16 @@ class Checkpoints:
       self.directory, options=options, item_names=(*PARTS, "data", "layout")
     )
 
-  def steps(self):
+  def steps(self) -> list[int]:
     return list(self.manager.all_steps())
 
-  def latest_step(self):
+  def latest_step(self) -> int | None:
     return self.manager.latest_step()
 
-  def best_step(self):
+  def best_step(self) -> int | None:
     return self.manager.best_step()
 
-  def choose(self, step=None) -> int:
+  def choose(self, step: int | str | None = None) -> int:
     """The step of `step_choice(step)`: the latest, the best (validation AbsRel; the latest when
     none was recorded) or a given one, which must exist."""
     step = step_choice(step)
@@ -130,11 +162,19 @@ class Checkpoints:
       raise ValueError(f"step: {step} is not among the checkpoints {sorted(steps)}")
     return step
 
-  def should_save(self, step, *, force=False):
+  def should_save(self, step: int, *, force: bool = False) -> bool:
     """Whether `save(step, ..., force=force)` would write a checkpoint."""
     return force or self.manager.should_save(step)
 
-  def save(self, step, state, data_state, *, metrics=None, force=False):
+  def save(
+    self,
+    step: int,
+    state: Any,
+    data_state: Any,
+    *,
+    metrics: dict | None = None,
+    force: bool = False,
+  ) -> bool:
     """Saves the train state `state` (entries 0: model, 1: optimizer) if the interval policy
     (or `force`) says so; returns whether it saved."""
     if not self.should_save(step, force=force):
@@ -142,7 +182,10 @@ class Checkpoints:
     packed = {name: packing.pack(state[i]) for i, name in enumerate(PARTS)}
     args = ocp.args.Composite(
       data=ocp.args.JsonSave(data_state),
-      layout=ocp.args.JsonSave({name: layout for name, (_, layout) in packed.items()}),
+      layout=ocp.args.JsonSave(
+        {name: layout for name, (_, layout) in packed.items()}
+        | ({} if self.model_config is None else {"model_config": self.model_config})
+      ),
       **{name: ocp.args.StandardSave(arrays) for name, (arrays, _) in packed.items()},
     )
     with self._saving(step):
@@ -174,10 +217,11 @@ class Checkpoints:
           **{name: ocp.args.StandardRestore() for name in parts},
         ),
       )
-      return [
+      saved = out["layout"].get("model_config")
+      restored = [
         packing.unpack(out[name], out["layout"][name], a)
         for name, a in zip(parts, abstract, strict=True)
-      ], out["data"]
+      ]
     except Exception as e:  # noqa: BLE001 - orbax raises many types; all mean "unusable"
       others = [s for s in self.steps() if s != step]
       raise CheckpointError(
@@ -185,24 +229,33 @@ class Checkpoints:
         f"{str(e)[:300]}. Other checkpoints: {others or 'none'}. Delete the broken "
         f"folder to resume from an earlier one, or use a new workdir."
       ) from e
+    differ = _differences(saved, self.model_config) if saved and self.model_config else []
+    if differ:
+      listed = "; ".join(f"model.{k}: {a!r} in the checkpoint, {b!r} now" for k, a, b in differ[:3])
+      raise CheckpointError(
+        f"checkpoint at step {step} ({path}) was trained with another model than the run's "
+        f"config.json says ({listed}): the config was edited after training. Restore "
+        "config.json's model settings, or export the checkpoint with the settings it has."
+      )
+    return restored, out["data"]
 
-  def restore(self, step, abstract_state):
+  def restore(self, step: int, abstract_state: Any) -> tuple[Any, Any]:
     """(state, data_state) of `step`, restored onto the structure of the train state
     `abstract_state` (arrays or ShapeDtypeStructs)."""
     parts, data = self._restore(step, PARTS, [abstract_state[i] for i in range(len(PARTS))])
     treedef = jax.tree.structure(abstract_state)
     return jax.tree.unflatten(treedef, [x for p in parts for x in jax.tree.leaves(p)]), data
 
-  def restore_model(self, step, abstract_model_state):
+  def restore_model(self, step: int, abstract_model_state: Any) -> Any:
     """The model's variables at `step` (no optimizer state is read), onto the structure of
     `abstract_model_state` (`nnx.state(model)` of an abstract model)."""
     return self._restore(step, ("model",), [abstract_model_state])[0][0]
 
-  def wait(self):
+  def wait(self) -> None:
     with self._saving():
       self.manager.wait_until_finished()
 
-  def close(self):
+  def close(self) -> None:
     """Waits for the saves in flight, then for the writes a failed save left running: orbax
     stops waiting at a save's first failed write, and the others would go on writing into its
     temporary folder after `close` returned."""

@@ -17,13 +17,16 @@ variables are restored: no optimizer state is read, and no training code is impo
 
 import os
 import pathlib
+from collections.abc import Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 from flax import nnx
 
-from panojax import io, model_file, ops
+from panojax import io, model_file, ops, validate
 from panojax import workdir as wd
 from panojax.models import panodepth
 
@@ -42,10 +45,7 @@ def _as_float_images(images):
     a = a.astype(np.float32)
   if a.ndim not in (3, 4) or a.shape[-1] != 3:
     raise ValueError(f"images: expected [H, W, 3] or [B, H, W, 3], got shape {a.shape}")
-  if a.shape[-2] != 2 * a.shape[-3]:
-    raise ValueError(
-      f"images: equirectangular input needs W == 2H, got {a.shape[-3]}x{a.shape[-2]}"
-    )
+  validate.check_erp_shape(a.shape[-3], a.shape[-2], "images")
   if not np.all(np.isfinite(a)):
     raise ValueError("images: contains non-finite values")
   lo, hi = float(a.min()), float(a.max())
@@ -92,21 +92,27 @@ def _resize_back(key, v, h, w):
   return v if v.shape[0] == h else io.resize(v, h, w)
 
 
-def abstract_model(model_config):
+def abstract_model(model_config: ml_collections.ConfigDict) -> tuple[nnx.GraphDef, nnx.State]:
   """(graphdef, abstract variables) of `PanoDepth.from_config(model_config)`, built without
   computing anything."""
   model = nnx.eval_shape(lambda: panodepth.PanoDepth.from_config(model_config, rngs=nnx.Rngs(0)))
   return nnx.split(model)
 
 
-def load_model(path, step: int | str | None = None):
+def load_model(
+  path: str | pathlib.Path,
+  step: int | str | None = None,
+  *,
+  config: ml_collections.ConfigDict | None = None,
+) -> tuple[ml_collections.ConfigDict, nnx.GraphDef, nnx.State, int]:
   """(config, graphdef, variables, step): a workdir's model at a checkpoint.
 
   path: a panojax-train workdir or its checkpoints/ folder. step: None or "latest", "best"
   (best validation AbsRel; the latest when none was recorded), or a step number (an int, or its
-  digits as a string, as a command line gives it).
+  digits as a string, as a command line gives it). config: the run's config, if the caller has
+  read it already (`workdir.load_config`).
   """
-  with wd.open_run(path, step) as (config, ck, step):
+  with wd.open_run(path, step, config=config) as (config, ck, step):
     graphdef, abstract = abstract_model(config.model)
     variables = ck.restore_model(step, abstract)
   return config, graphdef, variables, int(step)
@@ -122,7 +128,16 @@ class Predictor:
   fixed_batch = None  # a batch size the compiled function requires (an export's)
   supported = OUTPUTS
 
-  def __init__(self, config, graphdef, variables, step, *, resolution=None, metrics=None):
+  def __init__(
+    self,
+    config: ml_collections.ConfigDict,
+    graphdef: nnx.GraphDef,
+    variables: nnx.State,
+    step: int,
+    *,
+    resolution: int | None = None,
+    metrics: dict | None = None,
+  ):
     self.config, self.step, self.metrics = config, step, dict(metrics or {})
     self.graphdef = graphdef
     self.variables = variables
@@ -164,7 +179,9 @@ class Predictor:
     res = self._fns[outputs](self.variables, jnp.asarray(images))
     return jax.tree.map(np.asarray, {"depth": res} if outputs == ("depth",) else res)
 
-  def __call__(self, images, *, outputs=("depth",), batch_size=None):
+  def __call__(
+    self, images: Any, *, outputs: Sequence[str] = ("depth",), batch_size: int | None = None
+  ) -> Any:
     """Depth in metres at each input's size: [H, W] for one image (an array or a path),
     [B, H, W] for an array batch, a list for a list; a dict (or a list of dicts) if several
     outputs. batch_size: images per jitted call (default: an array batch whole, a list in
@@ -200,7 +217,9 @@ class Predictor:
       return results
     return jax.tree.map(lambda *xs: np.stack(xs), *results)
 
-  def export(self, path, *, batch_size=1, platforms=PLATFORMS):
+  def export(
+    self, path: str | pathlib.Path, *, batch_size: int = 1, platforms: Sequence[str] = PLATFORMS
+  ) -> pathlib.Path:
     """Serializes the depth function with its weights (jax.export) for `load_exported`: one
     artifact lowered for each of `platforms`, each with its own kernels under the model's
     policy ("auto": the CPU's forms on the CPU, the plain XLA ones elsewhere). Lowering needs
@@ -223,7 +242,7 @@ class ExportedPredictor(Predictor):
 
   supported = ("depth",)
 
-  def __init__(self, exported, path):
+  def __init__(self, exported: jax.export.Exported, path: str | pathlib.Path):
     (aval,) = exported.in_avals
     self.fixed_batch, self.height = int(aval.shape[0]), int(aval.shape[1])
     self.config, self.step, self.metrics, self.path = None, None, {}, path
@@ -232,11 +251,11 @@ class ExportedPredictor(Predictor):
   def _run(self, outputs, images):
     return {"depth": np.asarray(self.fn(jnp.asarray(images)))}
 
-  def export(self, path, **kwargs):
+  def export(self, path: str | pathlib.Path, **kwargs: Any) -> pathlib.Path:
     raise ValueError(f"{self.path} is an export already; export from the workdir or model file")
 
 
-def load_exported(path) -> ExportedPredictor:
+def load_exported(path: str | pathlib.Path) -> ExportedPredictor:
   """The `ExportedPredictor` of a `Predictor.export` file, on the platform at hand (one of
   those it was exported for)."""
   from jax import export
@@ -255,7 +274,7 @@ def load_exported(path) -> ExportedPredictor:
 
 
 def load_predictor(
-  source, *, step: int | str | None = None, resolution: int | None = None
+  source: str | pathlib.Path, *, step: int | str | None = None, resolution: int | None = None
 ) -> Predictor:
   """A `Predictor` from a panojax-train workdir (or its checkpoints/ folder), a model file
   (`panojax-export`'s .safetensors) or a `Predictor.export` file (.jaxexport).

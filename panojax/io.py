@@ -11,7 +11,9 @@ import contextlib
 import json
 import os
 import pathlib
+import struct
 from collections.abc import Iterator
+from typing import Any
 
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # must precede the first cv2 import
 
@@ -48,13 +50,86 @@ def write_npy(path: PathLike, array: np.ndarray) -> None:
     np.save(tmp, array)
 
 
-def write_json(path: PathLike, obj) -> None:
+def write_json(path: PathLike, obj: Any) -> None:
   with atomic_path(path) as tmp:
     tmp.write_text(json.dumps(obj, indent=2))
 
 
 class ImageReadError(IOError):
-  """A file that exists but cannot be decoded (corrupt, or not an image)."""
+  """A file that exists but cannot be decoded (corrupt, not an image, or too large)."""
+
+
+# The most pixels an image file may declare before it is decoded: 16384 x 8192, the largest
+# panoramas cameras write (0.4 GB decoded). A few bytes of PNG can declare far more.
+MAX_IMAGE_PIXELS = 1 << 27
+
+
+def declared_size(path: PathLike) -> tuple[int, int] | None:
+  """(width, height) that a PNG, JPEG, WebP or BMP file's header declares, read without
+  decoding; None for other formats or a header it cannot parse (the decoder then decides)."""
+  with open(path, "rb") as f:
+    head = f.read(32)
+    try:
+      if head.startswith(b"\x89PNG\r\n\x1a\n"):
+        return struct.unpack(">II", head[16:24])
+      if head.startswith(b"BM"):
+        w, h = struct.unpack("<ii", head[18:26])
+        return abs(w), abs(h)
+      if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
+        kind = head[12:16]
+        if kind == b"VP8X":
+          return (
+            int.from_bytes(head[24:27], "little") + 1,
+            int.from_bytes(head[27:30], "little") + 1,
+          )
+        if kind == b"VP8L":
+          bits = int.from_bytes(head[21:25], "little")
+          return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+        if kind == b"VP8 ":
+          w, h = struct.unpack("<HH", head[26:30])
+          return w & 0x3FFF, h & 0x3FFF
+      if head.startswith(b"\xff\xd8"):
+        return _jpeg_size(f)
+    except struct.error:
+      return None
+  return None
+
+
+def _jpeg_size(f) -> tuple[int, int] | None:
+  """The frame size of a JPEG: its segments walked by their lengths up to a start-of-frame."""
+  f.seek(2)
+  while True:
+    marker = f.read(2)
+    if len(marker) < 2 or marker[0] != 0xFF:
+      return None
+    code = marker[1]
+    if code in (0xD8, 0x01) or 0xD0 <= code <= 0xD7:  # markers without a length
+      continue
+    (length,) = struct.unpack(">H", f.read(2))
+    if 0xC0 <= code <= 0xCF and code not in (0xC4, 0xC8, 0xCC):
+      h, w = struct.unpack(">xHH", f.read(5))
+      return w, h
+    f.seek(length - 2, os.SEEK_CUR)
+
+
+def _decode(path: pathlib.Path, flags: int, max_pixels: int | None) -> np.ndarray:
+  """cv2.imread within bounds: a declared size above `max_pixels` is refused before any pixel
+  is decoded, and OpenCV's own errors (its pixel cap, a broken file) become ImageReadError."""
+  size = declared_size(path)
+  if max_pixels is not None and size is not None and size[0] * size[1] > max_pixels:
+    raise ImageReadError(
+      f"{path}: declares {size[0]}x{size[1]} pixels, above the limit of {max_pixels} "
+      "(max_pixels, --max-pixels)"
+    )
+  try:
+    raw = cv2.imread(str(path), flags)
+  except cv2.error as e:
+    raise ImageReadError(
+      f"cannot decode image: {path} ({str(e).strip().splitlines()[-1]})"
+    ) from None
+  if raw is None:
+    raise ImageReadError(f"cannot decode image: {path}")
+  return raw
 
 
 def _check_exists(path):
@@ -64,12 +139,10 @@ def _check_exists(path):
   return path
 
 
-def read_image(path: PathLike) -> np.ndarray:
-  """RGB float32 [H, W, 3] in [0, 1] from any image OpenCV reads (8 or 16 bit)."""
-  path = _check_exists(path)
-  raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-  if raw is None:
-    raise ImageReadError(f"cannot decode image: {path}")
+def read_image(path: PathLike, *, max_pixels: int | None = MAX_IMAGE_PIXELS) -> np.ndarray:
+  """RGB float32 [H, W, 3] in [0, 1] from any image OpenCV reads (8 or 16 bit); a file that
+  declares more than `max_pixels` (None: no limit) is refused before it is decoded."""
+  raw = _decode(_check_exists(path), cv2.IMREAD_UNCHANGED, max_pixels)
   if raw.ndim == 2:
     raw = np.repeat(raw[..., None], 3, axis=-1)
   elif raw.shape[-1] == 4:
@@ -78,21 +151,32 @@ def read_image(path: PathLike) -> np.ndarray:
   return np.ascontiguousarray(raw[..., ::-1], np.float32) / np.float32(scale)
 
 
-def write_image(path: PathLike, rgb: np.ndarray) -> None:
-  """Writes RGB [H, W, 3] float in [0, 1] (or uint8) as an 8-bit image."""
+def _bgr8(rgb: np.ndarray) -> np.ndarray:
+  """RGB [H, W, 3] float in [0, 1] (or uint8) as OpenCV's 8-bit BGR."""
   rgb = np.asarray(rgb)
   if rgb.dtype != np.uint8:
     rgb = np.clip(np.round(np.nan_to_num(rgb) * 255.0), 0, 255).astype(np.uint8)
-  _imwrite(path, np.ascontiguousarray(rgb[..., ::-1]), "image")
+  return np.ascontiguousarray(rgb[..., ::-1])
 
 
-def read_raw(path: PathLike, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+def write_image(path: PathLike, rgb: np.ndarray) -> None:
+  """Writes RGB [H, W, 3] float in [0, 1] (or uint8) as an 8-bit image."""
+  _imwrite(path, _bgr8(rgb), "image")
+
+
+def encode_png(rgb: np.ndarray) -> bytes:
+  """The 8-bit PNG file's bytes of RGB [H, W, 3] float in [0, 1] (or uint8)."""
+  ok, png = cv2.imencode(".png", _bgr8(rgb))
+  if not ok:
+    raise ValueError(f"cannot encode an array {np.shape(rgb)} as PNG")
+  return png.tobytes()
+
+
+def read_raw(
+  path: PathLike, flags: int = cv2.IMREAD_UNCHANGED, *, max_pixels: int | None = MAX_IMAGE_PIXELS
+) -> np.ndarray:
   """The decoded array as stored (no scaling), for dataset readers; raises on failure."""
-  path = _check_exists(path)
-  raw = cv2.imread(str(path), flags)
-  if raw is None:
-    raise ImageReadError(f"cannot decode: {path}")
-  return raw
+  return _decode(_check_exists(path), flags, max_pixels)
 
 
 def resize(array: np.ndarray, height: int, width: int, *, nearest: bool = False) -> np.ndarray:

@@ -4,10 +4,12 @@ import dataclasses
 import glob
 import os
 import pathlib
+from typing import Any
 
 import numpy as np
 
-from panojax import geometry, io, viz
+from panojax import geometry, io, validate, viz
+from panojax.io import MAX_IMAGE_PIXELS
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 FORMATS = ("npy", "png16", "exr", "color", "ply", "views", "panel")
@@ -26,7 +28,7 @@ def collect_inputs(
   glob that gave no image, so that a typo is reported rather than predicting nothing. A missing
   file stays in `paths` (predict_files reports it).
   """
-  exclude = pathlib.Path(exclude).absolute() if exclude is not None else None
+  exclude = pathlib.Path(exclude).resolve() if exclude is not None else None
 
   def wanted(q, top):
     rel = q.relative_to(top).parts
@@ -34,7 +36,7 @@ def collect_inputs(
       q.suffix.lower() in IMAGE_SUFFIXES
       and q.is_file()
       and not any(part.startswith(".") for part in rel)
-      and not (exclude is not None and q.absolute().is_relative_to(exclude))
+      and not (exclude is not None and q.resolve().is_relative_to(exclude))
     )
 
   paths, unmatched = [], []
@@ -52,37 +54,59 @@ def collect_inputs(
       found = [p]
     paths += found
   seen, out = set(), []
-  for p in paths:
-    if p not in seen:
-      seen.add(p)
+  for p in paths:  # the same file given twice (a folder and a glob, or `a/../a/x.png`) once
+    key = p.resolve()
+    if key not in seen:
+      seen.add(key)
       out.append(p)
   return out, unmatched
 
 
 def output_stems(paths: list[pathlib.Path]) -> dict[pathlib.Path, pathlib.Path]:
   """{input path: its outputs' stem relative to the output folder}: the inputs' tree below their
-  common folder, so `a/x.png` and `b/x.png` write `a/x_*` and `b/x_*`; inputs that would still
-  share a stem (`x.png`, `x.jpg`) keep their suffix in it (`x_png`, `x_jpg`)."""
-  absolute = [p.absolute() for p in paths]
-  root = pathlib.Path(os.path.commonpath([p.parent for p in absolute])) if paths else None
-  stems = {p: a.relative_to(root).with_suffix("") for p, a in zip(paths, absolute, strict=True)}
+  common folder (by resolved path, so `..` never leads out of the output folder), so `a/x.png`
+  and `b/x.png` write `a/x_*` and `b/x_*`; inputs that would still share a stem (`x.png`,
+  `x.jpg`) keep their suffix in it (`x_png`, `x_jpg`), and a stem still taken (`x_png.png`
+  beside those) gets a number (`x_png_2`): no two inputs write the same file."""
+  resolved = [p.resolve() for p in paths]
+  root = pathlib.Path(os.path.commonpath([p.parent for p in resolved])) if paths else None
+  stems = {p: r.relative_to(root).with_suffix("") for p, r in zip(paths, resolved, strict=True)}
   counts = {}
   for stem in stems.values():
     counts[stem] = counts.get(stem, 0) + 1
-  return {
+  named = {
     p: (s.with_name(f"{s.name}_{p.suffix.lstrip('.').lower()}") if counts[s] > 1 else s)
     for p, s in stems.items()
   }
+  taken, out = set(), {}
+  for p, s in named.items():
+    stem, k = s, 2
+    while stem.as_posix().lower() in taken:  # lower: the same file on a case-blind disk
+      stem, k = s.with_name(f"{s.name}_{k}"), k + 1
+    taken.add(stem.as_posix().lower())
+    out[p] = stem
+  return out
+
+
+# The widths over heights that --allow-resize pads to 2:1: a panorama cropped in latitude (a
+# 360x90 degree strip is 4:1) up to a square one; no camera makes a taller or a thinner image.
+PAD_RATIOS = (1.0, 4.0)
 
 
 def fit_to_erp(image: np.ndarray, allow_resize: bool) -> np.ndarray:
   """Returns a 2:1 image; non-2:1 inputs raise unless `allow_resize` (then they are padded
-  with black rows/columns to 2:1, which keeps the pixels' angles where they were)."""
+  with black rows/columns to 2:1, which keeps the pixels' angles where they were), and
+  even then outside `PAD_RATIOS`."""
   h, w = image.shape[:2]
   if w == 2 * h:
     return image
   if not allow_resize:
-    raise ValueError(f"not a 2:1 equirectangular image: {w}x{h} (use --allow-resize to pad)")
+    validate.check_erp_shape(h, w, "image", " (--allow-resize pads it to 2:1)")
+  if not PAD_RATIOS[0] <= w / h <= PAD_RATIOS[1]:
+    raise ValueError(
+      f"image: {w}x{h} is not an equirectangular panorama or a crop of one (width / height "
+      f"{w / h:.3g}; --allow-resize pads {PAD_RATIOS[0]:g} to {PAD_RATIOS[1]:g})"
+    )
   if w > 2 * h:
     pad = (w // 2 + w % 2) - h
     return np.pad(image, ((pad // 2, pad - pad // 2), (0, 0), (0, 0)))
@@ -100,6 +124,7 @@ class Options:
   cmap: str = "turbo"
   png16_scale: int = 1000
   batch_size: int = 1
+  max_pixels: int = MAX_IMAGE_PIXELS  # an input that declares more is refused undecoded
 
   def __post_init__(self):
     self.formats = tuple(self.formats)
@@ -109,6 +134,8 @@ class Options:
       raise ValueError(f"png16_scale: expected one of {PNG16_SCALES}, got {self.png16_scale}")
     if self.batch_size < 1:
       raise ValueError(f"batch_size: need >= 1, got {self.batch_size}")
+    if self.max_pixels < 1:
+      raise ValueError(f"max_pixels: need >= 1, got {self.max_pixels}")
     if not self.formats:
       raise ValueError(f"formats: none given; choose from {FORMATS}")
     bad = set(self.formats) - set(FORMATS)
@@ -191,7 +218,7 @@ def write_prediction(
 
 
 def predict_files(
-  predictor, inputs: list, out_dir: str | pathlib.Path, opts: Options, *, progress: bool = True
+  predictor: Any, inputs: list, out_dir: str | pathlib.Path, opts: Options, *, progress: bool = True
 ) -> dict:
   """Predicts every input (see `collect_inputs`), writing `opts.formats` into `out_dir`, the
   inputs' folder tree mirrored there (`output_stems`); every file is written whole or not at all.
@@ -229,7 +256,8 @@ def predict_files(
         if not todo:
           report["skipped_existing"].append(str(path))
           continue
-        batch.append((path, fit_to_erp(io.read_image(path), opts.allow_resize), todo))
+        image = io.read_image(path, max_pixels=opts.max_pixels)
+        batch.append((path, fit_to_erp(image, opts.allow_resize), todo))
       except (OSError, ValueError) as e:
         report["failed"].append((str(path), str(e)))
     if batch:

@@ -4,12 +4,15 @@ Shape checks work under `jit` (shapes are static); value checks (finite, non-neg
 on concrete arrays and are skipped for tracers, so a jitted caller validates before it jits.
 """
 
+from collections.abc import Sequence
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 
-def as_float(x):
+def as_float(x: ArrayLike) -> jax.Array:
   """x as a jax array, integer inputs (pixel indices) as float32, float ones as they are."""
   x = jnp.asarray(x)
   return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.float32)
@@ -19,7 +22,7 @@ def _is_concrete(x):
   return not isinstance(x, jax.core.Tracer)
 
 
-def check_rank(x, name, ranks):
+def check_rank(x: ArrayLike, name: str, ranks: int | Sequence[int]) -> None:
   """Raises unless `x.ndim` is one of `ranks`."""
   ranks = (ranks,) if isinstance(ranks, int) else tuple(ranks)
   if np.ndim(x) not in ranks:
@@ -27,20 +30,23 @@ def check_rank(x, name, ranks):
     raise ValueError(f"{name}: expected rank {want}, got shape {tuple(np.shape(x))}")
 
 
-def check_erp_shape(height, width, name):
-  """Raises unless (height, width) is an equirectangular size, W == 2H."""
+def check_erp_shape(height: int, width: int, name: str, hint: str = "") -> None:
+  """Raises unless (height, width) is an equirectangular size, W == 2H (the one place that
+  says so); `hint` ends the message (what the caller can do about it)."""
   if height < 1 or width != 2 * height:
-    raise ValueError(f"{name}: equirectangular maps need W == 2H, got H={height}, W={width}")
+    raise ValueError(f"{name}: equirectangular maps need W == 2H, got H={height}, W={width}{hint}")
 
 
-def check_image(image, name="image", *, batched=False):
+def check_image(image: ArrayLike, name: str = "image", *, batched: bool = False) -> None:
   """[H, W, C] (or [B, H, W, C] when batched) equirectangular image."""
   check_rank(image, name, 4 if batched else 3)
   h, w = np.shape(image)[-3:-1]
   check_erp_shape(h, w, name)
 
 
-def check_depth(depth, name="depth", *, batched=False, allow_stack=False):
+def check_depth(
+  depth: ArrayLike, name: str = "depth", *, batched: bool = False, allow_stack: bool = False
+) -> None:
   """[H, W] depth in metres (or [..., H, W] when allow_stack); finite and >= 0 where concrete."""
   if allow_stack:
     if np.ndim(depth) < 2:
@@ -60,21 +66,21 @@ def check_depth(depth, name="depth", *, batched=False, allow_stack=False):
       raise ValueError(f"{name}: contains negative depth (min {float(d.min()):.4g} m)")
 
 
-def check_same_hw(a, b, name_a, name_b):
+def check_same_hw(a: ArrayLike, b: ArrayLike, name_a: str, name_b: str) -> None:
   if tuple(np.shape(a))[-3:-1] != tuple(np.shape(b))[-2:]:
     raise ValueError(
       f"{name_a} and {name_b}: spatial sizes differ, {tuple(np.shape(a))} vs {tuple(np.shape(b))}"
     )
 
 
-def check_translation(t, name="translation"):
+def check_translation(t: ArrayLike, name: str = "translation") -> jax.Array:
   if np.shape(t) != (3,):
     raise ValueError(f"{name}: expected a 3-vector (metres), got shape {tuple(np.shape(t))}")
   if _is_concrete(t) and not np.all(np.isfinite(np.asarray(t))):
     raise ValueError(f"{name}: non-finite translation {np.asarray(t)}")
 
 
-def check_positive(value, name):
+def check_positive(value: float, name: str) -> None:
   """Raises unless a concrete scalar `value` is > 0 (a traced one is not checked)."""
   if _is_concrete(value) and not np.all(np.asarray(value) > 0):
     raise ValueError(f"{name}: need > 0, got {value}")

@@ -6,11 +6,17 @@ inference, evaluation and export use), and claiming and writing one (the trainin
   workdir/metrics.jsonl    one object per log step and per evaluation
   workdir/samples/         a panel per evaluation
   workdir/summary.md       the last evaluation's tables
+  workdir/train.lock       held by the one panojax-train that owns the workdir (`owned`)
 """
 
 import contextlib
+import datetime
+import fcntl
 import json
+import os
 import pathlib
+import socket
+from collections.abc import Iterator
 from typing import TextIO
 
 import jax.numpy as jnp
@@ -22,7 +28,7 @@ from panojax.configs.base import base_config
 from panojax.data import sources
 
 
-def find_workdir(path) -> pathlib.Path:
+def find_workdir(path: str | pathlib.Path) -> pathlib.Path:
   """The workdir holding config.json, given it or its checkpoints/ folder."""
   path = pathlib.Path(path)
   for cand in (path, path.parent):
@@ -45,14 +51,22 @@ def saved_config(path: pathlib.Path) -> dict:
         fill(saved[k], v)
     return saved
 
-  return fill(json.loads(path.read_text()), json.loads(base_config().to_json_best_effort()))
+  try:
+    saved = json.loads(path.read_text())
+  except (UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise ValueError(
+      f"{path}: not a readable config ({e}); restore it from the run's start"
+    ) from None
+  if not isinstance(saved, dict):
+    raise ValueError(f"{path}: not a config (a JSON object of settings)")
+  return fill(saved, json.loads(base_config().to_json_best_effort()))
 
 
-def load_config(workdir) -> ml_collections.ConfigDict:
+def load_config(workdir: str | pathlib.Path) -> ml_collections.ConfigDict:
   return ml_collections.ConfigDict(saved_config(pathlib.Path(workdir) / "config.json"))
 
 
-def eval_record(workdir, step) -> dict:
+def eval_record(workdir: str | pathlib.Path, step: int) -> dict:
   """The validation metrics ("metric/..." and the other protocols' keys) that the run logged
   at `step` in metrics.jsonl; {} if it logged none there."""
   path = find_workdir(workdir) / "metrics.jsonl"
@@ -69,14 +83,22 @@ def eval_record(workdir, step) -> dict:
 
 
 @contextlib.contextmanager
-def open_run(path, step=None):
+def open_run(
+  path: str | pathlib.Path,
+  step: int | str | None = None,
+  *,
+  config: ml_collections.ConfigDict | None = None,
+) -> Iterator[tuple[ml_collections.ConfigDict, checkpoint.Checkpoints, int]]:
   """Yields (config, Checkpoints, the chosen step) of a workdir (or its checkpoints/ folder);
-  `step` as `Checkpoints.choose` takes it, checked before anything is read. The manager is
+  `step` as `Checkpoints.choose` takes it, checked before anything is read. `config`: the
+  run's config as the caller already read it (`load_config`), else read here. The manager is
   closed after the block."""
   step = checkpoint.step_choice(step)
   workdir = find_workdir(path)
-  config = load_config(workdir)
-  ck = checkpoint.Checkpoints(workdir / "checkpoints", save_every=1)
+  config = load_config(workdir) if config is None else config
+  ck = checkpoint.Checkpoints(
+    workdir / "checkpoints", save_every=1, model_config=config.model.to_dict()
+  )
   try:
     yield config, ck, ck.choose(step)
   finally:
@@ -162,21 +184,33 @@ def claim(
   return resume
 
 
-def open_log(path: pathlib.Path, start: int) -> TextIO:
-  """metrics.jsonl for appending, holding only the records up to step `start` (all of them at a
-  fresh start are dropped): an interrupted run logged steps after its last checkpoint, which the
-  resumed run logs again."""
-  kept = []
-  if start and path.is_file():
-    for line in path.read_text().splitlines():
+def kept_log_bytes(path: pathlib.Path, start: int) -> int:
+  """The length of metrics.jsonl's first part that a run resumed at step `start` keeps: the
+  whole records up to that step, which a run writes in step order. What follows (steps an
+  interrupted run logged after its last checkpoint, which the resumed run logs again, and a
+  line a kill cut short) is dropped."""
+  if not start or not path.is_file():
+    return 0
+  kept = 0
+  with path.open("rb") as f:
+    for line in f:
       try:
-        if json.loads(line)["step"] <= start:
-          kept.append(line + "\n")
-      except (ValueError, KeyError, TypeError):  # a line cut off by the interruption
-        continue
-  log = path.open("w")
-  log.writelines(kept)
-  log.flush()
+        whole = line.endswith(b"\n") and json.loads(line)["step"] <= start
+      except (ValueError, KeyError, TypeError):
+        whole = False
+      if not whole:
+        break
+      kept += len(line)
+  return kept
+
+
+def open_log(path: pathlib.Path, start: int) -> TextIO:
+  """metrics.jsonl for appending, holding only the records up to step `start` (none at a
+  fresh start). The file is cut at the end of its kept part and appended to, never rewritten:
+  a kill, a signal or a full disk at any point leaves every record that was kept."""
+  kept = kept_log_bytes(path, start)
+  log = path.open("a" if kept else "w")
+  log.truncate(kept)
   return log
 
 
@@ -217,3 +251,36 @@ def write_summary(
     ]
   with io.atomic_path(pathlib.Path(workdir) / "summary.md") as tmp:
     tmp.write_text("\n".join(lines) + "\n")
+
+
+LOCK = "train.lock"
+
+
+class WorkdirInUse(RuntimeError):
+  """Another training run holds the workdir."""
+
+
+@contextlib.contextmanager
+def owned(workdir: pathlib.Path) -> Iterator[None]:
+  """Holds an exclusive `flock` on workdir/train.lock for the block: one training run per
+  workdir. A second is refused (WorkdirInUse) naming the holder: its pid, host and start
+  time, which the holder wrote into the file. The kernel drops the lock with its process,
+  kill -9 included, so a killed run's lock never needs clearing. Readers (predict, evaluate,
+  export) take no lock."""
+  path = pathlib.Path(workdir) / LOCK
+  fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+  try:
+    try:
+      fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      holder = os.pread(fd, 1024, 0).decode(errors="replace").strip() or "a process"
+      raise WorkdirInUse(
+        f"{workdir} is in use by another training run ({holder}); one run per workdir: wait "
+        "for it, stop it, or train in another workdir"
+      ) from None
+    since = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}, since {since}\n".encode(), 0)
+    yield
+  finally:
+    os.close(fd)  # releases the lock

@@ -60,7 +60,7 @@ class Watched:
 
 
 real_steps, real_data = step_lib.train_steps, loop._train_data
-step_lib.train_steps = lambda g, c: {k: slowed(f) for k, f in real_steps(g, c).items()}
+step_lib.train_steps = lambda g, c: step_lib.TrainSteps(*map(slowed, real_steps(g, c)))
 loop._train_data = lambda *a: (lambda it, val: (Watched(it), val))(*real_data(*a))
 c = get_config("coarse")
 c.train.num_steps = 1

@@ -214,9 +214,9 @@ def test_evaluate_cli_rejects_bad_data_overrides_before_loading(workdir):
     )
     assert res.returncode == 2 and msg in res.stderr, res.stderr[-2000:]
   for args, code, msg in (
-    (["--config.data.nmae", "x"], 1, "no such field"),
-    (["--config.train.num_steps=3"], 2, "evaluate takes --config.data.FIELD overrides only"),
-    (["--config.data.num_test=-"], 1, "expected an integer"),
+    (["--config.data.nmae", "x"], 2, "no such field"),
+    (["--config.train.num_steps=3"], 2, "takes --config.data.FIELD overrides only"),
+    (["--config.data.num_test=-"], 2, "expected an integer"),
   ):
     res = subprocess.run(
       [sys.executable, "bin/evaluate.py", str(workdir), *args],
@@ -483,7 +483,7 @@ def test_predict_cli_end_to_end(workdir, tmp_path):
   ]
   res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
   assert res.returncode == 1, res.stderr[-2000:]
-  assert "square.png: not a 2:1 equirectangular image: 64x64" in res.stderr
+  assert "square.png: image: equirectangular maps need W == 2H, got H=64, W=64" in res.stderr
   assert "corrupt.png" in res.stderr and "2 failed" in res.stdout
   for suffix in (
     "_depth.npy",
@@ -647,11 +647,19 @@ def test_model_file_round_trip_and_refusals(workdir, predictor, tmp_path):
     export.main([str(workdir), "--out", str(out)])
 
   tensors, meta = model_file.read_safetensors(out)
-  model_file.write_safetensors(
-    tmp_path / "old.safetensors", tensors, meta | {"panojax_version": "0.0.1"}
+  assert meta["format_version"] == str(model_file.FORMAT_VERSION)
+  # A file of an older panojax (from before the format had a version) loads as it was.
+  old = {k: v for k, v in meta.items() if k != "format_version"} | {"panojax_version": "0.0.1"}
+  model_file.write_safetensors(tmp_path / "old.safetensors", tensors, old)
+  np.testing.assert_array_equal(
+    inference.load_predictor(tmp_path / "old.safetensors")(images), predictor(images)
   )
-  with pytest.raises(model_file.ModelFileError, match=r"written by panojax 0.0.1, this is panojax"):
-    inference.load_predictor(tmp_path / "old.safetensors")
+  newer = meta | {"format_version": str(model_file.FORMAT_VERSION + 1)}
+  model_file.write_safetensors(tmp_path / "newer.safetensors", tensors, newer)
+  with pytest.raises(
+    model_file.ModelFileError, match=r"newer.safetensors: model file format '2'.*upgrade"
+  ):
+    inference.load_predictor(tmp_path / "newer.safetensors")
   safetensors.numpy.save_file(tensors, tmp_path / "foreign.safetensors")
   with pytest.raises(model_file.ModelFileError, match="not a panojax model"):
     inference.load_predictor(tmp_path / "foreign.safetensors")

@@ -7,6 +7,7 @@ from jax.test_util import check_grads
 
 from panojax import ops
 from panojax.models import layers
+from tests.leaves import assert_leaves_close
 
 RNG = np.random.default_rng(0)
 
@@ -394,7 +395,6 @@ def test_rematerialised_blocks_keep_one_map_each_and_the_same_gradient():
   # XLA's scheduling moves the ratio with the jaxlib (0.42 on 0.12.1, 0.53 on 0.10.0 with
   # cpu_setup's flag); the recomputation merged back by CSE gives more than 1.2.
   assert temp["blocks"] < 0.6 * temp["none"], temp
-  for a, b in zip(jax.tree.leaves(grads["none"]), jax.tree.leaves(grads["blocks"]), strict=True):
-    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+  assert_leaves_close(grads["none"], grads["blocks"], rtol=1e-5)
   with pytest.raises(ValueError, match="remat: expected one of"):
     layers.remat_compiler_options("all", "cpu")

@@ -70,7 +70,7 @@ def train_and_eval(scenes, warp, seed):
   for i in range(STEPS):
     state, _ = step(state, batches[i % len(batches)])
   model_graphdef = inference.abstract_model(c.model)[0]
-  _, per_image = step_lib.make_eval_step(model_graphdef, c)(state[0], held_out)
+  _, per_image = step_lib.eval_step(model_graphdef, c)(state[0], held_out)
   return float(np.mean(per_image["metric/abs_rel"]))
 
 

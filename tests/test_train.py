@@ -19,6 +19,7 @@ from panojax.data import pipeline, sources
 from panojax.training import state as state_lib
 from panojax.training import step as step_lib
 from tests import test_checkpoint, two_processes
+from tests.leaves import assert_leaves_close
 
 
 def tiny(num_steps=6, mode="two_stage"):
@@ -45,6 +46,9 @@ def final_params(workdir, config):
     ("eval.max_batches", 0, "eval.max_batches: need an integer >= 1"),
     ("train.on_nonfinite", "skipp", "train.on_nonfinite: expected 'stop' or 'skip'"),
     ("eval.d_max", 0.05, "need 0 <= d_min < d_max"),
+    ("train.keep_latest", 0, "train.keep_latest: need an integer >= 1, got 0"),
+    ("train.keep_best", 0, "train.keep_best: need an integer >= 1, got 0"),
+    ("train.save_on_signal_timeout", 1e12, r"train.save_on_signal_timeout: need seconds in \(0, "),
   ],
 )
 def test_bad_loop_settings_are_refused_before_anything_is_written(tmp_path, field, value, match):
@@ -197,8 +201,8 @@ def test_runs_with_the_same_steps_share_their_compiled_steps():
   graphdef_b, _ = state_lib.create_state(b)  # another run's: a graphdef of its own
   same = lambda f, g: f.func is g.func and f.keywords == g.keywords  # one jit, equal static spec
   steps_a, steps_b = step_lib.train_steps(graphdef_a, a), step_lib.train_steps(graphdef_b, b)
-  assert same(steps_a[False], steps_b[False]) and same(steps_a[True], steps_b[True])
-  assert not same(steps_a[False], steps_a[True])
+  assert same(steps_a.full, steps_b.full) and same(steps_a.coarse_only, steps_b.coarse_only)
+  assert not same(steps_a.full, steps_a.coarse_only)
   model_graphdef = inference.abstract_model(a.model)[0]
   eval_a, eval_b = step_lib.eval_step(model_graphdef, a), step_lib.eval_step(model_graphdef, b)
   assert same(eval_a, eval_b)
@@ -211,7 +215,7 @@ def test_runs_with_the_same_steps_share_their_compiled_steps():
   assert eval_a.func._cache_size() == compiled
   c = tiny(6)
   c.optim.lr_coarse *= 2
-  assert not same(step_lib.train_steps(graphdef_a, c)[False], steps_a[False])
+  assert not same(step_lib.train_steps(graphdef_a, c).full, steps_a.full)
   assert same(step_lib.eval_step(model_graphdef, c), eval_a)  # the model alone decides it
   d = tiny(6)
   d.eval.d_max = 5.0
@@ -504,12 +508,19 @@ def test_killed_three_times_then_resumed_equals_an_uninterrupted_run_bit_for_bit
 
 
 @pytest.mark.slow
-def test_rematerialised_blocks_give_the_same_step():
+def test_rematerialised_blocks_give_the_same_loss_and_gradients():
+  """Remat is a memory trade: the loss, its gradients and BatchNorm's statistics are the
+  function's own, whatever is recomputed. (Parameters after an Adam step are not compared:
+  Adam's first step moves each parameter by about +-lr whatever its gradient's size, so a zero
+  gradient's rounding noise decides a whole step.)"""
+  from flax import nnx
+
   from panojax.data import synthetic
+  from panojax.models import layers
 
   ds = synthetic.SyntheticScenes(seed=5, height=64, width=128, length=2)
   batch = {k: np.stack([ds[i][k] for i in range(2)]) for k in ("rgb", "depth", "mask")}
-  res, temp = {}, {}
+  grads, stats, temp = {}, {}, {}
   for remat in ("none", "blocks"):
     c = tiny()
     c.model.remat = remat
@@ -517,13 +528,26 @@ def test_rematerialised_blocks_give_the_same_step():
     compiled = step_lib.make_train_step(graphdef, c).lower(state, batch).compile()
     temp[remat] = compiled.memory_analysis().temp_size_in_bytes
     new, m = compiled(state, batch)
-    res[remat] = jax.tree.map(np.asarray, new), {k: float(v) for k, v in m.items()}
+    model_state = nnx.state(nnx.merge(graphdef, new)[0], nnx.BatchStat)
+    stats[remat] = jax.tree.map(np.asarray, model_state), {k: float(v) for k, v in m.items()}
+    model = nnx.merge(graphdef, state_lib.create_state(c)[1])[0]
+    spec = step_lib._train_spec(graphdef, c, coarse_only=False)
+    value_and_grad = jax.jit(
+      lambda m, b, spec=spec: nnx.value_and_grad(step_lib.loss, has_aux=True)(m, b, spec),
+      compiler_options=layers.remat_compiler_options(remat, jax.default_backend()),
+    )
+    (value, _), g = value_and_grad(model, batch)
+    grads[remat] = float(value), jax.tree.map(np.asarray, g)
   assert temp["blocks"] < 0.92 * temp["none"], temp  # 55 MB against 63
-  (a, ma), (b, mb) = res["none"], res["blocks"]
+  (bn_a, ma), (bn_b, mb) = stats["none"], stats["blocks"]
   assert ma["loss"] == pytest.approx(mb["loss"], rel=1e-6)
   assert ma["grad_norm"] == pytest.approx(mb["grad_norm"], rel=1e-5)
-  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):  # BatchNorm stats too
-    np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+  assert grads["none"][0] == pytest.approx(grads["blocks"][0], rel=1e-6)
+  assert_leaves_close(grads["none"][1], grads["blocks"][1], rtol=1e-4)
+  assert_leaves_close(bn_a, bn_b, rtol=1e-5)
+  # The comparison is immune to rounding: one ulp on every gradient changes nothing.
+  ulp = jax.tree.map(lambda x: np.nextafter(x, np.float32(np.inf)), grads["none"][1])
+  assert_leaves_close(grads["none"][1], ulp, rtol=1e-4)
 
 
 def test_without_progress_the_run_prints_plain_log_and_evaluation_lines(tmp_path, capsys):

@@ -14,10 +14,10 @@ import argparse
 import json
 import sys
 
-from panojax import configs, cpu_setup
+from panojax import cli, cpu_setup
 
 
-def json_object(text):
+def json_object(text: str) -> dict:
   """--data: a JSON object, e.g. '{"name": "stanford2d3d", "root": "/data/s2d3d"}'."""
   try:
     value = json.loads(text)
@@ -28,7 +28,7 @@ def json_object(text):
   return value
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
   cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (nothing on GPU/TPU)
   p = argparse.ArgumentParser(
     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -62,25 +62,15 @@ def main(argv=None):
     action="store_true",
     help="replace an earlier evaluation's eval_SPLIT.json and predictions/",
   )
-  try:
-    pairs, argv = configs.split_overrides(sys.argv[1:] if argv is None else list(argv))
-  except ValueError as e:
-    p.error(str(e))
-  args = p.parse_args(argv)
-  data = dict(args.data or {})
-  if pairs:
-    other = [name for name, _ in pairs if not name.startswith("data.")]
-    if other:
-      p.error(f"--config.{other[0]}: evaluate takes --config.data.FIELD overrides only")
-    from panojax import workdir as wd
+  from panojax import workdir as wd
 
-    try:
-      config = wd.load_config(wd.find_workdir(args.workdir))
-      configs.apply_overrides(config, pairs)
-    except (OSError, ValueError) as e:
-      print(f"{p.prog}: {e}", file=sys.stderr)
-      return 1
-    data.update({name[len("data.") :]: config.data[name[len("data.") :]] for name, _ in pairs})
+  try:
+    args, config = cli.parse_with_config(
+      p, argv, load=lambda args: wd.load_config(wd.find_workdir(args.workdir)), only="data."
+    )
+  except (OSError, ValueError) as e:  # no such run, or an unreadable config.json
+    print(f"{p.prog}: {e}", file=sys.stderr)
+    return 1
 
   from absl import logging
 
@@ -92,7 +82,8 @@ def main(argv=None):
       args.workdir,
       split=args.split,
       step=args.step,
-      data_overrides=data or None,
+      config=config,
+      data_overrides=args.data,
       batch_size=args.batch_size,
       max_images=args.max_images,
       save_predictions=args.save_predictions,

@@ -21,7 +21,7 @@ from panojax import cli, cpu_setup
 from panojax import predict as predict_lib
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
   cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (nothing on GPU/TPU)
   p = argparse.ArgumentParser(
     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -48,6 +48,12 @@ def main(argv=None):
   p.add_argument("--ply-stride", type=int, default=2)
   p.add_argument("--ply-max-depth", type=float, default=None)
   p.add_argument("--allow-resize", action="store_true")
+  p.add_argument(
+    "--max-pixels",
+    type=int,
+    default=predict_lib.MAX_IMAGE_PIXELS,
+    help="refuse an image that declares more pixels, before decoding it (default: 16384x8192)",
+  )
   p.add_argument("--overwrite", action="store_true")
   p.add_argument("--no-progress", action="store_true")
   args = p.parse_args(argv)
@@ -67,6 +73,7 @@ def main(argv=None):
       cmap=args.cmap,
       png16_scale=args.png16_scale,
       batch_size=args.batch_size,
+      max_pixels=args.max_pixels,
     )
   except ValueError as e:
     p.error(str(e))

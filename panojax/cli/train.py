@@ -22,6 +22,8 @@ import os
 import pathlib
 import sys
 
+import ml_collections
+
 from panojax import cli, configs, cpu_setup
 
 
@@ -32,7 +34,9 @@ def _bool(text):
     raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def parse_args(argv=None):
+def parse_args(
+  argv: list[str] | None = None,
+) -> tuple[argparse.Namespace, ml_collections.ConfigDict]:
   """(args, config): the flags, and the config with its --config.FIELD=VALUE overrides."""
   p = argparse.ArgumentParser(
     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -64,7 +68,7 @@ def parse_args(argv=None):
   return args, config, p.prog
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
   cpu_setup.apply()  # XLA:CPU's process settings, before jax starts (nothing on GPU/TPU)
   args, config, prog = parse_args(argv)
   if args.print_config:
@@ -74,6 +78,7 @@ def main(argv=None):
   from absl import logging
 
   from panojax import checkpoint, parallel, training
+  from panojax import workdir as wd
   from panojax.data import pipeline, readers
   from panojax.training import preemption
 
@@ -93,6 +98,9 @@ def main(argv=None):
     training.NonFiniteLossError,
     readers.DataError,
     pipeline.DataWorkerError,
+    wd.WorkdirInUse,
+    OSError,  # e.g. a full disk under metrics.jsonl: what was written stays
+    ValueError,  # a setting or a workdir the run refuses, before it writes anything
   ) as e:
     print(f"{prog}: error: {e}", file=sys.stderr)  # the message says what is left on disk
     return 1

@@ -16,8 +16,13 @@ config, so for rigs with non-vertical views both are turned off (vertical baseli
 unchanged by either).
 """
 
+import contextlib
 import dataclasses
+import os
 import signal
+import threading
+import time
+from collections.abc import Sequence
 
 import grain
 import ml_collections
@@ -33,7 +38,7 @@ class Augment:
   saturation: float = 0.1
   gamma: float = 0.1  # exponent 1 +- gamma
 
-  def __call__(self, ex, rng: np.random.Generator):
+  def __call__(self, ex: dict, rng: np.random.Generator) -> dict:
     ex = dict(ex)
     rigid = "translations" in ex and np.any(np.abs(ex["translations"][:, [0, 2]]) > 0)
     w = ex["rgb"].shape[1]
@@ -101,7 +106,7 @@ def augment_from_config(cfg: ml_collections.ConfigDict) -> "Augment | None":
 
 
 def train_dataset(
-  source,
+  source: Sequence[dict],
   *,
   batch_size: int,
   seed: int,
@@ -125,7 +130,7 @@ def train_dataset(
 
 
 def eval_dataset(
-  source,
+  source: Sequence[dict],
   *,
   batch_size: int,
   max_images: int | None = None,
@@ -146,11 +151,37 @@ def eval_dataset(
   return ds.batch(batch_size, drop_remainder=False)
 
 
-def _ignore_stop_signals(*_):
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def _worker_init(*_):
   """A worker leaves SIGTERM and SIGINT (sent to the whole process group by Ctrl-C and
-  scancel) to the main process, which stops the run cleanly (`training.preemption`)."""
-  signal.signal(signal.SIGINT, signal.SIG_IGN)
-  signal.signal(signal.SIGTERM, signal.SIG_IGN)
+  scancel) to the main process, which stops the run cleanly (`training.preemption`). They
+  are blocked from before the worker's spawn (`_Iterator`), so one that comes during its
+  imports waits, and is ignored once unblocked here. The worker also exits once the main
+  process is gone (its parent changes), whatever way that ended, os._exit included."""
+  for s in _STOP_SIGNALS:
+    signal.signal(s, signal.SIG_IGN)
+  signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
+  parent = os.getppid()
+
+  def watch():
+    while os.getppid() == parent:
+      time.sleep(0.5)
+    os._exit(0)
+
+  threading.Thread(target=watch, daemon=True, name="panojax-parent-watch").start()
+
+
+@contextlib.contextmanager
+def _stop_signals_blocked():
+  """SIGINT and SIGTERM held back in this thread for the block: what it spawns (grain's
+  workers, and the threads that start them) inherits the mask."""
+  old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+  try:
+    yield
+  finally:
+    signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 class DataWorkerError(RuntimeError):
@@ -161,14 +192,22 @@ class _Iterator:
   """grain's iterator, with a dead worker process reported as a DataWorkerError."""
 
   def __init__(self, it, num_workers):
-    self._it, self._num_workers = it, num_workers
+    self._it, self._num_workers, self._spawned = it, num_workers, num_workers == 0
 
   def __iter__(self):
     return self
 
+  def _spawning(self):
+    """The workers start at the first batch or state change: with the stop signals blocked."""
+    if self._spawned:
+      return contextlib.nullcontext()
+    self._spawned = True
+    return _stop_signals_blocked()
+
   def __next__(self):
     try:
-      return next(self._it)
+      with self._spawning():
+        return next(self._it)
     except RuntimeError as e:
       if "terminated unexpectedly" not in str(e):
         raise
@@ -183,7 +222,8 @@ class _Iterator:
     return self._it.get_state()
 
   def set_state(self, state: dict) -> None:
-    self._it.set_state(state)
+    with self._spawning():
+      self._it.set_state(state)
 
 
 def to_iterator(ds: grain.MapDataset, *, num_workers: int = 0, prefetch: int = 2) -> "_Iterator":
@@ -197,6 +237,6 @@ def to_iterator(ds: grain.MapDataset, *, num_workers: int = 0, prefetch: int = 2
   it = ds.to_iter_dataset(grain.ReadOptions(num_threads=prefetch, prefetch_buffer_size=prefetch))
   if num_workers > 0:
     it = it.mp_prefetch(
-      grain.MultiprocessingOptions(num_workers=num_workers), worker_init_fn=_ignore_stop_signals
+      grain.MultiprocessingOptions(num_workers=num_workers), worker_init_fn=_worker_init
     )
   return _Iterator(iter(it), num_workers)

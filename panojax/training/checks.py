@@ -1,5 +1,7 @@
 """Checks of a training config, run before the run writes anything."""
 
+import threading
+
 import ml_collections
 
 from panojax.models import panodepth
@@ -19,6 +21,9 @@ def check_loop_config(config: ml_collections.ConfigDict) -> None:
     ("train.coarse_only_steps", tc.coarse_only_steps, 0),
     ("train.log_every", tc.log_every, 1),
     ("train.checkpoint_every", tc.checkpoint_every, 1),
+    # 0 would delete the very checkpoint a run just saved (a signal's, or the last).
+    ("train.keep_latest", tc.keep_latest, 1),
+    ("train.keep_best", tc.keep_best, 1),
     ("eval.every", ev.every, 1),
     ("eval.batch_size", ev.batch_size, 1),
   )
@@ -29,9 +34,14 @@ def check_loop_config(config: ml_collections.ConfigDict) -> None:
       raise ValueError(f"{name}: need an integer >= {least}, got {value!r}")
   timeout = tc.get("save_on_signal_timeout")
   if timeout is not None and (
-    isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not timeout > 0
+    isinstance(timeout, bool)
+    or not isinstance(timeout, (int, float))
+    or not 0 < timeout <= threading.TIMEOUT_MAX
   ):
-    raise ValueError(f"train.save_on_signal_timeout: need seconds > 0 or None, got {timeout!r}")
+    raise ValueError(
+      f"train.save_on_signal_timeout: need seconds in (0, {threading.TIMEOUT_MAX:.0f}] or None, "
+      f"got {timeout!r}"
+    )
   if tc.on_nonfinite not in ("stop", "skip"):
     raise ValueError(f"train.on_nonfinite: expected 'stop' or 'skip', got {tc.on_nonfinite!r}")
   if not 0 <= ev.d_min < ev.d_max:
@@ -40,12 +50,18 @@ def check_loop_config(config: ml_collections.ConfigDict) -> None:
 
 def check_config(config: ml_collections.ConfigDict) -> None:
   """Raises ValueError naming the first bad field of `config`, before a run writes anything:
-  the loop's settings (`check_loop_config`), the model (built abstractly, so every
-  constructor's check runs) and the input size the network can take."""
+  the loop's settings (`check_loop_config`), the batch against the devices, the model (built
+  abstractly, so every constructor's check runs) and the input size the network can take."""
+  import jax
+
   from panojax import inference
 
   check_loop_config(config)
   m, tc, h = config.model, config.train, config.data.height
+  if tc.batch_size % jax.device_count():
+    raise ValueError(
+      f"train.batch_size {tc.batch_size} must be divisible by the {jax.device_count()} devices"
+    )
   try:
     inference.abstract_model(m)
   except (ValueError, TypeError) as e:

@@ -5,12 +5,15 @@ Metrics are per image, averaged over images (`metrics.Accumulator`), under both 
 ("metric" and "median"), for the final depth and, where the model has one, the coarse depth.
 """
 
+import dataclasses
 import functools
 import itertools
 import pathlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from typing import Any
 
 import jax
+import ml_collections
 import numpy as np
 
 from panojax import inference, io, metrics, parallel, viz
@@ -36,7 +39,13 @@ def pad_batch(batch: dict, size: int) -> tuple[dict, int]:
 
 
 def eval_batches(
-  eval_step, variables, source_ds, mesh, batch_size: int, *, max_batches: int | None = None
+  eval_step: Callable,
+  variables: Any,
+  source_ds: Iterable[dict],
+  mesh: jax.sharding.Mesh,
+  batch_size: int,
+  *,
+  max_batches: int | None = None,
 ) -> Iterator[tuple]:
   """Runs `eval_step` over `source_ds`; yields (inputs, outputs, per_image) of each batch:
   the loader's arrays, a function giving the model's outputs, and the per-image metrics, as
@@ -55,10 +64,10 @@ def eval_batches(
 
 
 def evaluate(
-  eval_step,
-  variables,
-  source_ds,
-  mesh,
+  eval_step: Callable,
+  variables: Any,
+  source_ds: Iterable[dict],
+  mesh: jax.sharding.Mesh,
   batch_size: int,
   *,
   max_batches: int | None = None,
@@ -90,13 +99,18 @@ def summary_line(res: dict) -> str:
   return line
 
 
-def constant_prediction(train_source, num: int = 64) -> float:
+def constant_prediction(train_source: Sequence[dict], num: int = 64) -> float:
   """The constant-depth baseline: the mean valid GT depth of the first `num` train images."""
   vals = [train_source[i]["depth"] for i in range(min(num, len(train_source)))]
   return float(np.mean([d[d > 0].mean() for d in vals]))
 
 
-def constant_metrics(source, value: float, ev, max_images: int | None = None) -> dict:
+def constant_metrics(
+  source: Sequence[dict],
+  value: float,
+  ev: ml_collections.ConfigDict,
+  max_images: int | None = None,
+) -> dict:
   acc = metrics.Accumulator()
   n = len(source) if max_images is None else min(max_images, len(source))
   for i in range(n):
@@ -110,6 +124,16 @@ def constant_metrics(source, value: float, ev, max_images: int | None = None) ->
   return acc.result()
 
 
+def _write_predictions(folder, first, inputs, outputs, *, d_max):
+  """Each image's depth (.npy) and panel (.png) in `folder`, numbered from `first`."""
+  for i in range(len(inputs["rgb"])):
+    io.write_npy(folder / f"{first + i:05d}_depth.npy", outputs["depth"][i])
+    single_in = {k: v[i : i + 1] for k, v in inputs.items()}
+    single_out = {k: v[i : i + 1] for k, v in outputs.items()}
+    panel = viz.training_panel(single_in, single_out, d_max=d_max)
+    io.write_image(folder / f"{first + i:05d}_panel.png", panel)
+
+
 @functools.partial(jax.jit, static_argnames=("d_min", "d_max", "protocol"))
 def _lat_weighted_metrics(pred, gt, mask, *, d_min, d_max, protocol):
   return metrics.batch_metrics(
@@ -117,11 +141,61 @@ def _lat_weighted_metrics(pred, gt, mask, *, d_min, d_max, protocol):
   )
 
 
+@dataclasses.dataclass
+class RunForEval:
+  """A run's checkpoint opened for evaluation (`open_for_eval`): its config (read once, with
+  any data overrides), the model's variables on `mesh`, the step, and the eval step."""
+
+  config: ml_collections.ConfigDict
+  step: int
+  variables: object
+  eval_step: Callable
+  mesh: jax.sharding.Mesh
+
+  def batches(
+    self, split: str, *, batch_size: int | None = None, max_images: int | None = None
+  ) -> Iterator[tuple]:
+    """`eval_batches` over `split` of the run's data (its eval.batch_size by default)."""
+    bs = self.config.eval.batch_size if batch_size is None else batch_size
+    source = sources.make_source(self.config.data, split)
+    ds = pipeline.eval_dataset(source, batch_size=bs, max_images=max_images)
+    return eval_batches(self.eval_step, self.variables, ds, self.mesh, bs)
+
+
+def open_for_eval(
+  path: str | pathlib.Path,
+  step: int | str | None = None,
+  *,
+  config: ml_collections.ConfigDict | None = None,
+  data_overrides: dict | None = None,
+) -> RunForEval:
+  """Opens a workdir's checkpoint (`step` as `inference.load_model` takes it) for evaluation.
+
+  config: the run's config as the caller read it (`workdir.load_config`, with overrides of
+  config.data only), else read here, once. data_overrides: keys of config.data to change (a
+  misspelt key is refused before anything is restored)."""
+  workdir = wd.find_workdir(path)
+  config = wd.load_config(workdir) if config is None else config
+  if data_overrides:
+    unknown = sorted(set(data_overrides) - set(config.data.keys()))
+    if unknown:  # ConfigDict.update would add them, and a misspelt key would do nothing
+      raise ValueError(
+        f"data overrides: unknown keys {unknown}; config.data has {sorted(config.data.keys())}"
+      )
+    config.data.update(data_overrides)
+  config, graphdef, variables, step = inference.load_model(workdir, step, config=config)
+  mesh = parallel.make_mesh()
+  variables = parallel.replicate(variables, mesh)
+  eval_step = step_lib.eval_step(graphdef, config)  # the training run's, if in this process
+  return RunForEval(config, step, variables, eval_step, mesh)
+
+
 def evaluate_workdir(
   workdir: str | pathlib.Path,
   *,
   split: str = "val",
   step: int | str | None = None,
+  config: ml_collections.ConfigDict | None = None,
   data_overrides: dict | None = None,
   batch_size: int | None = None,
   max_images: int | None = None,
@@ -133,8 +207,8 @@ def evaluate_workdir(
 ) -> dict:
   """Evaluates a checkpoint of `workdir` on `split` under both protocols (`panojax-evaluate`).
 
-  step: None (latest), "best" or a step number. data_overrides: keys of the run's config.data
-  to change (e.g. another dataset's name and root). max_images: the first that many images.
+  step: None (latest), "best" or a step number. config, data_overrides: as `open_for_eval`
+  takes them (e.g. another dataset's name and root). max_images: the first that many images.
   save_predictions: each image's depth (.npy) and panel (.png) in out/predictions/.
   lat_weighted: also the final depth's metrics with each pixel weighted by cos(latitude), its
   area on the sphere ("lat/..." keys). baseline "constant": also the constant predictor.
@@ -154,27 +228,16 @@ def evaluate_workdir(
       f"{existing[0]} exists (from an earlier evaluation); pass "
       "overwrite=True (--overwrite) to replace it, or choose another out"
     )
-  if data_overrides:  # checked before the checkpoint is restored
-    known = wd.load_config(workdir).data.keys()
-    unknown = sorted(set(data_overrides) - set(known))
-    if unknown:  # ConfigDict.update would add them, and a misspelt key would do nothing
-      raise ValueError(f"data overrides: unknown keys {unknown}; config.data has {sorted(known)}")
-  config, graphdef, variables, step = inference.load_model(workdir, step)
-  if data_overrides:
-    config.data.update(data_overrides)
+  run = open_for_eval(workdir, step, config=config, data_overrides=data_overrides)
+  config, step = run.config, run.step
   out.mkdir(parents=True, exist_ok=True)
-  bs = config.eval.batch_size if batch_size is None else batch_size
-  mesh = parallel.make_mesh()
-  variables = parallel.replicate(variables, mesh)
-  source = sources.make_source(config.data, split)
-  eval_step = step_lib.eval_step(graphdef, config)  # the training run's, if in this process
-  ds = pipeline.eval_dataset(source, batch_size=bs, max_images=max_images)
   acc = metrics.Accumulator()
   pred_dir = out / "predictions"
   if save_predictions:
     pred_dir.mkdir(parents=True, exist_ok=True)
   count = 0
-  for inputs, outputs, per_image in eval_batches(eval_step, variables, ds, mesh, bs):
+  batches = run.batches(split, batch_size=batch_size, max_images=max_images)
+  for inputs, outputs, per_image in batches:
     acc.add(per_image)
     n = len(inputs["rgb"])
     if save_predictions or lat_weighted:
@@ -193,14 +256,7 @@ def evaluate_workdir(
           prefix=f"lat/{protocol}/",
         )
     if save_predictions:
-      for i in range(n):
-        io.write_npy(pred_dir / f"{count + i:05d}_depth.npy", outputs["depth"][i])
-        single_in = {k: v[i : i + 1] for k, v in inputs.items()}
-        single_out = {k: v[i : i + 1] for k, v in outputs.items()}
-        io.write_image(
-          pred_dir / f"{count + i:05d}_panel.png",
-          viz.training_panel(single_in, single_out, d_max=config.model.d_max),
-        )
+      _write_predictions(pred_dir, count, inputs, outputs, d_max=config.model.d_max)
     count += n
   res = {"step": step, "split": split, "dataset": config.data.name, **acc.result()}
   num = res["num_images"]
@@ -214,7 +270,7 @@ def evaluate_workdir(
     tables += ["", "coarse depth:", metrics.table(res, prefix="coarse/")]
   if baseline == "constant":
     value = constant_prediction(sources.make_source(config.data, "train"))
-    base = constant_metrics(source, value, config.eval, max_images)
+    base = constant_metrics(sources.make_source(config.data, split), value, config.eval, max_images)
     res["constant"] = {"value_m": value, **base}
     tables += ["", f"constant {value:.3f} m:", metrics.table(base)]
   res["table"] = "\n".join(tables)

@@ -14,10 +14,10 @@ steps are dispatched asynchronously, so the next batch is read, augmented and tr
 while a step runs; the steps' metrics are read at the next of those points.
 """
 
+import contextlib
 import dataclasses
-import json
+import functools
 import math
-import os
 import pathlib
 import time
 from collections.abc import Callable
@@ -26,7 +26,7 @@ import jax
 import ml_collections
 from flax import nnx
 
-from panojax import checkpoint, io, parallel, viz
+from panojax import checkpoint, parallel, viz
 from panojax import workdir as wd
 from panojax.data import pipeline, sources
 from panojax.models import panodepth
@@ -37,6 +37,84 @@ from panojax.training import step as step_lib
 
 class NonFiniteLossError(FloatingPointError):
   pass
+
+
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+  """When the loop reads the device after step `done` (1-based): to log, to evaluate, or to
+  save (`should_save`, the checkpoints' interval policy). The last step does all three."""
+
+  total: int
+  log_every: int
+  eval_every: int
+  should_save: Callable[..., bool]
+
+  def last(self, done: int) -> bool:
+    return done == self.total
+
+  def log(self, done: int) -> bool:
+    return done % self.log_every == 0 or self.last(done)
+
+  def evaluate(self, done: int) -> bool:
+    return done % self.eval_every == 0 or self.last(done)
+
+  def save(self, done: int) -> bool:
+    return self.should_save(done, force=self.last(done))
+
+  def reads(self, done: int) -> bool:
+    return self.log(done) or self.evaluate(done) or self.save(done)
+
+
+class StepMetrics:
+  """The dispatched steps' metrics, still on the device until `read` copies them in one
+  transfer. It counts the skipped (non-finite) steps, and under `on_nonfinite="stop"` notes
+  the first one in `stop_at`."""
+
+  def __init__(self, on_nonfinite: str):
+    self.on_nonfinite, self.pending, self.skipped, self.stop_at = on_nonfinite, [], 0, None
+
+  def add(self, metrics: dict) -> None:
+    self.pending.append(metrics)
+
+  def read(self, done: int) -> dict | None:
+    """The host metrics of step `done`, the last one dispatched (None if none is pending)."""
+    first = done - len(self.pending) + 1
+    host = jax.device_get(self.pending)
+    self.pending = []
+    for i, m in enumerate(host):
+      if int(m["skipped"]):
+        self.skipped += 1
+        if self.on_nonfinite == "stop" and self.stop_at is None:
+          self.stop_at = (first + i, float(m["loss"]))
+    return host[-1] if host else None
+
+
+def _read_finite(pending: StepMetrics, done: int, ckpt) -> dict | None:
+  """`pending.read(done)`; raises NonFiniteLossError where it found a stopping step. Called
+  before anything is logged, evaluated or saved, so no checkpoint follows such a step."""
+  m = pending.read(done)
+  if pending.stop_at:
+    step, loss = pending.stop_at
+    raise NonFiniteLossError(
+      f"non-finite loss or gradient at step {step} (loss={loss}); the state was not updated "
+      f"and the run stops. Last good checkpoint: step {ckpt.latest_step()} in "
+      f"{ckpt.directory}. Set train.on_nonfinite='skip' to skip such steps instead."
+    )
+  return m
+
+
+def _checkpoints(
+  workdir: pathlib.Path, config: ml_collections.ConfigDict
+) -> checkpoint.Checkpoints:
+  tc = config.train
+  return checkpoint.Checkpoints(
+    workdir / "checkpoints",
+    save_every=tc.checkpoint_every,
+    keep_latest=tc.keep_latest,
+    keep_best=tc.keep_best,
+    writer=True,
+    model_config=config.model.to_dict(),
+  )
 
 
 @dataclasses.dataclass
@@ -88,6 +166,40 @@ def _initial_state(config, ckpt, it, resume):
   return graphdef, state, 0
 
 
+def _evaluate(config, eval_step, val_src, mesh, report, variables, step) -> dict:
+  """The validation split's averaged metrics at `step`, logged with a panel of its first
+  batch."""
+  ds = pipeline.eval_dataset(val_src, batch_size=config.eval.batch_size)
+  t0 = time.perf_counter()
+  res, first = evaluation.evaluate(
+    eval_step,
+    variables,
+    ds,
+    mesh,
+    config.eval.batch_size,
+    max_batches=config.eval.max_batches,
+    keep_first=True,
+  )
+  res = {"kind": "eval", "step": step, "seconds": time.perf_counter() - t0, **res}
+  panel = None
+  if first is not None and report.write:
+    out, inp = first
+    panel = viz.training_panel(inp, out, d_max=config.model.d_max)
+  report.evaluation(res, panel)
+  return res
+
+
+def _save_and_stop(stop, ckpt, done, state, it, saved, timeout, notify):
+  """Saves the state after step `done` (unless that step saved it), waits for the save (at
+  most `timeout` seconds) and raises `preemption.Preempted`."""
+  stop.stopping = True
+  if not saved:
+    ckpt.save(done, state, it.get_state(), force=True)  # no metrics: never a "best"
+    notify("save", done)
+  finished = preemption.wait_with_timeout(ckpt.wait, timeout)
+  raise preemption.Preempted(stop.signum, done if finished else None, ckpt.directory)
+
+
 def train(
   config: ml_collections.ConfigDict,
   workdir: str | pathlib.Path,
@@ -99,185 +211,86 @@ def train(
 ) -> RunResult:
   """Trains `config` in `workdir` (created); resumes from its latest checkpoint by default.
 
-  resume: None resumes where there are checkpoints; False refuses a workdir that has some (a
-  fresh run would mix with them); True resumes if there are any. A resumed run may change any
-  setting but config.model (see `workdir.resume_changes`). Writes the files `panojax.workdir`
-  lists; returns a `RunResult`. Each evaluation prints one summary line; without `progress`
-  (a tqdm bar) each log step prints a plain line. `callback(event, step)`, if given, is
+  resume: None resumes where there are checkpoints; False refuses a workdir that has some;
+  True resumes if there are any. A resumed run may change any setting but config.model
+  (`workdir.resume_changes`). Writes the files `panojax.workdir` lists. Each evaluation prints
+  one line; without `progress` (a tqdm bar) so does each log step. `callback(event, step)` is
   called with "step" after each step is dispatched, "eval" as an evaluation starts and "save"
-  after a checkpoint save is started (it may still be writing).
-
-  On SIGTERM or SIGINT (in the main thread) the run saves the state after the step in flight,
-  waits for the save (at most `train.save_on_signal_timeout` seconds, if set) and raises
-  `preemption.Preempted`; running `train` again resumes from that step.
+  after a save is started (it may still be writing). On SIGTERM or SIGINT the run saves the
+  state after the step in flight, waits for the save (at most `train.save_on_signal_timeout`
+  seconds, if set) and raises `preemption.Preempted`; running `train` again resumes there.
+  The handlers are in place from start-up to the summary: a signal after the last step lets
+  the run finish its evaluation, save and summary, then raises `Preempted` at that step.
+  Process 0 owns the workdir while it trains (`workdir.owned`): a second run is refused.
   """
-  checks.check_config(config)  # nothing is written before the config and data are checked
-  tc = config.train
-  if tc.batch_size % jax.device_count():
-    raise ValueError(
-      f"train.batch_size {tc.batch_size} must be divisible by the {jax.device_count()} devices"
-    )
-  proc, nproc = jax.process_index(), jax.process_count()
-  it, val_src = _train_data(config, proc, nproc)
-  workdir = pathlib.Path(workdir)
-  workdir.mkdir(parents=True, exist_ok=True)
+  stop = preemption.StopSignals()
+  with stop:
+    checks.check_config(config)  # nothing is written before the config and data are checked
+    proc, nproc = jax.process_index(), jax.process_count()
+    it, val_src = _train_data(config, proc, nproc)
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    with wd.owned(workdir) if proc == 0 else contextlib.nullcontext():
+      result = _run(config, workdir, it, val_src, stop, resume, max_steps, progress, callback)
+    if stop.signum is not None and nproc == 1:  # a signal after the last step: all is saved
+      raise preemption.Preempted(stop.signum, result.step, workdir / "checkpoints")
+  return result
+
+
+def _run(config, workdir, it, val_src, stop, resume, max_steps, progress, callback) -> RunResult:
+  """`train` in its owned workdir, under its signal handlers."""
+  tc, proc = config.train, jax.process_index()
   resume = wd.claim(workdir, config, resume, write=proc == 0)
-  mesh = parallel.make_mesh()
-  ckpt = checkpoint.Checkpoints(
-    workdir / "checkpoints",
-    save_every=tc.checkpoint_every,
-    keep_latest=tc.keep_latest,
-    keep_best=tc.keep_best,
-    writer=True,
-  )
+  mesh, ckpt = parallel.make_mesh(), _checkpoints(workdir, config)
   graphdef, state, start = _initial_state(config, ckpt, it, resume)
   state = parallel.replicate(state, mesh)
   steps = step_lib.train_steps(graphdef, config)
   eval_step = step_lib.eval_step(nnx.graphdef(nnx.merge(graphdef, state)[0]), config)
-  coarse_steps = tc.coarse_only_steps if panodepth.MODES[config.model.mode].staged else 0
+  coarse_steps = step_lib.coarse_only_steps(config)
   total = tc.num_steps if max_steps is None else min(tc.num_steps, max_steps)
-  history, skipped, last_eval = [], 0, {}
-  log = wd.open_log(workdir / "metrics.jsonl", start) if proc == 0 else open(os.devnull, "w")
-  writer = writers.make_writer(config, workdir, write=proc == 0)
-  writer.hparams(config.to_dict())
-
-  def say(line):
-    (bar.write if bar is not None else print)(line)
-
-  def notify(event, step):
-    if callback is not None:
-      callback(event, step)
-
-  def run_eval(step):
-    notify("eval", step)
-    ds = pipeline.eval_dataset(val_src, batch_size=config.eval.batch_size)
-    t0 = time.perf_counter()
-    res, first = evaluation.evaluate(
-      eval_step,
-      state[0],
-      ds,
-      mesh,
-      config.eval.batch_size,
-      max_batches=config.eval.max_batches,
-      keep_first=True,
-    )
-    res = {"kind": "eval", "step": step, "seconds": time.perf_counter() - t0, **res}
-    log.write(json.dumps(wd.jsonable(res)) + "\n")
-    log.flush()
-    if proc == 0:
-      say(evaluation.summary_line(res))
-    writer.scalars(step, {f"val/{k}": v for k, v in res.items() if "/" in k})
-    if first is not None and proc == 0:
-      out, inp = first
-      panel = viz.training_panel(inp, out, d_max=config.model.d_max)
-      io.write_image(workdir / "samples" / f"step_{step:07d}.png", panel)
-      writer.image(step, "val/sample", panel)
-    return res
-
-  bar = None
-  if progress and proc == 0:
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True)
-  t_last, n_last = time.perf_counter(), start
-  pending = []  # the steps' metrics still on the device, read at the next flush
-
-  def flush(done):
-    """Reads the pending steps' metrics (one transfer); stops at the first non-finite step
-    under on_nonfinite="stop". Called before anything is logged, evaluated or saved, so no
-    checkpoint is written after a stopping step."""
-    nonlocal skipped
-    first = done - len(pending) + 1
-    host = jax.device_get(pending)
-    pending.clear()
-    for i, m in enumerate(host):
-      if int(m["skipped"]):
-        skipped += 1
-        if tc.on_nonfinite == "stop":
-          raise NonFiniteLossError(
-            f"non-finite loss or gradient at step {first + i} (loss={float(m['loss'])}); "
-            f"the state was not updated and the run stops. Last good checkpoint: step "
-            f"{ckpt.latest_step()} in {ckpt.directory}. Set train.on_nonfinite='skip' to "
-            "skip such steps instead."
-          )
-    return host[-1] if host else None
-
-  stop = preemption.StopSignals()
-  abandoned = False  # a save on a signal that outlived save_on_signal_timeout
-
-  def stop_after(done, saved):
-    """Saves the state after step `done` (unless this step saved it), waits, raises."""
-    nonlocal abandoned
-    flush(done)  # a non-finite step still stops the run as a non-finite step
-    stop.stopping = True
-    if not saved:
-      ckpt.save(done, state, it.get_state(), force=True)  # no metrics: never a "best"
-      notify("save", done)
-    finished = preemption.wait_with_timeout(ckpt.wait, tc.get("save_on_signal_timeout"))
-    abandoned = not finished
-    raise preemption.Preempted(stop.signum, done if finished else None, ckpt.directory)
-
+  schedule = Schedule(total, tc.log_every, config.eval.every, ckpt.should_save)
+  report = writers.RunReport(config, workdir, start, total, write=proc == 0, progress=progress)
+  notify = callback or (lambda event, step: None)
+  evaluate = functools.partial(_evaluate, config, eval_step, val_src, mesh, report)
+  pending, history, last_eval, abandoned = StepMetrics(tc.on_nonfinite), [], {}, False
   try:
-    with stop:
-      for step in range(start, total):
-        batch = evaluation.model_inputs(next(it))
-        state, m = steps[step < coarse_steps](state, parallel.shard_batch(batch, mesh))
-        pending.append(m)
-        done = step + 1
-        notify("step", done)
-        log_now = done % tc.log_every == 0 or done == total
-        eval_now = done % config.eval.every == 0 or done == total
-        saved = False
-        if log_now or eval_now or ckpt.should_save(done, force=done == total):
-          m = flush(done)
-          if log_now:
-            now = time.perf_counter()
-            rate = (done - n_last) / max(now - t_last, 1e-9)
-            t_last, n_last = now, done
-            rec = {
-              "kind": "train",
-              "step": done,
-              "steps_per_s": rate,
-              "skipped_total": skipped,
-              "stage": "coarse" if step < coarse_steps else "full",
-              **{k: float(v) for k, v in m.items()},
-            }
-            history.append(rec)
-            log.write(json.dumps(rec) + "\n")
-            log.flush()
-            rates = state_lib.learning_rates(config.optim, step, coarse_steps)
-            writer.scalars(
-              done,
-              {**{f"train/{k}": v for k, v in m.items()}, "train/steps_per_s": rate}
-              | {f"train/lr_{k}": v for k, v in rates.items()},
-            )
-            if bar is not None:
-              bar.set_postfix(loss=f"{rec['loss']:.4f}", sps=f"{rate:.2f}")
-            elif proc == 0:
-              print(f"step {done}/{total}: loss {rec['loss']:.4f}, {rate:.2f} steps/s", flush=True)
-          metrics_for_ckpt = None
-          if eval_now:
-            last_eval = run_eval(done)
-            metrics_for_ckpt = {"abs_rel": float(last_eval.get("metric/abs_rel", math.inf))}
-          saved = ckpt.save(
-            done, state, it.get_state(), metrics=metrics_for_ckpt, force=done == total
-          )
-          if saved:
-            notify("save", done)
-        if bar is not None:
-          bar.update(1)
-        if done < total and stop.requested(done):
-          stop_after(done, saved)
-        # else nothing was read from the device: the next batch loads while this step runs
+    for step in range(start, total):
+      train_step = steps.coarse_only if step < coarse_steps else steps.full
+      state, m = train_step(state, parallel.shard_batch(evaluation.model_inputs(next(it)), mesh))
+      pending.add(m)
+      done, saved = step + 1, False
+      notify("step", done)
+      if schedule.reads(done):  # else nothing is read: the next batch loads as this step runs
+        m = _read_finite(pending, done, ckpt)
+        if schedule.log(done):
+          stage = "coarse" if step < coarse_steps else "full"
+          rates = state_lib.learning_rates(config.optim, step, coarse_steps)
+          history.append(report.train(done, m, skipped=pending.skipped, stage=stage, rates=rates))
+        score = None
+        if schedule.evaluate(done):
+          notify("eval", done)
+          last_eval = evaluate(state[0], done)
+          score = {"abs_rel": float(last_eval.get("metric/abs_rel", math.inf))}
+        saved = ckpt.save(done, state, it.get_state(), metrics=score, force=schedule.last(done))
+        if saved:
+          notify("save", done)
+      report.advance()
+      if done < total and stop.requested(done):
+        _read_finite(pending, done, ckpt)  # a non-finite step still stops as one
+        timeout = tc.get("save_on_signal_timeout")
+        _save_and_stop(stop, ckpt, done, state, it, saved, timeout, notify)
     if not last_eval and start >= total:  # a finished run, resumed: evaluated again
-      last_eval = run_eval(total)
+      notify("eval", total)
+      last_eval = evaluate(state[0], total)
+  except preemption.Preempted as e:
+    abandoned = e.step is None  # a save that outlived save_on_signal_timeout: not waited for
+    raise
   finally:
-    if bar is not None:
-      bar.close()
-    if not abandoned:
-      ckpt.close()
-    log.close()
-    writer.close()
+    try:
+      if not abandoned:
+        ckpt.close()
+    finally:
+      report.close()
   if proc == 0:
-    wd.write_summary(workdir, config, last_eval, history, skipped)
-  return RunResult(total, last_eval, history, workdir, skipped)
+    wd.write_summary(workdir, config, last_eval, history, pending.skipped)
+  return RunResult(total, last_eval, history, workdir, pending.skipped)

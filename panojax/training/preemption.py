@@ -6,7 +6,7 @@ step in flight (and an evaluation or save that step was doing), saves a checkpoi
 exact state (model, optimizer, data-iterator position, step), waits for the save to be on
 disk, then raises `Preempted`. `panojax-train` prints one line and exits with `EXIT_PREEMPTED`,
 so job scripts can requeue; a notebook sees a KeyboardInterrupt. A second signal while the
-run is stopping exits at once (status `EXIT_PREEMPTED` too): orbax writes a checkpoint into a
+run is saving exits at once (status `EXIT_PREEMPTED` too): orbax writes a checkpoint into a
 temporary folder and renames it when complete, so what is on disk is that checkpoint, whole,
 or the previous one.
 
@@ -20,9 +20,8 @@ service spreads to the others.
 
 import os
 import signal
-import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import jax
 from jax.experimental import multihost_utils
@@ -33,7 +32,7 @@ EXIT_PREEMPTED = 75  # EX_TEMPFAIL (sysexits.h): interrupted, resume to continue
 class Preempted(KeyboardInterrupt):
   """The run stopped on a signal after saving `step` (None: the save was not waited for)."""
 
-  def __init__(self, signum, step, directory):
+  def __init__(self, signum: int, step: int | None, directory: str | os.PathLike):
     self.signum, self.step, self.directory = signum, step, directory
     name = signal.Signals(signum).name
     saved = (
@@ -42,6 +41,13 @@ class Preempted(KeyboardInterrupt):
       else "did not finish saving in time; the previous checkpoint stands"
     )
     super().__init__(f"{name}: {saved} in {directory}; run the same command again to resume")
+
+
+def _say(line: str) -> None:
+  try:
+    os.write(2, (line + "\n").encode())
+  except OSError:  # a closed or full stderr: the exit status still says it
+    pass
 
 
 def _distributed():
@@ -55,30 +61,26 @@ class StopSignals:
   install handlers) it installs nothing, and a signal acts as Python's default would.
   """
 
-  def __init__(self, signals=(signal.SIGTERM, signal.SIGINT)):
+  def __init__(self, signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)):
     self.signals = tuple(signals)
     self.signum = None  # the first signal received
     self.stopping = False  # set once the loop has started its final save
     self._previous = {}
 
   def _handle(self, signum, frame):
+    # Only a flag and os.write: the signal may have interrupted a write to stderr (tqdm's),
+    # where a print would raise "reentrant call".
     del frame
+    name = signal.Signals(signum).name
     if self.stopping:
-      print(
-        f"{signal.Signals(signum).name} again while saving: exiting now; the checkpoint "
-        "on disk is the one being saved, whole, or the previous one",
-        file=sys.stderr,
-        flush=True,
+      _say(
+        f"{name} again while saving: exiting now; the checkpoint on disk is the one being "
+        "saved, whole, or the previous one"
       )
       os._exit(EXIT_PREEMPTED)
     if self.signum is None:
       self.signum = signum
-      print(
-        f"{signal.Signals(signum).name}: finishing the step in flight, then saving "
-        "(a second signal exits at once)",
-        file=sys.stderr,
-        flush=True,
-      )
+      _say(f"{name}: finishing the step in flight, then saving (a second signal exits at once)")
 
   def _handle_distributed_sigint(self, signum, frame):
     del frame

@@ -9,6 +9,7 @@ training, or what `inference.load_model` restores.
 import dataclasses
 import functools
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +33,19 @@ def loss_kwargs(config: ml_collections.ConfigDict) -> dict:
   )
 
 
+def coarse_only_steps(config: ml_collections.ConfigDict) -> int:
+  """How many first steps train the coarse network alone: `train.coarse_only_steps` for a
+  staged mode (two_stage, refine), else 0."""
+  return config.train.coarse_only_steps if panodepth.MODES[config.model.mode].staged else 0
+
+
+def scored_outputs(mode: str) -> dict[str, str]:
+  """{model output: its metrics' key prefix} of what an evaluation scores: the final depth,
+  and the coarse depth where the mode refines one."""
+  has = panodepth.MODES[mode]
+  return {"depth": "", **({"coarse": "coarse/"} if has.coarse and has.refined else {})}
+
+
 def _finite(tree):
   return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
 
@@ -50,50 +64,64 @@ def _freeze(x):
 
 @dataclasses.dataclass(frozen=True)
 class StepSpec:
-  """What a step compiles from, as jit's static argument: two specs with equal `settings` (the
-  model, optimizer, loss and depth-range fields) share one compiled step. The graphdef and
-  config are carried, not compared: graphdefs of equal settings differ only in the
-  optimizer's function objects."""
+  """Everything a step reads, as jit's static argument: two specs that compare equal share one
+  compiled step, so a field the step reads must be a compared field here. `key` is what the
+  graphdef is built from (the model and optimizer settings); the graphdef itself is carried,
+  not compared: graphdefs of equal settings differ only in the optimizer's function objects."""
 
-  settings: tuple
+  key: tuple
+  mode: str
+  d_min: float  # metres: the loss's valid range (train) or the metrics' (eval)
+  d_max: float
+  loss: tuple = ()  # `loss_kwargs` as sorted items (train)
   coarse_only: bool = False
   graphdef: nnx.GraphDef = dataclasses.field(default=None, compare=False, hash=False)
-  config: ml_collections.ConfigDict = dataclasses.field(default=None, compare=False, hash=False)
 
 
 def _train_spec(graphdef, config, coarse_only):
-  fields = (config.model.to_dict(), config.optim.to_dict(), config.loss.to_dict())
-  return StepSpec(_freeze(fields), bool(coarse_only), graphdef, config)
+  m = config.model
+  return StepSpec(
+    key=_freeze((m.to_dict(), config.optim.to_dict())),
+    mode=m.mode,
+    d_min=m.d_min,
+    d_max=m.d_max,
+    loss=_freeze(loss_kwargs(config)),
+    coarse_only=bool(coarse_only),
+    graphdef=graphdef,
+  )
 
 
 def _eval_spec(model_graphdef, config):
-  fields = (config.model.to_dict(), (config.eval.d_min, config.eval.d_max))
-  return StepSpec(_freeze(fields), False, model_graphdef, config)
+  m, ev = config.model, config.eval
+  return StepSpec(
+    key=_freeze(m.to_dict()), mode=m.mode, d_min=ev.d_min, d_max=ev.d_max, graphdef=model_graphdef
+  )
+
+
+def loss(model: nnx.Module, batch: dict, spec: StepSpec) -> tuple[jax.Array, dict[str, jax.Array]]:
+  """(total loss, its terms) of `model` on `batch` (rgb, depth, optional mask and views) under
+  `spec`'s loss settings: the function a train step differentiates."""
+  # A refinement's own loss term: past the first stage only (its depth is the coarse one there).
+  refined = panodepth.MODES[spec.mode].refined and not spec.coarse_only
+  out = model(batch["rgb"], batch.get("views"), coarse_only=spec.coarse_only)
+  valid = metrics.valid_depth(batch["depth"], spec.d_min, spec.d_max, batch.get("mask"))
+  return losses.total_loss(out, batch["depth"], valid, refined=refined, **dict(spec.loss))
 
 
 def _train_step(state, batch, spec):
   """One update of `state` on `batch` (see `make_train_step`)."""
-  graphdef, config, coarse_only = spec.graphdef, spec.config, spec.coarse_only
-  d_min, d_max = config.model.d_min, config.model.d_max
-  kwargs = loss_kwargs(config)
-  # A refinement's own loss term: past the first stage only (its depth is the coarse one there).
-  refined = panodepth.MODES[config.model.mode].refined and not coarse_only
   # The arrays before the update, to fall back on when the step is not finite (the merged
   # modules share their Variables with `state`, so it is updated in place below).
   old = jax.tree.leaves(state)
-  model, optimizer = nnx.merge(graphdef, state)
-
-  def loss_fn(model):
-    out = model(batch["rgb"], batch.get("views"), coarse_only=coarse_only)
-    valid = metrics.valid_depth(batch["depth"], d_min, d_max, batch.get("mask"))
-    return losses.total_loss(out, batch["depth"], valid, refined=refined, **kwargs)
-
-  (loss, terms), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
+  model, optimizer = nnx.merge(spec.graphdef, state)
+  (value, terms), grads = nnx.value_and_grad(functools.partial(loss, spec=spec), has_aux=True)(
+    model, batch
+  )
   grad_norm = optax.tree.norm(grads)
   optimizer.update(model, grads)
   new_state = nnx.state((model, optimizer))
-  ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & _finite(new_state)
-  if coarse_only:
+  ok = jnp.isfinite(value) & jnp.isfinite(grad_norm) & _finite(new_state)
+  if spec.coarse_only:
     new_state = jax.tree_util.tree_map_with_path(
       lambda p, new, prev: prev if in_group(p, "stereo") else new,
       new_state,
@@ -105,7 +133,7 @@ def _train_step(state, batch, spec):
   leaves = jax.lax.cond(ok, lambda: leaves, lambda: old)
   new_state = jax.tree.unflatten(treedef, leaves)
   return new_state, {
-    "loss": loss,
+    "loss": value,
     "grad_norm": grad_norm,
     "skipped": (~ok).astype(jnp.int32),
     **terms,
@@ -113,24 +141,20 @@ def _train_step(state, batch, spec):
 
 
 def _eval_step(variables, batch, spec):
-  """(outputs, per-image metrics) of the model in inference mode (see `make_eval_step`)."""
-  ev = spec.config.eval
-  has = panodepth.MODES[spec.config.model.mode]
+  """(outputs, per-image metrics) of the model in inference mode (see `eval_step`)."""
   model = nnx.view(nnx.merge(spec.graphdef, variables), use_running_average=True)
   out = model(batch["rgb"], batch.get("views"))
   per_image = {}
-  keys = ["depth"] + (["coarse"] if has.coarse and has.refined else [])
-  for key in keys:
+  for key, prefix in scored_outputs(spec.mode).items():
     for protocol in metrics.PROTOCOLS:
       m = metrics.batch_metrics(
         out[key],
         batch["depth"],
         batch.get("mask"),
-        d_min=ev.d_min,
-        d_max=ev.d_max,
+        d_min=spec.d_min,
+        d_max=spec.d_max,
         protocol=protocol,
       )
-      prefix = "" if key == "depth" else "coarse/"
       per_image.update({f"{prefix}{protocol}/{k}": v for k, v in m.items()})
   keep = {k: out[k] for k in ("depth", "coarse", "synth", "synth_masks") if k in out}
   return keep, per_image
@@ -143,8 +167,10 @@ def _compiler_options(config):
 def make_train_step(
   graphdef: nnx.GraphDef, config: ml_collections.ConfigDict, *, coarse_only: bool = False
 ) -> Callable:
-  """The pure step `(state, batch) -> (state, metrics)`, freshly jitted with the state donated
-  (traced anew, e.g. under another kernel policy; `train_steps` shares compiled ones).
+  """The pure step `(state, batch) -> (state, metrics)`, freshly jitted with the state donated.
+  The training loop uses `train_steps`, which shares compiled steps; a fresh jit is for
+  whoever must trace anew: under another kernel policy (the benchmarks), or to lower and
+  inspect one compile (the memory tests).
 
   With `coarse_only` (the paper's first stage) the stereo group's optimizer state stays as it
   was: its Adam moments, bias-correction count and learning-rate schedule start when the
@@ -157,12 +183,6 @@ def make_train_step(
     donate_argnums=0,
     compiler_options=_compiler_options(config),
   )
-
-
-def make_eval_step(model_graphdef: nnx.GraphDef, config: ml_collections.ConfigDict) -> Callable:
-  """`(variables, batch) -> (outputs, per-image metrics)`, the model in inference mode, freshly
-  jitted. `model_graphdef` is the model's alone (`nnx.split(model)`), `variables` its state."""
-  return jax.jit(functools.partial(_eval_step, spec=_eval_spec(model_graphdef, config)))
 
 
 # The shared steps: module-level jits whose static `spec` keys jax's own cache, so runs with
@@ -183,17 +203,23 @@ def _shared_train_step(compiler_options: tuple) -> Callable:
 _SHARED_EVAL = jax.jit(_eval_step, static_argnames="spec")
 
 
-def train_steps(graphdef: nnx.GraphDef, config: ml_collections.ConfigDict) -> dict[bool, Callable]:
-  """{coarse_only: train_step} for `config` (`graphdef` from its `create_state`), compiled once
-  per process for each distinct model, optimizer and loss."""
+class TrainSteps(NamedTuple):
+  """A run's two train steps: the whole model's, and the first stage's (`coarse_only`)."""
+
+  full: Callable
+  coarse_only: Callable
+
+
+def train_steps(graphdef: nnx.GraphDef, config: ml_collections.ConfigDict) -> TrainSteps:
+  """The train steps of `config` (`graphdef` from its `create_state`), compiled once per
+  process for each distinct model, optimizer and loss."""
   jitted = _shared_train_step(tuple(sorted(_compiler_options(config).items())))
-  return {
-    only: functools.partial(jitted, spec=_train_spec(graphdef, config, only))
-    for only in (False, True)
-  }
+  step = lambda only: functools.partial(jitted, spec=_train_spec(graphdef, config, only))
+  return TrainSteps(full=step(False), coarse_only=step(True))
 
 
 def eval_step(model_graphdef: nnx.GraphDef, config: ml_collections.ConfigDict) -> Callable:
-  """`make_eval_step`, compiled once per process for each distinct model and evaluation depth
-  range."""
+  """`(variables, batch) -> (outputs, per-image metrics)`, the model in inference mode,
+  compiled once per process for each distinct model and evaluation depth range.
+  `model_graphdef` is the model's alone (`nnx.split(model)`), `variables` its state."""
   return functools.partial(_SHARED_EVAL, spec=_eval_spec(model_graphdef, config))
