@@ -1,0 +1,98 @@
+"""Hostile images and paths for panojax-predict: decompression bombs are refused before
+decoding, one bad file never stops a batch, no output escapes --out, and no two inputs write
+the same output."""
+
+import json
+import struct
+import subprocess
+import sys
+import zlib
+
+import numpy as np
+import pytest
+
+from panojax import io, predict
+
+
+def png_declaring(path, width, height):
+  """A PNG whose header declares width x height over a few bytes of data."""
+  small = path.with_suffix(".small.png")
+  io.write_image(small, np.zeros((2, 4, 3), np.uint8))
+  raw = bytearray(small.read_bytes())
+  small.unlink()
+  ihdr = raw[12:29]  # type + 13 data bytes
+  ihdr[4:12] = struct.pack(">II", width, height)
+  raw[12:29] = ihdr
+  raw[29:33] = struct.pack(">I", zlib.crc32(bytes(ihdr)))
+  path.write_bytes(bytes(raw))
+  return path
+
+
+def test_a_bomb_is_refused_by_its_header_and_opencvs_own_error_is_caught(tmp_path):
+  bomb = png_declaring(tmp_path / "bomb.png", 16384, 8200)  # under OpenCV's cap, over ours
+  assert io.declared_size(bomb) == (16384, 8200)
+  with pytest.raises(
+    io.ImageReadError, match=r"bomb.png: declares 16384x8200 pixels, above the limit"
+  ):
+    io.read_image(bomb)
+  huge = png_declaring(tmp_path / "huge.png", 60000, 30000)  # over OpenCV's own cap
+  with pytest.raises(io.ImageReadError, match=r"cannot decode image: .*huge.png"):
+    io.read_image(huge, max_pixels=None)  # cv2.error, turned into the file's error
+
+
+def test_padding_refuses_shapes_no_camera_makes():
+  assert predict.fit_to_erp(np.zeros((10, 30, 3)), True).shape == (15, 30, 3)  # a 3:1 crop
+  for shape in ((1, 100, 3), (40, 10, 3)):  # a 1-pixel strip, a portrait
+    with pytest.raises(ValueError, match="not an equirectangular panorama or a crop of one"):
+      predict.fit_to_erp(np.zeros(shape), True)
+
+
+def test_outputs_stay_under_out_by_resolved_path_and_never_collide(tmp_path):
+  (tmp_path / "in" / "a").mkdir(parents=True)
+  for name in ("x.png", "x.jpg", "x_png.png", "a/y.png"):
+    (tmp_path / "in" / name).write_bytes(b"")
+  inputs = [tmp_path / "in" / n for n in ("x.png", "x.jpg", "x_png.png")]
+  inputs += [tmp_path / "in" / "a" / ".." / "a" / "y.png", tmp_path / "in" / "a" / ".." / "x.png"]
+  paths, _ = predict.collect_inputs(inputs)
+  assert len(paths) == 4  # x.png given twice, once through `..`
+  stems = predict.output_stems(paths)
+  assert sorted(map(str, stems.values())) == ["a/y", "x_jpg", "x_png", "x_png_2"]
+  assert all(".." not in s.parts for s in stems.values())
+  # An output folder inside the inputs, named through `..`, is left out of them.
+  out = tmp_path / "in" / "a" / ".." / "out"
+  (tmp_path / "in" / "out").mkdir()
+  (tmp_path / "in" / "out" / "old_depth.png").write_bytes(b"")
+  found, _ = predict.collect_inputs([tmp_path / "in"], exclude=out)
+  assert not any("out" in p.parts for p in found)
+
+
+def test_a_batch_with_bombs_writes_the_others_in_bounded_memory(tmp_path):
+  good = tmp_path / "in" / "good.png"
+  io.write_image(good, np.full((32, 64, 3), 128, np.uint8))
+  png_declaring(tmp_path / "in" / "bomb.png", 16384, 8200)
+  png_declaring(tmp_path / "in" / "huge.png", 60000, 30000)
+  code = f"""
+import json, resource, sys
+from flax import nnx
+from panojax import inference, predict
+from panojax.configs import tiny
+from panojax.models import panodepth
+c = tiny.get_config("coarse")
+model = panodepth.PanoDepth.from_config(c.model, rngs=nnx.Rngs(0))
+predictor = inference.Predictor(c, *nnx.split(model), 0)
+predictor("{good}")  # compiled: the baseline
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+report = predict.predict_files(predictor, ["{tmp_path / "in"}"], "{tmp_path / "out"}", predict.Options(), progress=False)
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base
+print(json.dumps({{"report": report, "peak_mib": peak}}))
+"""
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+  assert out.returncode == 0, out.stderr[-3000:]
+  res = json.loads(out.stdout.strip().splitlines()[-1])
+  failed = dict(res["report"]["failed"])
+  assert "above the limit" in failed[str(tmp_path / "in" / "bomb.png")]
+  assert "declares 60000x30000" in failed[str(tmp_path / "in" / "huge.png")]
+  assert (tmp_path / "out" / "good_depth.npy").is_file()
+  # 16384x8200 decoded would be 400 MB as uint8 and 1.6 GB as float32: nothing near that.
+  assert res["peak_mib"] < 64, res["peak_mib"]
+  print(f"peak RSS above the baseline: {res['peak_mib']:.1f} MiB")
