@@ -172,6 +172,60 @@ def encode_png(rgb: np.ndarray) -> bytes:
   return png.tobytes()
 
 
+VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm")
+
+
+class VideoReader:
+  """The frames of a video file through OpenCV's bundled FFmpeg: `len()` (the container's
+  count, which some files do not know: 0), `fps`, `size` (width, height), and iteration over
+  RGB uint8 frames [H, W, 3] in order. A frame size above `max_pixels` is refused at open."""
+
+  def __init__(self, path: PathLike, *, max_pixels: int | None = MAX_IMAGE_PIXELS):
+    self.path = _check_exists(path)
+    self._cap = cv2.VideoCapture(str(self.path))
+    if not self._cap.isOpened():
+      raise ImageReadError(f"cannot decode video: {self.path}")
+    self.fps = float(self._cap.get(cv2.CAP_PROP_FPS)) or 30.0
+    self.size = (
+      int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+      int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+    )
+    if max_pixels is not None and self.size[0] * self.size[1] > max_pixels:
+      self._cap.release()
+      raise ImageReadError(
+        f"{self.path}: frames of {self.size[0]}x{self.size[1]} pixels, above the limit of "
+        f"{max_pixels} (max_pixels, --max-pixels)"
+      )
+
+  def __len__(self) -> int:
+    return max(int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0)
+
+  def __iter__(self) -> Iterator[np.ndarray]:
+    while True:
+      ok, frame = self._cap.read()
+      if not ok:
+        return
+      yield np.ascontiguousarray(frame[..., ::-1])
+
+  def close(self) -> None:
+    self._cap.release()
+
+
+@contextlib.contextmanager
+def video_writer(path: PathLike, fps: float, size: tuple[int, int]) -> Iterator[Any]:
+  """Yields `write(rgb)` for RGB frames [H, W, 3] (uint8 or float in [0, 1]) of `size`
+  (width, height), encoded as MPEG-4 (`mp4v`, which OpenCV's bundled FFmpeg always has); the
+  file appears whole when the block ends, or not at all."""
+  with atomic_path(path) as tmp:
+    out = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+    if not out.isOpened():
+      raise OSError(f"cannot write video: {path}")
+    try:
+      yield lambda rgb: out.write(_bgr8(rgb))
+    finally:
+      out.release()
+
+
 def read_raw(
   path: PathLike, flags: int = cv2.IMREAD_UNCHANGED, *, max_pixels: int | None = MAX_IMAGE_PIXELS
 ) -> np.ndarray:

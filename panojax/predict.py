@@ -2,6 +2,7 @@
 
 import dataclasses
 import glob
+import itertools
 import os
 import pathlib
 from typing import Any
@@ -12,7 +13,7 @@ from panojax import geometry, io, validate, viz
 from panojax.io import MAX_IMAGE_PIXELS
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
-FORMATS = ("npy", "png16", "exr", "color", "ply", "views", "panel")
+FORMATS = ("npy", "png16", "exr", "color", "ply", "glb", "obj", "views", "panel")
 # 16-bit PNG depth units: millimetres (panojax's default), Stanford2D3D's 1/512 m, and
 # Matterport3D's 1/4000 m, so predictions sit beside the datasets' own files.
 PNG16_SCALES = (1000, 512, 4000)
@@ -125,6 +126,8 @@ class Options:
   png16_scale: int = 1000
   batch_size: int = 1
   max_pixels: int = MAX_IMAGE_PIXELS  # an input that declares more is refused undecoded
+  mesh_stride: int = 2  # glb, obj: a vertex every that many pixels (`mesh.erp_mesh`)
+  mesh_max_jump: float = 0.1  # glb, obj: cut triangles whose depths differ more, relatively
 
   def __post_init__(self):
     self.formats = tuple(self.formats)
@@ -143,6 +146,15 @@ class Options:
       raise ValueError(f"formats: unknown {sorted(bad)}; choose from {FORMATS}")
     if self.ply_stride < 1:
       raise ValueError(f"ply_stride: need >= 1, got {self.ply_stride}")
+    if self.mesh_stride < 1 or not self.mesh_max_jump > 0:
+      raise ValueError(
+        f"mesh_stride {self.mesh_stride}, mesh_max_jump {self.mesh_max_jump}: need >= 1 and > 0"
+      )
+    if {"glb", "obj"} & set(self.formats):
+      import importlib.util
+
+      if importlib.util.find_spec("trimesh") is None:  # before any image is predicted
+        raise ValueError("formats glb and obj need trimesh: pip install 'panojax[mesh]'")
     if self.ply_max_depth is not None and not self.ply_max_depth > 0:
       raise ValueError(f"ply_max_depth: need > 0 metres, got {self.ply_max_depth}")
 
@@ -158,6 +170,8 @@ def outputs_for(
     "exr": "_depth.exr",
     "color": "_depth_color.png",
     "ply": ".ply",
+    "glb": "_mesh.glb",
+    "obj": "_mesh.obj",
     "views": "_view0.png",
     "panel": "_panel.png",
   }
@@ -193,6 +207,13 @@ def write_prediction(
     coloured = viz.colorize_depth(depth, vmin=lo, vmax=hi, cmap=opts.cmap)
     bar = viz.colour_bar(depth.shape[0], 64, lo, hi, cmap=opts.cmap)
     io.write_image(paths["color"], np.concatenate([coloured, bar], axis=1))
+  if {"glb", "obj"} & set(paths):
+    from panojax import mesh
+
+    built = mesh.erp_mesh(depth, image, stride=opts.mesh_stride, max_jump=opts.mesh_max_jump)
+    for f in ("glb", "obj"):
+      if f in paths:
+        mesh.write_mesh(paths[f], *built)
   if "ply" in paths:
     s = max(1, int(opts.ply_stride))
     pts = np.asarray(geometry.depth_to_points(depth.astype(np.float32)))[::s, ::s].reshape(-1, 3)
@@ -217,6 +238,65 @@ def write_prediction(
   return written
 
 
+def predict_video(
+  predictor: Any,
+  path: pathlib.Path,
+  stem: pathlib.Path,
+  out_dir: pathlib.Path,
+  opts: Options,
+  *,
+  progress: bool = True,
+) -> list[pathlib.Path]:
+  """Depth for every frame of an equirectangular video, in batches of `opts.batch_size`:
+  `STEM_depth.mp4` (colour-mapped, with a colour bar in metres; the range is the first
+  batch's 1st to 99th percentile, kept for the whole video so colours do not flicker) and,
+  with "npy" in `opts.formats`, `STEM_frames/NNNNNN_depth.npy` per frame. Frames are
+  predicted independently: no temporal smoothing. Returns the paths written."""
+  video = out_dir / stem.parent / f"{stem.name}_depth.mp4"
+  frames_dir = out_dir / stem.parent / f"{stem.name}_frames"
+  reader = io.VideoReader(path, max_pixels=opts.max_pixels)
+  written, size, bar = [], predictor.fixed_batch or opts.batch_size, None
+  try:
+    if progress:
+      from tqdm import tqdm
+
+      bar = tqdm(total=len(reader) or None, desc=path.name, unit="frame")
+    batches = _batched((fit_to_erp(f, opts.allow_resize) for f in reader), opts.batch_size)
+    first = next(batches, None)
+    if first is None:
+      raise io.ImageReadError(f"{path}: a video with no frames")
+    h, w = first[0].shape[:2]
+    with io.video_writer(video, reader.fps, (w + 64, h)) as write:
+      lo = hi = None
+      k = 0
+      for batch in itertools.chain([first], batches):
+        depths = predictor(batch, batch_size=size)
+        if lo is None:
+          lo, hi = (float(np.percentile(np.stack(depths), q)) for q in (1, 99))
+          bar_image = viz.colour_bar(h, 64, lo, hi, cmap=opts.cmap)
+        for depth in depths:
+          coloured = viz.colorize_depth(depth, vmin=lo, vmax=hi, cmap=opts.cmap)
+          write(np.concatenate([coloured, bar_image], axis=1))
+          if "npy" in opts.formats:
+            io.write_npy(frames_dir / f"{k:06d}_depth.npy", depth.astype(np.float32))
+            written.append(frames_dir / f"{k:06d}_depth.npy")
+          k += 1
+        if bar is not None:
+          bar.update(len(batch))
+    written.append(video)
+  finally:
+    reader.close()
+    if bar is not None:
+      bar.close()
+  return written
+
+
+def _batched(items, n):
+  it = iter(items)
+  while batch := list(itertools.islice(it, n)):
+    yield batch
+
+
 def predict_files(
   predictor: Any, inputs: list, out_dir: str | pathlib.Path, opts: Options, *, progress: bool = True
 ) -> dict:
@@ -227,12 +307,15 @@ def predict_files(
   unreadable or non-2:1 image, a missing file and a folder or glob with no image each fail on
   their own; the others are still predicted. Existing output files are kept (unless
   `opts.overwrite`): an image whose every output exists is skipped, and one with some missing
-  (a format added since the last run) gets those.
+  (a format added since the last run) gets those. A video file (`io.VIDEO_SUFFIXES`, given
+  by name or glob; folders give images only) goes through `predict_video`.
   """
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
   paths, unmatched = collect_inputs(inputs, exclude=out_dir)
   stems = output_stems(paths)
+  videos = [p for p in paths if p.suffix.lower() in io.VIDEO_SUFFIXES]
+  paths = [p for p in paths if p not in videos]
   want = ["depth"]
   if "views" in opts.formats:
     want.append("synth")
@@ -240,6 +323,16 @@ def predict_files(
     want += ["coarse", "confidence"]
   outputs = tuple(want)
   report = {"written": [], "failed": list(unmatched), "skipped_existing": []}
+  for path in videos:
+    video = out_dir / stems[path].parent / f"{stems[path].name}_depth.mp4"
+    if video.exists() and not opts.overwrite:
+      report["skipped_existing"].append(str(path))
+      continue
+    try:
+      written = predict_video(predictor, path, stems[path], out_dir, opts, progress=progress)
+      report["written"] += [str(p) for p in written]
+    except (OSError, ValueError) as e:
+      report["failed"].append((str(path), str(e)))
   bar = None
   if progress:
     from tqdm import tqdm

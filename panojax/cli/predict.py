@@ -5,13 +5,19 @@
       color ply views panel --ply-stride 1 --ply-max-depth 6 --png16-scale 512 --cmap viridis
 
 Inputs are files, globs or folders (with their subfolders; hidden ones and --out are skipped);
-the outputs mirror the inputs' tree under --out. Formats: npy (float32 metres), png16 (16-bit,
+the outputs mirror the inputs' tree under --out. A video file (mp4, mov, avi, mkv, webm) named
+as an input gives NAME_depth.mp4, its frames' colour-mapped depth, and with npy
+NAME_frames/NNNNNN_depth.npy; frames go through the model in batches of --batch-size, each on
+its own (no temporal smoothing). Formats: npy (float32 metres), png16 (16-bit,
 value / --png16-scale metres, with a .json sidecar that names the scale), exr (float metres),
 color (colour-mapped PNG with a colour bar in metres), ply (binary coloured point cloud),
-views (the synthesised novel views), panel (side by side). Images that are not 2:1 are refused
-unless --allow-resize (pads to 2:1). Existing outputs are kept unless --overwrite.
-Exit code 1 if the model cannot be loaded or any input failed (an unreadable or non-2:1 image,
-a missing file, a folder or a glob with no image); the others are still predicted.
+glb and obj (a coloured triangle mesh of the ERP grid, every --mesh-stride pixels, cut where
+neighbours' depths jump by more than --mesh-max-jump; the seam closed, the poles open; needs
+the mesh extra), views (the synthesised novel views), panel (side by side). Images that are
+not 2:1 are refused unless --allow-resize (pads to 2:1). Existing outputs are kept unless
+--overwrite. Exit code 1 if the model cannot be loaded or any input failed (an unreadable or
+non-2:1 image, a missing file, a folder or a glob with no image); the others are still
+predicted.
 """
 
 import argparse
@@ -47,6 +53,13 @@ def main(argv: list[str] | None = None) -> int:
   )
   p.add_argument("--ply-stride", type=int, default=2)
   p.add_argument("--ply-max-depth", type=float, default=None)
+  p.add_argument("--mesh-stride", type=int, default=2, help="glb, obj: a vertex every N pixels")
+  p.add_argument(
+    "--mesh-max-jump",
+    type=float,
+    default=0.1,
+    help="glb, obj: cut a triangle whose depths differ by more, relatively (max/min - 1)",
+  )
   p.add_argument("--allow-resize", action="store_true")
   p.add_argument(
     "--max-pixels",
@@ -74,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
       png16_scale=args.png16_scale,
       batch_size=args.batch_size,
       max_pixels=args.max_pixels,
+      mesh_stride=args.mesh_stride,
+      mesh_max_jump=args.mesh_max_jump,
     )
   except ValueError as e:
     p.error(str(e))
