@@ -36,7 +36,7 @@ COMMANDS = {
   "--config.train.coarse_only_steps=0": ["--config.train.num_steps=2"],
   "panojax-evaluate runs/quickstart --split test --baseline constant --lat-weighted": [],
   "panojax-predict my_panos/ --checkpoint runs/quickstart --out depth_out "
-  "--formats npy png16 exr color ply views panel --batch-size 4": [],
+  "--formats npy png16 exr color ply glb views panel --batch-size 4": [],
   "panojax-export runs/quickstart --step best --out quickstart.safetensors": [],
   "panojax-render pano.png --checkpoint quickstart.safetensors --translation 0 0.1 0 "
   "--out up.png": [],
