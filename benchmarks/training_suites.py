@@ -60,6 +60,7 @@ def _input_rows(qs, name, batches):
     for _ in range(batches):
       next(it)
     dt = time.perf_counter() - t0
+    it.close()
     out.append(
       Result(
         f"input pipeline {name} ({workers} workers)",
@@ -276,6 +277,7 @@ def input_suite(quick=False, n=12, batch_size=8):
         for _ in range(batches):
           next(it)
         dt = time.perf_counter() - t0
+        it.close()  # the workers, before their files go with the folder
         rate = batches * batch_size / dt
         out.append(
           Result(

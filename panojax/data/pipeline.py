@@ -225,6 +225,13 @@ class _Iterator:
     with self._spawning():
       self._it.set_state(state)
 
+  def close(self) -> None:
+    """Stops the worker processes and frees their shared memory (also done when the iterator
+    is collected, and by the workers themselves once this process is gone)."""
+    close = getattr(self._it, "close", None)
+    if close is not None:
+      close()
+
 
 def to_iterator(ds: grain.MapDataset, *, num_workers: int = 0, prefetch: int = 2) -> "_Iterator":
   """An iterator with get_state()/set_state(); worker processes when num_workers > 0.
