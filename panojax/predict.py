@@ -203,10 +203,7 @@ def write_prediction(
   if "exr" in paths:
     io.write_exr_depth(paths["exr"], depth)
   if "color" in paths:
-    lo, hi = float(np.percentile(depth, 1)), float(np.percentile(depth, 99))
-    coloured = viz.colorize_depth(depth, vmin=lo, vmax=hi, cmap=opts.cmap)
-    bar = viz.colour_bar(depth.shape[0], 64, lo, hi, cmap=opts.cmap)
-    io.write_image(paths["color"], np.concatenate([coloured, bar], axis=1))
+    io.write_image(paths["color"], viz.depth_with_colour_bar(depth, cmap=opts.cmap))
   if {"glb", "obj"} & set(paths):
     from panojax import mesh
 

@@ -61,6 +61,14 @@ def colour_bar(
   return bar
 
 
+def depth_with_colour_bar(depth: np.ndarray, *, cmap: str = "turbo") -> np.ndarray:
+  """Depth [H, W] metres -> RGB uint8 [H, W + 64, 3]: colour-mapped over its 1st to 99th
+  percentile, with a colour bar labelled in metres on the right."""
+  lo, hi = float(np.percentile(depth, 1)), float(np.percentile(depth, 99))
+  coloured = colorize_depth(depth, vmin=lo, vmax=hi, cmap=cmap)
+  return np.concatenate([coloured, colour_bar(depth.shape[0], 64, lo, hi, cmap=cmap)], axis=1)
+
+
 def panel(
   tiles: list[tuple[str, np.ndarray]], *, columns: int | None = None, label: bool = True
 ) -> np.ndarray:

@@ -40,7 +40,7 @@ COMMANDS = {
   "panojax-export runs/quickstart --step best --out quickstart.safetensors": [],
   "panojax-render pano.png --checkpoint quickstart.safetensors --translation 0 0.1 0 "
   "--out up.png": [],
-  "python bin/demo.py --out demo.png": [],
+  "python bin/dibr_views.py --out views.png": [],
   "python bin/bench.py --suite foundation": [],
 }
 
@@ -107,6 +107,6 @@ def test_every_readme_command_does_what_it_says(tmp_path):
   assert list((repo / "runs" / "quickstart").glob("eval_test*.json"))
   for stem in ("a/x", "b/x"):  # the input tree, mirrored
     assert (repo / "depth_out" / f"{stem}_depth.npy").is_file(), stem
-  assert (repo / "up.png").is_file() and (repo / "demo.png").is_file()
+  assert (repo / "up.png").is_file() and (repo / "views.png").is_file()
   assert (repo / "quickstart.safetensors").is_file()
   assert (repo / "bench.json").is_file() and "| " in (repo / "bench.md").read_text()

@@ -38,7 +38,7 @@ def test_the_wheel_installs_and_its_commands_train_export_and_predict(tmp_path):
   assert not [n for n in names if n.startswith(("tests/", "configs/", "bin/", "experiments/"))]
   entry_points = next(n for n in names if n.endswith("entry_points.txt"))
   points = zipfile.ZipFile(wheel).read(entry_points).decode()
-  for cmd in ("train", "evaluate", "predict", "render", "export", "check-data"):
+  for cmd in ("train", "evaluate", "predict", "render", "export", "check-data", "demo"):
     assert f"panojax-{cmd} = panojax.cli." in points, cmd
 
   venv = tmp_path / "venv"
