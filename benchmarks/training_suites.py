@@ -238,18 +238,51 @@ def _fake_tree(root, n, rng, small=False):
   return root / "3d60" / "train.txt", root / "s2d3d"
 
 
+def world_rows(quick=False, height=128, batch_size=8):
+  """Examples/s of the embedded worlds through the training pipeline (render, augment, batch)
+  at `height`, with 0 and 2 grain workers: the basic world with today's augmentation, the
+  varied world with the camera imperfections on."""
+  from panojax.data import pipeline, synthetic
+
+  if quick:
+    height, batch_size = 32, 2
+  cameras = pipeline.Augment(white_balance=0.1, blur=0.3, noise=0.02, jpeg=0.3)
+  out = []
+  for world, augment in (("basic", pipeline.Augment()), ("varied", cameras)):
+    src = synthetic.SyntheticScenes(seed=0, height=height, width=2 * height, world=world)
+    for workers in (0, 2):
+      ds = pipeline.train_dataset(src, batch_size=batch_size, seed=0, augment=augment)
+      it = pipeline.to_iterator(ds, num_workers=workers)
+      next(it)
+      t0 = time.perf_counter()
+      batches = 1 if quick else 4
+      for _ in range(batches):
+        next(it)
+      dt = time.perf_counter() - t0
+      it.close()
+      out.append(
+        Result(
+          f"input synthetic {world} ({2 * height}x{height}), {workers} workers",
+          1e3 * dt / batches,
+          extra={"examples_per_s": round(batches * batch_size / dt, 1)},
+        )
+      )
+      print(f"  {out[-1].name}: {out[-1].extra['examples_per_s']} examples/s", flush=True)
+  return out
+
+
 def input_suite(quick=False, n=12, batch_size=8):
-  """Examples/s of each real reader through the training pipeline (decode, resize to 256x512,
-  augment, batch) on a fake tree of real-sized files, with 0 and 2 grain workers, next to what
-  one paper-scale GPU step would consume (`GPU_STEP_EXAMPLES_PER_S`, an assumption); and
-  Stanford2D3D's from a warm `cache_dir`."""
+  """Examples/s of the embedded worlds (`world_rows`), and of each real reader through the
+  training pipeline (decode, resize to 256x512, augment, batch) on a fake tree of real-sized
+  files, with 0 and 2 grain workers, next to what one paper-scale GPU step would consume
+  (`GPU_STEP_EXAMPLES_PER_S`, an assumption); and Stanford2D3D's from a warm `cache_dir`."""
   import tempfile
 
   from panojax.data import pipeline, stanford2d3d, threed60
 
+  out = world_rows(quick)
   if quick:
     n, batch_size = 2, 1
-  out = []
   with tempfile.TemporaryDirectory() as tmp:
     split, s2d3d = _fake_tree(pathlib.Path(tmp), n, np.random.default_rng(0), small=quick)
     cache = pathlib.Path(tmp) / "cache"

@@ -12,6 +12,11 @@ def base_config():
 
   c.data = ml_collections.ConfigDict()
   c.data.name = "synthetic"
+  # synthetic: "basic" (one room of boxes; what the committed ablations train on) or "varied"
+  # (layouts, furniture, texture families, coloured lights: data/world/varied.py). The
+  # "transfer" split is the held-out world, num_transfer scenes (0: as many as num_test).
+  c.data.world = "basic"
+  c.data.num_transfer = 0
   c.data.root = ""
   c.data.height = 256
   c.data.seed = 0
@@ -30,7 +35,18 @@ def base_config():
   c.data.cache_dir = ""  # real datasets: keep examples there at the training size
   c.data.augment = ml_collections.ConfigDict(
     dict(
-      enabled=True, roll=True, flip=True, brightness=0.1, contrast=0.1, saturation=0.1, gamma=0.1
+      enabled=True,
+      roll=True,
+      flip=True,
+      brightness=0.1,
+      contrast=0.1,
+      saturation=0.1,
+      gamma=0.1,
+      # a camera's imperfections (off here; the varied world's configs turn them on)
+      white_balance=0.0,
+      blur=0.0,
+      noise=0.0,
+      jpeg=0.0,
     )
   )
 

@@ -172,6 +172,26 @@ def encode_png(rgb: np.ndarray) -> bytes:
   return png.tobytes()
 
 
+def jpeg_round_trip(rgb: np.ndarray, quality: int) -> np.ndarray:
+  """RGB [H, W, 3] float in [0, 1] as it comes back from an 8-bit JPEG file of `quality`."""
+  ok, data = cv2.imencode(".jpg", _bgr8(rgb), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+  if not ok:
+    raise ValueError(f"cannot encode an array {np.shape(rgb)} as JPEG")
+  bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
+  return np.ascontiguousarray(bgr[..., ::-1], np.float32) / np.float32(255.0)
+
+
+def gaussian_blur(rgb: np.ndarray, sigma: float) -> np.ndarray:
+  """RGB [H, W, 3] float blurred by a Gaussian of `sigma` pixels; columns wrap at the seam."""
+  k = 2 * int(np.ceil(3 * sigma)) + 1
+  pad = k // 2
+  wrapped = np.concatenate([rgb[:, -pad:], rgb, rgb[:, :pad]], axis=1) if pad else rgb
+  out = cv2.GaussianBlur(
+    np.asarray(wrapped, np.float32), (k, k), sigma, borderType=cv2.BORDER_REFLECT
+  )
+  return out[:, pad : pad + rgb.shape[1]] if pad else out
+
+
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm")
 
 

@@ -43,7 +43,7 @@ FORMAT = "panojax.model"
 FORMAT_VERSION = 1
 SUFFIX = ".safetensors"
 _MAX_HEADER = 100 << 20  # safetensors' own bound on the JSON header
-DATA_FIELDS = ("name", "height", "width")  # the config.data fields a model file keeps
+DATA_FIELDS = ("name", "world", "height", "width")  # the config.data fields a model file keeps
 # What a model file's config may ask for: a predictor compiles for its height, and the stereo
 # net's cost volumes grow with the planes and views.
 LIMITS = {"height": 2048, "planes": 256, "views": 8}

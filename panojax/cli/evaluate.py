@@ -34,7 +34,12 @@ def main(argv: list[str] | None = None) -> int:
     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
   )
   p.add_argument("workdir")
-  p.add_argument("--split", default="val", choices=["train", "val", "test"])
+  p.add_argument(
+    "--split",
+    default="val",
+    choices=["train", "val", "test", "transfer"],
+    help="transfer: the synthetic data's held-out scene family",
+  )
   p.add_argument("--step", default=None, help="latest (default), best, or a step number")
   p.add_argument(
     "--data",

@@ -10,7 +10,11 @@ Augmentations apply to the reference and every extra view alike:
   yaw roll by any whole number of columns (exact for ERP: a rotation of the whole rig),
   left-right flip (a mirror x -> -x: extra views flip too and their translations mirror),
   colour jitter (brightness, contrast, saturation, gamma; the same for all views, so stereo
-  photometry stays consistent).
+  photometry stays consistent),
+  and, where enabled, a camera's imperfections: white balance (a gain per channel), blur,
+  sensor noise and JPEG compression. They change the input image only, before the model
+  synthesises its views from it (DIBR), so those views stay consistent; an example's exact
+  extra views get the same white balance, blur and JPEG quality, and noise of their own.
 A roll or flip rotates or mirrors a horizontal baseline. The model's baselines are fixed by its
 config, so for rigs with non-vertical views both are turned off (vertical baselines are
 unchanged by either).
@@ -37,6 +41,10 @@ class Augment:
   contrast: float = 0.1
   saturation: float = 0.1
   gamma: float = 0.1  # exponent 1 +- gamma
+  white_balance: float = 0.0  # a gain per channel, 1 +- this
+  blur: float = 0.0  # probability of a Gaussian blur of sigma 0.3-1.2 pixels
+  noise: float = 0.0  # the largest sensor noise std (uniform in [0, noise])
+  jpeg: float = 0.0  # probability of a JPEG round trip at quality 40-95
 
   def __call__(self, ex: dict, rng: np.random.Generator) -> dict:
     ex = dict(ex)
@@ -71,7 +79,32 @@ class Augment:
       ex["rgb"] = jitter(ex["rgb"])
       if "views" in ex:
         ex["views"] = jitter(ex["views"])
+    if self.white_balance or self.blur or self.noise or self.jpeg:
+      camera = self._camera(rng)
+      ex["rgb"] = camera(ex["rgb"], rng)
+      if "views" in ex:
+        ex["views"] = np.stack([camera(v, rng) for v in ex["views"]])
     return ex
+
+  def _camera(self, rng):
+    """A camera's imperfections drawn once per example: im [H, W, 3] -> im."""
+    from panojax import io
+
+    gain = 1 + rng.uniform(-self.white_balance, self.white_balance, 3)
+    sigma = rng.uniform(0.3, 1.2) if rng.uniform() < self.blur else 0.0
+    noise = rng.uniform(0.0, self.noise)
+    quality = int(rng.integers(40, 96)) if rng.uniform() < self.jpeg else None
+
+    def camera(im, rng):
+      im = np.clip(im * gain, 0, 1)
+      if sigma:
+        im = io.gaussian_blur(im, sigma)
+      if noise:
+        im = im + rng.normal(0.0, noise, im.shape)
+      im = np.clip(im, 0, 1).astype(np.float32)
+      return io.jpeg_round_trip(im, quality) if quality else im
+
+    return camera
 
 
 def to_wire(ex: dict) -> dict:
@@ -102,6 +135,10 @@ def augment_from_config(cfg: ml_collections.ConfigDict) -> "Augment | None":
     contrast=cfg.contrast,
     saturation=cfg.saturation,
     gamma=cfg.gamma,
+    white_balance=cfg.get("white_balance", 0.0),
+    blur=cfg.get("blur", 0.0),
+    noise=cfg.get("noise", 0.0),
+    jpeg=cfg.get("jpeg", 0.0),
   )
 
 

@@ -8,10 +8,18 @@ import numpy as np
 
 from panojax.data import synthetic
 
+SPLITS = ("train", "val", "test")
+TRANSFER = "transfer"  # the synthetic data's held-out world, for evaluation only
 
-def check_split(split: str) -> None:
-  if split not in ("train", "val", "test"):
-    raise ValueError(f"split: expected train, val or test, got {split!r}")
+
+def check_split(split: str, *, synthetic: bool = False) -> None:
+  if split == TRANSFER and not synthetic:
+    raise ValueError(
+      "split transfer: the held-out scene family of the embedded synthetic data "
+      "(data.name=synthetic); a real dataset has train, val and test"
+    )
+  if split not in SPLITS and split != TRANSFER:
+    raise ValueError(f"split: expected train, val, test or transfer, got {split!r}")
 
 
 VIEWS_FROM = ("render", "dibr")
@@ -41,18 +49,25 @@ class DibrViews:
 
 
 def synthetic_split(cfg: ml_collections.ConfigDict, split: str) -> Sequence[dict]:
-  """Train / val / test index ranges that never overlap: [0, n_train), then val, then test."""
-  check_split(split)
+  """Train / val / test index ranges of `data.world` that never overlap: [0, n_train), then
+  val, then test; "transfer" is `data.num_transfer` scenes (default: as many as test) of the
+  held-out transfer world, whatever the training world."""
+  check_split(split, synthetic=True)
+  world = cfg.get("world", "basic")
+  if world not in synthetic.WORLDS or world == TRANSFER:
+    raise ValueError(f"data.world: expected basic or varied, got {world!r}")
   n = {"train": cfg.num_train, "val": cfg.num_val, "test": cfg.num_test}
-  start = {"train": 0, "val": cfg.num_train, "test": cfg.num_train + cfg.num_val}[split]
+  n[TRANSFER] = cfg.get("num_transfer", 0) or cfg.num_test
+  start = {"train": 0, "val": cfg.num_train, "test": cfg.num_train + cfg.num_val, TRANSFER: 0}
   views = np.asarray(cfg.views, np.float32).reshape(-1, 3)
   source = synthetic.SyntheticScenes(
     seed=cfg.seed,
     height=cfg.height,
     width=2 * cfg.height,
-    start=start,
+    start=start[split],
     length=n[split],
     translations=views if cfg.with_views else (),
+    world=TRANSFER if split == TRANSFER else world,
   )
   views_from = cfg.get("views_from", "render")
   if views_from not in VIEWS_FROM:
