@@ -27,6 +27,7 @@ MAX_UPLOAD = "25mb"
 DOWNLOADS = ("npy", "png16", "ply", "glb")
 TRANSLATION_RANGE = 0.5  # metres, each axis of the moved camera's sliders
 KEPT_ANSWERS = 16  # answers' file folders kept on disk
+EXAMPLE_SEED = 7  # the examples' scenes: a data.seed that no packaged config trains on
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,13 +38,16 @@ class Example:
   depth: np.ndarray
 
 
-def make_examples(folder: pathlib.Path, *, count: int, height: int) -> dict[str, Example]:
-  """{sha256 of the PNG: Example} of the first `count` test scenes of the embedded world
-  (the quickstart's data config, so that model never trained on them), at height x 2 height."""
+def make_examples(
+  folder: pathlib.Path, *, count: int, height: int, world: str = "basic"
+) -> dict[str, Example]:
+  """{sha256 of the PNG: Example} of the first `count` test scenes of the embedded `world` at
+  `EXAMPLE_SEED` (the packaged configs train on data.seed 0: no model of theirs has seen
+  them), at height x 2 height."""
   from panojax.configs.base import base_config
 
   data = base_config().data
-  data.height, data.width = height, 2 * height
+  data.height, data.width, data.world, data.seed = height, 2 * height, world, EXAMPLE_SEED
   scenes = sources.synthetic_split(data, "test")
   out = {}
   for i in range(min(count, len(scenes))):

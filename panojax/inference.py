@@ -1,5 +1,6 @@
 """Depth for users: a jitted predictor from a training workdir, a model file or an export.
 
+  predictor = load_predictor("panodepth-synthetic")    # a model that ships with panojax
   predictor = load_predictor("runs/quickstart")        # latest checkpoint; step="best" or int
   predictor = load_predictor("model.safetensors")      # panojax-export's one-file model
   depth = predictor(image)               # [H, W, 3] or [B, H, W, 3]: uint8, or float 0-1
@@ -26,7 +27,7 @@ import ml_collections
 import numpy as np
 from flax import nnx
 
-from panojax import io, model_file, ops, validate
+from panojax import io, model_file, ops, pretrained, validate
 from panojax import workdir as wd
 from panojax.models import panodepth
 
@@ -276,12 +277,15 @@ def load_exported(path: str | pathlib.Path) -> ExportedPredictor:
 def load_predictor(
   source: str | pathlib.Path, *, step: int | str | None = None, resolution: int | None = None
 ) -> Predictor:
-  """A `Predictor` from a panojax-train workdir (or its checkpoints/ folder), a model file
-  (`panojax-export`'s .safetensors) or a `Predictor.export` file (.jaxexport).
+  """A `Predictor` from a named model (`pretrained.names()`, packaged with panojax), a
+  panojax-train workdir (or its checkpoints/ folder), a model file (`panojax-export`'s
+  .safetensors) or a `Predictor.export` file (.jaxexport).
 
   step: None (latest), "best" (best validation AbsRel) or a step number: workdirs only.
   resolution: the model's input height (default: the training height; not for an export).
   """
+  if pretrained.is_name(source):  # a model that ships with panojax
+    source = pretrained.path(str(source))
   path = pathlib.Path(source)
   if path.suffix == ".jaxexport":
     if step is not None or resolution is not None:

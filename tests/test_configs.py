@@ -25,6 +25,7 @@ CONFIGS = [
   ("stereo_3d60", None),
   ("stereo_3d60", "one_level"),
   ("stereo_3d60", "disparity"),
+  ("panodepth_synthetic", None),
 ]
 
 

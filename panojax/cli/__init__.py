@@ -60,3 +60,18 @@ def load_errors() -> tuple[type[BaseException], ...]:
   from panojax import checkpoint
 
   return (OSError, ValueError, checkpoint.CheckpointError)
+
+
+def model_source(checkpoint: str | None, prog: str) -> str:
+  """What a command loads: `--checkpoint` when given, else the default named model (saying so
+  in one line). ValueError where no model ships with this install."""
+  from panojax import pretrained
+
+  if checkpoint is not None:
+    return checkpoint
+  if pretrained.DEFAULT is None:
+    raise ValueError("no named model ships with this install: give --checkpoint")
+  print(
+    f"{prog}: the named model {pretrained.DEFAULT} ({pretrained.MODELS[pretrained.DEFAULT].card})"
+  )
+  return pretrained.DEFAULT

@@ -27,8 +27,8 @@ def main(argv: list[str] | None = None) -> int:
   )
   p.add_argument(
     "--checkpoint",
-    required=True,
-    help="a panojax-train workdir, a panojax-export .safetensors or .jaxexport file",
+    help="a named model (default: the default one), a panojax-train workdir, a panojax-export "
+    ".safetensors or .jaxexport file",
   )
   p.add_argument("--step", default=None, help="latest (default), best, or a step number")
   p.add_argument("--host", default="127.0.0.1", help="the address to bind (default: loopback)")
@@ -54,12 +54,14 @@ def main(argv: list[str] | None = None) -> int:
   from panojax import inference
 
   try:
-    predictor = inference.load_predictor(args.checkpoint, step=args.step)
+    predictor = inference.load_predictor(cli.model_source(args.checkpoint, p.prog), step=args.step)
   except cli.load_errors() as e:
     print(f"{p.prog}: cannot load the model: {e}", file=sys.stderr)
     return 1
   with tempfile.TemporaryDirectory(prefix="panojax-demo-") as tmp:
-    examples = demo.make_examples(tmp, count=args.examples, height=args.example_height)
+    data = predictor.config.data if predictor.config is not None else {}
+    world = data.get("world", "basic") if data.get("name") == "synthetic" else "basic"
+    examples = demo.make_examples(tmp, count=args.examples, height=args.example_height, world=world)
     session = demo.DemoSession(
       predictor,
       examples,

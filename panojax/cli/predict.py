@@ -1,5 +1,6 @@
 """panojax-predict: depth for your own panoramas from a trained model.
 
+  panojax-predict pano.jpg --out depth_out       # the default named model (--list-models)
   panojax-predict photos/ more/*.jpg --checkpoint runs/quickstart --out depth_out
   panojax-predict pano.png --checkpoint model.safetensors --out o --formats npy png16 exr \
       color ply views panel --ply-stride 1 --ply-max-depth 6 --png16-scale 512 --cmap viridis
@@ -32,13 +33,14 @@ def main(argv: list[str] | None = None) -> int:
   p = argparse.ArgumentParser(
     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
   )
-  p.add_argument("inputs", nargs="+")
+  p.add_argument("inputs", nargs="*")
   p.add_argument(
     "--checkpoint",
-    required=True,
-    help="a panojax-train workdir, a panojax-export .safetensors or .jaxexport file",
+    help="a named model (--list-models; default: the default one), a panojax-train workdir, "
+    "a panojax-export .safetensors or .jaxexport file",
   )
-  p.add_argument("--out", required=True)
+  p.add_argument("--list-models", action="store_true", help="print the named models, and exit")
+  p.add_argument("--out")
   p.add_argument("--step", default=None, help="latest (default), best, or a step number")
   p.add_argument("--resolution", type=int, default=None, help="model input height")
   p.add_argument("--formats", nargs="+", default=["npy", "color"])
@@ -70,6 +72,13 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--overwrite", action="store_true")
   p.add_argument("--no-progress", action="store_true")
   args = p.parse_args(argv)
+  if args.list_models:
+    from panojax import pretrained
+
+    print(pretrained.describe())
+    return 0
+  if not args.inputs or not args.out:
+    p.error("give the inputs and --out (or --list-models)")
 
   from absl import logging
 
@@ -94,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     p.error(str(e))
   try:
     predictor = inference.load_predictor(
-      args.checkpoint, step=args.step, resolution=args.resolution
+      cli.model_source(args.checkpoint, p.prog), step=args.step, resolution=args.resolution
     )
   except cli.load_errors() as e:
     print(f"{p.prog}: cannot load the model: {e}", file=sys.stderr)

@@ -4,8 +4,8 @@
   panojax-render pano.png --checkpoint runs/quickstart --translation 0.2 0 0 --out m.png
 
 The translation is the new camera centre in metres (x right, y up, z forward). Depth comes
-from a file (npy / exr / 16-bit png) or is predicted with --checkpoint. Holes (disocclusions)
-are black; --mask writes them as a PNG too.
+from a file (npy / exr / 16-bit png) or is predicted with --checkpoint (without either, by
+the default named model). Holes (disocclusions) are black; --mask writes them as a PNG too.
 """
 
 import argparse
@@ -22,15 +22,19 @@ def main(argv: list[str] | None = None) -> int:
   )
   p.add_argument("image")
   p.add_argument("--depth", help="depth file (metres)")
-  p.add_argument("--checkpoint", help="predict depth with this workdir (or model file) instead")
+  p.add_argument(
+    "--checkpoint",
+    help="predict depth with this named model, workdir or model file (neither this nor "
+    "--depth: the default named model)",
+  )
   p.add_argument("--translation", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"))
   p.add_argument("--tau", type=float, default=0.1)
   p.add_argument("--out", required=True)
   p.add_argument("--mask", help="also write the hole mask here")
   p.add_argument("--overwrite", action="store_true", help="replace existing output files")
   args = p.parse_args(argv)
-  if (args.depth is None) == (args.checkpoint is None):
-    p.error("give exactly one of --depth or --checkpoint")
+  if args.depth is not None and args.checkpoint is not None:
+    p.error("give one of --depth or --checkpoint (neither: the default named model)")
   existing = [f for f in (args.out, args.mask) if f and pathlib.Path(f).exists()]
   if existing and not args.overwrite:
     p.error(f"{existing[0]} exists; --overwrite replaces it")
@@ -46,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
       validate.check_erp_shape(*depth.shape, f"depth file {args.depth}")  # resized below
     else:
       try:
-        predictor = inference.load_predictor(args.checkpoint)
+        predictor = inference.load_predictor(cli.model_source(args.checkpoint, p.prog))
       except cli.load_errors() as e:
         raise ValueError(f"cannot load the model: {e}") from None
       depth = predictor(image)

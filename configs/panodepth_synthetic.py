@@ -1,0 +1,43 @@
+"""The shipped model, `panodepth-synthetic`: two-stage PanoDepth on the varied embedded world.
+
+  panojax-train --config panodepth_synthetic --workdir runs/panodepth_synthetic
+  python bin/ship_model.py runs/panodepth_synthetic      # the packaged file and its card
+
+128x256 panoramas of the varied world (`data.world = "varied"`: layouts, furniture, five
+texture families, coloured lights) with a camera's imperfections in the augmentation (white
+balance, blur, noise, JPEG). A CoordNet of width 16 and the quickstart's stereo stage, whose
+level 1 searches around the coarse depth; the CoordNet trains alone for most of the run, then
+both stages end to end, as in the quickstart. Long: the run goes in resumable pieces (run the
+command again; `train.init_from` continues from the packaged weights where the workdir is
+gone). What it reaches, and on what: docs/models.md.
+"""
+
+from panojax.configs import quickstart
+
+
+def get_config(arg=None):
+  c = quickstart.get_config()
+  m = c.model
+  m.coarse.width = 16
+  m.coarse.aspp_width = 64
+  m.coarse.aspp_dilations = (3, 6, 12)
+  c.data.world = "varied"
+  c.data.height = 128
+  c.data.num_train = 200_000  # procedural: more scenes than the run draws
+  c.data.num_val = 64
+  c.data.num_test = 64
+  c.data.num_transfer = 64
+  c.data.num_workers = 2
+  a = c.data.augment
+  a.white_balance, a.blur, a.noise, a.jpeg = 0.1, 0.3, 0.02, 0.3
+  c.train.batch_size = 4
+  c.train.num_steps = 24_000
+  c.train.coarse_only_steps = 22_000
+  c.optim.decay_every = 8_000
+  c.train.log_every = 100
+  c.train.checkpoint_every = 1_000
+  c.eval.every = 2_000
+  c.eval.batch_size = 8
+  if arg not in (None, ""):
+    raise ValueError(f"configs/panodepth_synthetic.py: no variant {arg!r}")
+  return c
