@@ -42,6 +42,21 @@ def training_suite(quick=False):
   return out
 
 
+def seconds_per_batch(ds, workers, batches):
+  """Seconds per batch of a grain dataset through `workers` processes, after the first batch
+  (workers started), over `batches` more (beyond those decoded ahead)."""
+  from panojax.data import pipeline
+
+  it = pipeline.to_iterator(ds, num_workers=workers)
+  next(it)
+  t0 = time.perf_counter()
+  for _ in range(batches):
+    next(it)
+  dt = time.perf_counter() - t0
+  it.close()  # the workers, before their files go with the caller's folder
+  return dt / batches
+
+
 def _input_rows(qs, name, batches):
   """The training pipeline's time per batch of `qs`'s data, with 0 and 2 grain workers."""
   from panojax.data import pipeline, sources
@@ -49,23 +64,15 @@ def _input_rows(qs, name, batches):
   out = []
   src = sources.make_source(qs.data, "train")
   for workers in (0, 2):
-    it = pipeline.to_iterator(
-      pipeline.train_dataset(
-        src, batch_size=qs.train.batch_size, seed=0, augment=pipeline.Augment()
-      ),
-      num_workers=workers,
+    ds = pipeline.train_dataset(
+      src, batch_size=qs.train.batch_size, seed=0, augment=pipeline.Augment()
     )
-    next(it)
-    t0 = time.perf_counter()
-    for _ in range(batches):
-      next(it)
-    dt = time.perf_counter() - t0
-    it.close()
+    dt = seconds_per_batch(ds, workers, batches)
     out.append(
       Result(
         f"input pipeline {name} ({workers} workers)",
-        1e3 * dt / batches,
-        extra={"examples_per_s": round(batches * qs.train.batch_size / dt, 1)},
+        1e3 * dt,
+        extra={"examples_per_s": round(qs.train.batch_size / dt, 1)},
       )
     )
   return out
@@ -252,19 +259,12 @@ def world_rows(quick=False, height=128, batch_size=8):
     src = synthetic.SyntheticScenes(seed=0, height=height, width=2 * height, world=world)
     for workers in (0, 2):
       ds = pipeline.train_dataset(src, batch_size=batch_size, seed=0, augment=augment)
-      it = pipeline.to_iterator(ds, num_workers=workers)
-      next(it)
-      t0 = time.perf_counter()
-      batches = 1 if quick else 4
-      for _ in range(batches):
-        next(it)
-      dt = time.perf_counter() - t0
-      it.close()
+      dt = seconds_per_batch(ds, workers, 1 if quick else 4)
       out.append(
         Result(
           f"input synthetic {world} ({2 * height}x{height}), {workers} workers",
-          1e3 * dt / batches,
-          extra={"examples_per_s": round(batches * batch_size / dt, 1)},
+          1e3 * dt,
+          extra={"examples_per_s": round(batch_size / dt, 1)},
         )
       )
       print(f"  {out[-1].name}: {out[-1].extra['examples_per_s']} examples/s", flush=True)
@@ -303,19 +303,12 @@ def input_suite(quick=False, n=12, batch_size=8):
           src[i]
       for workers in (0, 2):
         ds = pipeline.train_dataset(src, batch_size=batch_size, seed=0, augment=pipeline.Augment())
-        it = pipeline.to_iterator(ds, num_workers=workers)
-        next(it)  # workers started, first batch decoded
-        t0 = time.perf_counter()
-        batches = 1 if quick else 6  # beyond the batches decoded ahead (the prefetch)
-        for _ in range(batches):
-          next(it)
-        dt = time.perf_counter() - t0
-        it.close()  # the workers, before their files go with the folder
-        rate = batches * batch_size / dt
+        dt = seconds_per_batch(ds, workers, 1 if quick else 6)
+        rate = batch_size / dt
         out.append(
           Result(
             f"input {name}, {workers} workers",
-            1e3 * dt / batches,
+            1e3 * dt,
             extra={"examples_per_s": round(rate, 1), "gpu_step_needs": GPU_STEP_EXAMPLES_PER_S},
           )
         )
