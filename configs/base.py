@@ -75,8 +75,9 @@ def base_config():
   # Seconds a SIGTERM/SIGINT's checkpoint save may take before the run exits without it (the
   # previous checkpoint then stands); None waits for it.
   c.train.save_on_signal_timeout = None
-  # A workdir, or several joined by commas (later ones win): start from their latest
-  # checkpoints' matching arrays (e.g. a coarse-only run's CoordNet); not on resume.
+  # A workdir or a model file, or several joined by commas (later ones win): start from their
+  # latest checkpoints' matching arrays (e.g. a coarse-only run's CoordNet), or a model file's
+  # variables with a fresh optimizer state; not on resume.
   c.train.init_from = ""
 
   c.eval = ml_collections.ConfigDict()

@@ -442,6 +442,36 @@ def test_init_from_takes_each_stage_from_its_own_run(tmp_path):
       np.testing.assert_array_equal(out[k], source[k])
 
 
+def test_init_from_a_model_file_takes_its_variables_and_a_fresh_optimizer(tmp_path):
+  """A packaged model continues training from its file alone (its workdir gone): every model
+  variable is the file's, every optimizer array fresh."""
+  from panojax import model_file
+  from panojax.training import loop
+
+  c = get_config()
+  c.seed = 3
+  _, saved = state_lib.create_state(c)
+  model_file.write(tmp_path / "m.safetensors", c, saved[0], step=7)
+  c = get_config()
+  c.train.init_from = str(tmp_path / "m.safetensors")
+
+  class Empty:
+    def latest_step(self):
+      return None
+
+  _, state, start = loop._initial_state(c, Empty(), None, resume=False)
+  _, fresh = state_lib.create_state(get_config())
+  flat = lambda t: {
+    jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_flatten_with_path(t)[0]
+  }
+  assert start == 0
+  assert any(not np.array_equal(v, flat(fresh[0])[k]) for k, v in flat(saved[0]).items())
+  for k, v in flat(state[0]).items():
+    np.testing.assert_array_equal(v, flat(saved[0])[k])
+  for k, v in flat(state[1]).items():
+    np.testing.assert_array_equal(v, flat(fresh[1])[k])
+
+
 def _logged_step(workdir):
   """The last training step metrics.jsonl records (0 before any)."""
   path = workdir / "metrics.jsonl"

@@ -157,11 +157,12 @@ def _initial_state(config, ckpt, it, resume):
     state, data_state = ckpt.restore(latest, state_lib.abstract_state(config))
     it.set_state(data_state)
     return graphdef, state, latest
-  for source_dir in filter(None, config.train.init_from.split(",")):  # later ones win
-    _, _, source, source_step = state_lib.load_state(source_dir)
+  for source_path in filter(None, config.train.init_from.split(",")):  # later ones win
+    source, source_step = state_lib.warm_start_source(source_path)
     state, copied, n = state_lib.warm_start(state, source)
     print(
-      f"init_from: {copied} of {n} state arrays from {source_dir} (step {source_step})", flush=True
+      f"init_from: {copied} of {n} state arrays from {source_path} (step {source_step})",
+      flush=True,
     )
   return graphdef, state, 0
 

@@ -120,6 +120,20 @@ def warm_start(state: nnx.State, source: nnx.State) -> tuple[nnx.State, int, int
   return jax.tree_util.tree_unflatten(treedef, leaves), copied, len(leaves)
 
 
+def warm_start_source(path: str | pathlib.Path) -> tuple[nnx.State, int]:
+  """(train-state-shaped source for `warm_start`, its step) of a `train.init_from` entry: a
+  workdir's latest train state, or a model file's variables alone (then every optimizer
+  state starts fresh: e.g. a run continued from a packaged model whose workdir is gone)."""
+  from panojax import inference, model_file
+
+  path = pathlib.Path(path)
+  if path.suffix == model_file.SUFFIX:
+    _, _, variables, step, _ = model_file.read(path, inference.abstract_model)
+    return nnx.State({0: variables}), step
+  _, _, source, step = load_state(path)
+  return source, step
+
+
 def load_state(
   path: str | pathlib.Path, step: int | str | None = None
 ) -> tuple[ml_collections.ConfigDict, nnx.GraphDef, nnx.State, int]:
