@@ -210,17 +210,25 @@ def chromium():
 
 
 @pytest.mark.slow
-def test_the_page_in_a_real_browser(server, tmp_path):
+def test_the_page_in_a_real_browser(server, model_path, tmp_path):
   from playwright.sync_api import expect, sync_playwright
+
+  from panojax import demo, inference
 
   url, log = server
   shot = pathlib.Path(os.environ.get("PANOJAX_DEMO_SCREENSHOT") or tmp_path / "demo.png")
+  data = inference.load_predictor(model_path).config.data  # the server's examples, made again
+  world = data.get("world", "basic")
+  (example,) = [
+    e.path for e in demo.make_examples(tmp_path, count=1, height=128, world=world).values()
+  ]
   with sync_playwright() as p:
     browser = p.chromium.launch(executable_path=chromium(), headless=True, args=["--no-sandbox"])
     try:
       page = browser.new_page(viewport={"width": 1280, "height": 1100})
       page.goto(url)
-      page.get_by_role("button", name="scene_0.png").click()  # a shipped example
+      expect(page.get_by_role("button", name="scene_1.png")).to_be_visible()  # the examples
+      page.set_input_files("input[type=file]", str(example))  # upload the first one
       expect(page.get_by_role("row", name=re.compile("scene_0.png"))).to_be_visible()
       page.get_by_role("button", name="Predict depth").click()
       depth = page.locator("#depth img")
