@@ -10,7 +10,8 @@
   depth = predictor.fn(predictor.variables, images)    # the pure jitted function (model size)
   predictor.export("model.jaxexport"); load_predictor("model.jaxexport")(image)
 
-Images of any ERP size are resized to the model's resolution (area), predicted in jitted
+Images of any ERP size are resized to the model's resolution (area; 8-bit images, from a file
+or as uint8 arrays, in uint8, so a large input never takes float32's memory), predicted in jitted
 batches (compiled once per batch shape: a short last batch is padded), and the depth maps are
 resized back (bilinear, in metres, wrapping around the seam: `io.resize`). Only the model's
 variables are restored: no optimizer state is read, and no training code is imported.
@@ -36,17 +37,20 @@ PLATFORMS = ("cpu", "cuda", "tpu")  # what `Predictor.export` lowers for by defa
 LIST_BATCH_SIZE = 8  # images per jitted call for a list input, unless batch_size= says
 
 
-def _as_float_images(images):
+def _checked_images(images):
+  """The images as the predictor keeps them until their resize: uint8 as they are (a quarter
+  of float32's memory), anything else as float32 in [0, 1]; ValueError for a bad shape or
+  range."""
   a = np.asarray(images)
-  if a.dtype == np.uint8:
-    a = a.astype(np.float32) / 255.0
-  elif a.dtype == np.uint16:
+  if a.dtype == np.uint16:
     a = a.astype(np.float32) / 65535.0
-  else:
+  elif a.dtype != np.uint8:
     a = a.astype(np.float32)
   if a.ndim not in (3, 4) or a.shape[-1] != 3:
     raise ValueError(f"images: expected [H, W, 3] or [B, H, W, 3], got shape {a.shape}")
   validate.check_erp_shape(a.shape[-3], a.shape[-2], "images")
+  if a.dtype == np.uint8:
+    return a
   if not np.all(np.isfinite(a)):
     raise ValueError("images: contains non-finite values")
   lo, hi = float(a.min()), float(a.max())
@@ -58,8 +62,19 @@ def _as_float_images(images):
   return a
 
 
+def _model_input(x, height):
+  """One checked image [H, W, 3] as the model's float32 input [height, 2 height, 3]: a larger
+  uint8 image is area-averaged in uint8 first (as training sees its images: uint8, see
+  `pipeline.to_wire`), so a large input never takes float32's memory at its full size."""
+  if x.shape[0] > height and x.dtype == np.uint8:
+    x = io.resize(x, height, 2 * height)
+  if x.dtype == np.uint8:
+    x = x.astype(np.float32) / np.float32(255.0)
+  return x if x.shape[0] == height else io.resize(x, height, 2 * height)
+
+
 def _gather(images):
-  """(form, [float32 [H, W, 3] images]) of a predictor's input: "single" (an array [H, W, 3]
+  """(form, [checked [H, W, 3] images]) of a predictor's input: "single" (an array [H, W, 3]
   or a path), "batch" (an array [B, H, W, 3]) or "list" (of paths and arrays, any sizes)."""
   if isinstance(images, (str, os.PathLike)):
     return "single", [_read(images)]
@@ -68,18 +83,18 @@ def _gather(images):
       raise ValueError("images: an empty list")
     out = []
     for i, x in enumerate(images):
-      x = _read(x) if isinstance(x, (str, os.PathLike)) else _as_float_images(x)
+      x = _read(x) if isinstance(x, (str, os.PathLike)) else _checked_images(x)
       if x.ndim != 3:
         raise ValueError(f"images[{i}]: a list holds single images [H, W, 3], got {x.shape}")
       out.append(x)
     return "list", out
-  a = _as_float_images(images)
+  a = _checked_images(images)
   return ("single", [a]) if a.ndim == 3 else ("batch", list(a))
 
 
 def _read(path):
   try:
-    return _as_float_images(io.read_image(path))
+    return _checked_images(io.read_image(path, keep_uint8=True))
   except ValueError as e:
     raise ValueError(f"{path}: {e}") from None
 
@@ -200,10 +215,7 @@ class Predictor:
     results = []
     for i in range(0, len(items), size):
       chunk = items[i : i + size]
-      model_in = [
-        x if x.shape[0] == self.height else io.resize(x, self.height, 2 * self.height)
-        for x in chunk
-      ]
+      model_in = [_model_input(x, self.height) for x in chunk]
       # Every call of one __call__ has one shape (one compile): the last batch is padded.
       pad = (size if self.fixed_batch or len(items) > size else len(chunk)) - len(chunk)
       res = self._run(outputs, np.stack(model_in + model_in[-1:] * pad))

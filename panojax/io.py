@@ -139,14 +139,20 @@ def _check_exists(path):
   return path
 
 
-def read_image(path: PathLike, *, max_pixels: int | None = MAX_IMAGE_PIXELS) -> np.ndarray:
+def read_image(
+  path: PathLike, *, max_pixels: int | None = MAX_IMAGE_PIXELS, keep_uint8: bool = False
+) -> np.ndarray:
   """RGB float32 [H, W, 3] in [0, 1] from any image OpenCV reads (8 or 16 bit); a file that
-  declares more than `max_pixels` (None: no limit) is refused before it is decoded."""
+  declares more than `max_pixels` (None: no limit) is refused before it is decoded.
+  keep_uint8: an 8-bit file's pixels stay uint8 (a quarter of float32's memory: the predictor
+  resizes them before it converts them)."""
   raw = _decode(_check_exists(path), cv2.IMREAD_UNCHANGED, max_pixels)
   if raw.ndim == 2:
     raw = np.repeat(raw[..., None], 3, axis=-1)
   elif raw.shape[-1] == 4:
     raw = raw[..., :3]
+  if keep_uint8 and raw.dtype == np.uint8:
+    return np.ascontiguousarray(raw[..., ::-1])
   scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(raw.dtype, 1.0)
   return np.ascontiguousarray(raw[..., ::-1], np.float32) / np.float32(scale)
 

@@ -346,7 +346,7 @@ def predict_files(
         if not todo:
           report["skipped_existing"].append(str(path))
           continue
-        image = io.read_image(path, max_pixels=opts.max_pixels)
+        image = io.read_image(path, max_pixels=opts.max_pixels, keep_uint8=True)
         batch.append((path, fit_to_erp(image, opts.allow_resize), todo))
       except (OSError, ValueError) as e:
         report["failed"].append((str(path), str(e)))

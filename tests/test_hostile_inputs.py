@@ -96,3 +96,33 @@ print(json.dumps({{"report": report, "peak_mib": peak}}))
   # 16384x8200 decoded would be 400 MB as uint8 and 1.6 GB as float32: nothing near that.
   assert res["peak_mib"] < 64, res["peak_mib"]
   print(f"peak RSS above the baseline: {res['peak_mib']:.1f} MiB")
+
+
+def test_a_large_8_bit_image_stays_uint8_until_its_resize(tmp_path):
+  """Peak memory of predicting a 4096x2048 PNG by path: its uint8 pixels (24 MiB, twice while
+  decoded) and the depth map resized back to full size, never a float32 copy of the input
+  (96 MiB, and more while resized): under half of what reading it as float32 takes."""
+  import tracemalloc
+
+  from tests.test_video import tiny_predictor
+
+  path = tmp_path / "big.png"
+  rng = np.random.default_rng(0)
+  io.write_image(path, rng.integers(0, 256, (2048, 4096, 3), dtype=np.uint8))
+  predictor = tiny_predictor()
+  predictor(np.zeros((64, 128, 3), np.uint8))  # compiled: the baseline
+
+  def peak_mib(fn):
+    tracemalloc.start()
+    out = fn()
+    peak = tracemalloc.get_traced_memory()[1] / 2**20
+    tracemalloc.stop()
+    return out, peak
+
+  depth, peak = peak_mib(lambda: predictor(path))
+  as_float, float_peak = peak_mib(lambda: predictor(io.read_image(path)))
+  assert depth.shape == (2048, 4096) and np.all(np.isfinite(depth))
+  assert peak < 0.5 * float_peak and peak < 150, (peak, float_peak)
+  # The same depth as the float path, to uint8's rounding of the area average (what training
+  # sees: its images are uint8 too).
+  np.testing.assert_allclose(depth, as_float, rtol=0.02, atol=0.02)
