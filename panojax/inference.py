@@ -19,6 +19,7 @@ variables are restored: no optimizer state is read, and no training code is impo
 
 import os
 import pathlib
+import re
 from collections.abc import Sequence
 from typing import Any
 
@@ -35,6 +36,14 @@ from panojax.models import panodepth
 OUTPUTS = ("depth", "coarse", "levels", "synth", "confidence")
 PLATFORMS = ("cpu", "cuda", "tpu")  # what `Predictor.export` lowers for by default
 LIST_BATCH_SIZE = 8  # images per jitted call for a list input, unless batch_size= says
+# The custom calls a .jaxexport may hold: jax's own sharding and shape-check markers. panojax's
+# exports hold none; any other names native code (a kernel library, an FFI handler) to run.
+EXPORT_CUSTOM_CALLS = (
+  "Sharding",
+  "SPMDFullToShardShape",
+  "SPMDShardToFullShape",
+  "shape_assertion",
+)
 
 
 def _checked_images(images):
@@ -270,7 +279,8 @@ class ExportedPredictor(Predictor):
 
 def load_exported(path: str | pathlib.Path) -> ExportedPredictor:
   """The `ExportedPredictor` of a `Predictor.export` file, on the platform at hand (one of
-  those it was exported for)."""
+  those it was exported for). An export that calls native code (custom calls other than
+  `EXPORT_CUSTOM_CALLS`) is refused."""
   from jax import export
 
   path = pathlib.Path(path)
@@ -283,6 +293,13 @@ def load_exported(path: str | pathlib.Path) -> ExportedPredictor:
       f"{path}: not a model written by Predictor.export (jax.export), or a "
       f"damaged one ({type(e).__name__}: {str(e)[:200]})"
     ) from e
+  calls = set(re.findall(r"custom_call\s*@([\w.$-]+)", exported.mlir_module()))
+  foreign = sorted(calls - set(EXPORT_CUSTOM_CALLS))
+  if foreign:
+    raise ValueError(
+      f"{path}: the export calls native code that panojax's exports never do "
+      f"(custom calls {', '.join(foreign)}): refused, as a program you did not write"
+    )
   return ExportedPredictor(exported, path)
 
 

@@ -126,3 +126,27 @@ def test_a_large_8_bit_image_stays_uint8_until_its_resize(tmp_path):
   # The same depth as the float path, to uint8's rounding of the area average (what training
   # sees: its images are uint8 too).
   np.testing.assert_allclose(depth, as_float, rtol=0.02, atol=0.02)
+
+
+def test_an_export_that_calls_native_code_is_refused(tmp_path):
+  """A .jaxexport is a program: one whose module calls a custom call (native code: an FFI
+  handler, a kernel library) that panojax's exports never hold is refused at load, by name."""
+  import jax
+  import jax.numpy as jnp
+  from jax import export
+
+  from panojax import inference
+  from tests.test_video import tiny_predictor
+
+  def native(images):
+    out = jax.ShapeDtypeStruct(images.shape[:3], images.dtype)
+    return jax.ffi.ffi_call("steal_keys", out)(images)
+
+  spec = jax.ShapeDtypeStruct((1, 64, 128, 3), jnp.float32)
+  unchecked = [export.DisabledSafetyCheck.custom_call("steal_keys")]
+  bad = export.export(jax.jit(native), platforms=("cpu",), disabled_checks=unchecked)(spec)
+  (tmp_path / "bad.jaxexport").write_bytes(bad.serialize())
+  with pytest.raises(ValueError, match="custom calls steal_keys"):
+    inference.load_predictor(tmp_path / "bad.jaxexport")
+  good = tiny_predictor().export(tmp_path / "good.jaxexport", platforms=("cpu",))
+  assert inference.load_predictor(good)(np.zeros((64, 128, 3), np.uint8)).shape == (64, 128)
