@@ -8,8 +8,13 @@ texture families, coloured lights) with a camera's imperfections in the augmenta
 balance, blur, noise, JPEG). A CoordNet of width 16 and the quickstart's stereo stage, whose
 level 1 searches around the coarse depth; the CoordNet trains alone for most of the run, then
 both stages end to end, as in the quickstart. Long: the run goes in resumable pieces (run the
-command again; `train.init_from` continues from the packaged weights where the workdir is
-gone). What it reaches, and on what: docs/models.md.
+command again), and each piece's weights are committed as
+panojax/weights/panodepth-synthetic.safetensors (its metadata holds the step). Where the
+workdir is gone, continue from them with a fresh optimizer state:
+`--config.train.init_from=panojax/weights/panodepth-synthetic.safetensors`, and
+`train.num_steps` and `train.coarse_only_steps` lowered by the step the file holds. The file is
+registered by name (bin/ship_model.py, with its card in docs/models.md) once the run is done:
+until its end-to-end phase, its stereo stage is untrained.
 """
 
 from panojax.configs import quickstart
