@@ -48,14 +48,24 @@ class DibrViews:
     return ex
 
 
+def check_world(cfg: ml_collections.ConfigDict) -> str:
+  """`data.world` of a synthetic config (default "basic"); ValueError for one that is not a
+  training world (`synthetic.TRAIN_WORLDS`)."""
+  world = cfg.get("world", "basic")
+  if world not in synthetic.TRAIN_WORLDS:
+    raise ValueError(
+      f"data.world: expected one of {synthetic.TRAIN_WORLDS}, got {world!r} (the transfer "
+      "world is for evaluation only: --split transfer)"
+    )
+  return world
+
+
 def synthetic_split(cfg: ml_collections.ConfigDict, split: str) -> Sequence[dict]:
   """Train / val / test index ranges of `data.world` that never overlap: [0, n_train), then
   val, then test; "transfer" is `data.num_transfer` scenes (default: as many as test) of the
   held-out transfer world, whatever the training world."""
   check_split(split, synthetic=True)
-  world = cfg.get("world", "basic")
-  if world not in synthetic.WORLDS or world == TRANSFER:
-    raise ValueError(f"data.world: expected basic or varied, got {world!r}")
+  world = check_world(cfg)
   n = {"train": cfg.num_train, "val": cfg.num_val, "test": cfg.num_test}
   n[TRANSFER] = cfg.get("num_transfer", 0) or cfg.num_test
   start = {"train": 0, "val": cfg.num_train, "test": cfg.num_train + cfg.num_val, TRANSFER: 0}

@@ -18,9 +18,10 @@ from panojax.data.world import basic, transfer, varied
 from panojax.data.world.raycast import Scene, render_scene
 
 WORLDS = {"basic": basic.make_scene, "varied": varied.make_scene, "transfer": transfer.make_scene}
+TRAIN_WORLDS = ("basic", "varied")  # what data.world may name: "transfer" is for evaluation
 make_scene = basic.make_scene  # today's world, by its former name
 
-__all__ = ["WORLDS", "Scene", "SyntheticScenes", "make_scene", "render_scene"]
+__all__ = ["TRAIN_WORLDS", "WORLDS", "Scene", "SyntheticScenes", "make_scene", "render_scene"]
 
 
 class SyntheticScenes:

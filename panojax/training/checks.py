@@ -48,9 +48,6 @@ def check_loop_config(config: ml_collections.ConfigDict) -> None:
     raise ValueError(f"eval.d_min, eval.d_max: need 0 <= d_min < d_max, got {ev.d_min}, {ev.d_max}")
 
 
-TRAIN_WORLDS = ("basic", "varied")  # what data.world may name (data/synthetic.py)
-
-
 def check_config(config: ml_collections.ConfigDict) -> None:
   """Raises ValueError naming the first bad field of `config`, before a run writes anything:
   the loop's settings (`check_loop_config`), the batch against the devices, the model (built
@@ -61,11 +58,10 @@ def check_config(config: ml_collections.ConfigDict) -> None:
 
   check_loop_config(config)
   m, tc, h = config.model, config.train, config.data.height
-  if config.data.name == "synthetic" and config.data.get("world", "basic") not in TRAIN_WORLDS:
-    raise ValueError(
-      f"data.world: expected one of {TRAIN_WORLDS}, got {config.data.world!r} (the transfer "
-      "world is for evaluation only: --split transfer)"
-    )
+  if config.data.name == "synthetic":
+    from panojax.data import sources
+
+    sources.check_world(config.data)
   if tc.batch_size % jax.device_count():
     raise ValueError(
       f"train.batch_size {tc.batch_size} must be divisible by the {jax.device_count()} devices"
