@@ -12,6 +12,7 @@ import functools
 import hashlib
 import os
 import pathlib
+import re
 import shutil
 import tempfile
 from typing import Any
@@ -28,6 +29,14 @@ DOWNLOADS = ("npy", "png16", "ply", "glb")
 TRANSLATION_RANGE = 0.5  # metres, each axis of the moved camera's sliders
 KEPT_ANSWERS = 16  # answers' file folders kept on disk
 EXAMPLE_SEED = 7  # the examples' scenes: a data.seed that no packaged config trains on
+
+
+def upload_bytes(size: str) -> int:
+  """The bytes of an upload limit written as `25mb`, `500kb`, `1gb` (or bytes: `4096b`)."""
+  match = re.fullmatch(r"\s*(\d+)\s*(b|kb|mb|gb)\s*", str(size).lower())
+  if not match or int(match[1]) < 1:
+    raise ValueError(f"--max-upload {size!r}: expected a size such as 25mb, 500kb or 1gb")
+  return int(match[1]) * 1024 ** ("b", "kb", "mb", "gb").index(match[2])
 
 
 @dataclasses.dataclass(frozen=True)

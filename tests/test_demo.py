@@ -67,12 +67,22 @@ def test_importing_panojax_imports_no_extra():
   assert res.stdout.strip() == "[]"
 
 
+def test_upload_limits_are_read_as_sizes():
+  from panojax import demo
+
+  assert demo.upload_bytes("25mb") == 25 << 20 and demo.upload_bytes(" 1 GB ") == 1 << 30
+  assert demo.upload_bytes("4096b") == 4096
+  with pytest.raises(ValueError, match="expected a size such as 25mb"):
+    demo.upload_bytes("0mb")
+
+
 def test_the_command_refuses_bad_options_before_loading_anything(tmp_path):
   from panojax.cli import demo as cli_demo
 
-  with pytest.raises(SystemExit) as e:
-    cli_demo.main(["--checkpoint", str(tmp_path / "none"), "--view-height", "0"])
-  assert e.value.code == 2
+  for bad in (["--view-height", "0"], ["--max-upload", "huge"], ["--max-upload", "100"]):
+    with pytest.raises(SystemExit) as e:
+      cli_demo.main(["--checkpoint", str(tmp_path / "none"), *bad])
+    assert e.value.code == 2, bad
   assert cli_demo.main(["--checkpoint", str(tmp_path / "none")]) == 1  # the model: one line
 
 

@@ -44,6 +44,10 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, name) < (0 if name == "examples" else 1):
       p.error(f"--{name.replace('_', '-')}: {getattr(args, name)} is too small")
   try:
+    max_upload = demo.upload_bytes(args.max_upload)
+  except ValueError as e:
+    p.error(str(e))
+  try:
     import gradio  # noqa: F401
   except ImportError:
     print(f"{p.prog}: the page needs gradio: pip install 'panojax[demo]'", file=sys.stderr)
@@ -73,15 +77,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"compiling: {session.describe()}", flush=True)
     session.warm_up()
     app = demo.build_app(session)
-    app.launch(
-      server_name=args.host,
-      server_port=args.port,
-      share=False,
-      max_file_size=args.max_upload,
-      ssr_mode=False,
-      show_error=False,
-      theme=demo.theme(),
-    )
+    try:
+      app.launch(
+        server_name=args.host,
+        server_port=args.port,
+        share=False,
+        max_file_size=max_upload,
+        ssr_mode=False,
+        show_error=False,
+        theme=demo.theme(),
+      )
+    except OSError as e:  # the port taken, or the host not this machine's
+      print(f"{p.prog}: cannot serve on {args.host}:{args.port}: {e}", file=sys.stderr)
+      return 1
   return 0
 
 
