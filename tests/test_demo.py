@@ -76,6 +76,7 @@ def test_upload_limits_are_read_as_sizes():
     demo.upload_bytes("0mb")
 
 
+@pytest.mark.slow  # the default run's 10 minutes from an empty cache
 def test_the_command_refuses_bad_options_before_loading_anything(tmp_path):
   from panojax.cli import demo as cli_demo
 

@@ -62,6 +62,7 @@ def test_a_file_that_is_not_the_registered_one_is_refused(registry):
   pretrained._sha256.cache_clear()
 
 
+@pytest.mark.slow  # the default run's 10 minutes from an empty cache
 def test_the_commands_use_the_default_name_and_list_the_names(registry, tmp_path, capsys):
   from panojax.cli import predict, render
 

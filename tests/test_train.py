@@ -442,6 +442,7 @@ def test_init_from_takes_each_stage_from_its_own_run(tmp_path):
       np.testing.assert_array_equal(out[k], source[k])
 
 
+@pytest.mark.slow  # the default run's 10 minutes from an empty cache
 def test_init_from_a_model_file_takes_its_variables_and_a_fresh_optimizer(tmp_path):
   """A packaged model continues training from its file alone (its workdir gone): every model
   variable is the file's, every optimizer array fresh."""
