@@ -22,6 +22,7 @@ LONG_PRETRAIN_STEPS, LONG_STEPS = 1000, 3000  # the long end-to-end phase, from 
 JOINT_STEREO_STEPS, JOINT_STEPS = 500, 500  # the stereo net's pretraining; the joint phase
 STEREO_SEEDS = (0, 1, 2, 3, 4)  # the stereo rows are cheap: 5 seeds
 STAGES_SEEDS = (0, 1, 2)
+LONG_SEEDS = (0, 1, 2, 3, 4)
 VERTICAL = ((0.0, -0.24, 0.0), (0.0, 0.24, 0.0))
 PIPELINE_VIEWS = ((0.0, -0.24, 0.0), (0.0, 0.24, 0.0), (0.0, 0.4, 0.0))  # the paper's M = 3
 
@@ -126,6 +127,16 @@ LONG_ROWS = {
     "PanoDepth end to end from the trained CoordNet, level1='prior'",
     {"mode": "two_stage", "level1": "prior", "from": "long_pretrain"},
   ),
+  "long_refine": (
+    "CoordNet with refinement (a second CoordNet on RGB + coarse depth) from the trained "
+    "CoordNet: the second stage without DIBR or stereo",
+    {"mode": "refine", "from": "long_pretrain"},
+  ),
+  "long_panodepth_w1": (
+    "PanoDepth end to end from the trained CoordNet (full-range sweep), stereo loss weight 1 "
+    "(paper: 0.02), so the stereo loss's gradient reaches the CoordNet as strongly as its own",
+    {"mode": "two_stage", "stereo_weight": 1.0, "from": "long_pretrain"},
+  ),
 }
 # Both stages pretrained, then joint: the long rows' CoordNet and a stereo net trained alone on
 # exact renders of the pipeline's views, then end to end; against the CoordNet continued alone
@@ -149,6 +160,33 @@ JOINT_ROWS = {
     {"mode": "coarse", "from": "long_pretrain", "wall_time_of": "joint_panodepth"},
   ),
 }
+
+
+def _vertical(*ys):
+  return tuple((0.0, y, 0.0) for y in ys)
+
+
+# The paper's views ablation as the paper ran it: the stereo stage alone, fed DIBR of the
+# ground-truth depth at each rig (its appendix table of synthesised views and baselines).
+GT_VIEWS_RIGS = {
+  "gtdibr_1_b12": _vertical(0.12),
+  "gtdibr_1_b24": _vertical(0.24),
+  "gtdibr_2_b12": _vertical(-0.12, 0.12),
+  "gtdibr_2_b24": _vertical(-0.24, 0.24),
+  "gtdibr_3_b12": _vertical(-0.12, 0.12, 0.24),
+  "gtdibr_3_b24": _vertical(-0.24, 0.24, 0.4),
+  "gtdibr_4_b12": _vertical(-0.24, -0.12, 0.12, 0.24),
+  "gtdibr_4_b24": _vertical(-0.4, -0.24, 0.24, 0.4),
+}
+GT_VIEWS_ROWS = {
+  row: (
+    f"the stereo stage alone on DIBR of the ground-truth depth, {len(rig)} view"
+    f"{'s' * (len(rig) > 1)} at V {', '.join(f'{y:+.2f}' for _, y, _ in rig)} m",
+    {"views": rig, "views_from": "dibr"},
+  )
+  for row, rig in GT_VIEWS_RIGS.items()
+}
+STEREO_ROWS |= GT_VIEWS_ROWS
 ROWS = {**STEREO_ROWS, **STAGES_ROWS, **LONG_ROWS, **JOINT_ROWS}
 
 
@@ -202,6 +240,8 @@ def row_config(row):
     c.model.mode = overrides["mode"]
     if "level1" in overrides:
       c.model.stereo.level1 = overrides["level1"]
+    if "stereo_weight" in overrides:
+      c.loss.stereo_weight = overrides["stereo_weight"]
     c.train.coarse_only_steps = 0
     c.eval.every = 250  # the curves: validation every 250 steps
     c.train.checkpoint_every = 500
@@ -238,6 +278,8 @@ def row_config(row):
       c.model.views = v
     elif k == "roll_flip":
       c.data.augment.roll = c.data.augment.flip = v
+    elif k == "views_from":
+      c.data.views_from = v
     else:
       c.model.stereo[k] = v
   return c

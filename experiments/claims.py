@@ -20,10 +20,19 @@ def _side(results, name, key):
   return results.get(row, {}), (f"{head}/{key}" if head else key)
 
 
+TARGET = 0.03  # the Abs Rel difference the report asks each claim to be able to detect
+
+
+def _cpu_seconds(rec):
+  return rec["train_seconds"] + rec["eval_seconds"]
+
+
 def judge_claims(suites, results, *, key="metric/abs_rel"):
   """[claim dict] for every distinct claim (a pair in several suites is one test) whose two
-  rows share at least 2 seeds, with the t-interval, the two-level bootstrap, the
-  Holm-adjusted p (over all of them) and the verdict."""
+  rows share at least 2 seeds, with the t-interval, the two-level bootstrap, the Holm-adjusted
+  p (over every claim planned in its family: a suite's `family`, 1 unless it says), the
+  verdict, and the test's reach: the smallest Δ it could detect at its seeds (`detect`), the
+  seeds that would bring that below TARGET (`need`) and the CPU time of the ones missing."""
   claims = {}
   for name, suite in suites.items():
     for better, worse in suite["claims"]:
@@ -46,6 +55,7 @@ def judge_claims(suites, results, *, key="metric/abs_rel"):
       pair = stats.paired_t([pa[s] - pb[s] for s in seeds if s in pa and s in pb])
       claims[better, worse] = dict(
         suites=[name],
+        family=suite.get("family", 1),
         better=better,
         worse=worse,
         seeds=seeds,
@@ -55,21 +65,46 @@ def judge_claims(suites, results, *, key="metric/abs_rel"):
         p=p,
         boot=boot,
         pair=pair,
+        sd=float(diff.mean(axis=1).std(ddof=1)),
+        seed_seconds=float(np.mean([_cpu_seconds(a[s]) + _cpu_seconds(b[s]) for s in seeds])),
       )
   claims = list(claims.values())
-  planned = {pair for suite in suites.values() for pair in suite["claims"]}
-  adjusted = stats.holm([c["p"] for c in claims], num_tests=len(planned))
-  for c, pa in zip(claims, adjusted, strict=True):
-    c["p_holm"] = float(pa)
-    c["verdict"] = stats.verdict(c["mean"], c["p_holm"])
+  for family in sorted({c["family"] for c in claims}):
+    planned = {
+      pair
+      for suite in suites.values()
+      if suite.get("family", 1) == family
+      for pair in suite["claims"]
+    }
+    mine = [c for c in claims if c["family"] == family]
+    adjusted = stats.holm([c["p"] for c in mine], num_tests=len(planned))
+    for c, pa in zip(mine, adjusted, strict=True):
+      c["p_holm"] = float(pa)
+      c["verdict"] = stats.verdict(c["mean"], c["p_holm"])
+      c["planned"] = len(planned)
+      c["detect"] = stats.detectable_difference(c["sd"], len(c["seeds"]), len(planned))
+      c["need"] = stats.seeds_needed(c["sd"], TARGET, len(planned))
   return claims
+
+
+def _reach(c):
+  """The claim's reach: the least detectable Δ, and the seeds (and CPU hours) for TARGET."""
+  if c["need"] is None:
+    more = "over 1000 seeds"
+  elif c["need"] <= len(c["seeds"]):
+    more = "reached"
+  else:
+    hours = (c["need"] - len(c["seeds"])) * c["seed_seconds"] / 3600
+    more = f"{c['need']} seeds (+{hours:.1f} CPU h)"
+  return f"{c['detect']:.4f} | {more}"
 
 
 def claims_table(claims):
   lines = [
     "| suite | claim: A beats B | seeds | Δ = A − B | 95% t-interval | "
-    "95% bootstrap | Holm p | verdict | Δ, paper's protocol (95% t) |",
-    "|---|---|---:|---:|---|---|---:|---|---|",
+    "95% bootstrap | Holm p | verdict | Δ, paper's protocol (95% t) | "
+    f"least detectable Δ | for {TARGET} |",
+    "|---|---|---:|---:|---|---|---:|---|---|---:|---|",
   ]
   for c in claims:
     pm, plo, phi, _ = c["pair"]
@@ -79,7 +114,7 @@ def claims_table(claims):
       f"`{c['better']}` < `{c['worse']}` | "
       f"{len(c['seeds'])} | {c['mean']:+.4f} | [{c['low']:+.4f}, {c['high']:+.4f}] | "
       f"[{c['boot'][0]:+.4f}, {c['boot'][1]:+.4f}] | {c['p_holm']:.3f} | "
-      f"**{c['verdict']}** | {paper_way} |"
+      f"**{c['verdict']}** | {paper_way} | {_reach(c)} |"
     )
   return "\n".join(lines)
 

@@ -95,44 +95,49 @@ def paper_table(suite):
 
 def second_stage(suites, results, rows):
   """Every row with a coarse head: its final depth against its own coarse depth (test Abs Rel,
-  metric protocol), the paired per-seed difference and its 95% t-interval. A description of
-  what the second stage adds, not one of the planned claims, so it is not Holm-adjusted."""
-  lines = [
-    "| row | what | steps | seeds | Abs Rel | its coarse depth | Δ = final − coarse | 95% t |",
-    "|---|---|---:|---:|---:|---:|---:|---|",
-  ]
-  tally = {"better": [], "worse": [], "within": [], "one seed": []}
-  means = []
+  metric protocol), the paired per-seed difference, its 95% t-interval (exploratory: before any
+  correction) and its p Holm-adjusted over the table's rows, a family of its own (the rows are
+  described, not planned claims)."""
+  found = []
   for row in dict.fromkeys(r for s in suites.values() for r in s["rows"]):
     recs = {
       s: r for s, r in results.get(row, {}).items() if "coarse/metric/abs_rel" in r["per_image"]
     }
-    if not recs:
-      continue
-    final = seed_means(recs, "metric/abs_rel")
-    coarse = seed_means(recs, "coarse/metric/abs_rel")
-    mean, low, high, _ = stats.paired_t([final[s] - coarse[s] for s in sorted(recs)])
+    if recs:
+      final = seed_means(recs, "metric/abs_rel")
+      coarse = seed_means(recs, "coarse/metric/abs_rel")
+      found.append(
+        (row, recs, final, coarse, stats.paired_t([final[s] - coarse[s] for s in sorted(recs)]))
+      )
+  if not found:  # no row has a coarse head yet
+    return None
+  adjusted = stats.holm([t[3] for *_, t in found])
+  lines = [
+    "| row | what | steps | seeds | Abs Rel | its coarse depth | Δ = final − coarse | "
+    "95% t (exploratory) | Holm p (over this table) |",
+    "|---|---|---:|---:|---:|---:|---:|---|---:|",
+  ]
+  tally = {"better": [], "worse": [], "within": [], "one seed": []}
+  for (row, recs, final, coarse, (mean, low, high, _)), p_holm in zip(found, adjusted, strict=True):
     if len(recs) < 2:
-      interval, side = "–", "one seed"
+      interval, holm, side = "–", "–", "one seed"
     else:
-      interval = f"[{low:+.4f}, {high:+.4f}]"
-      side = "better" if high < 0 else "worse" if low > 0 else "within"
+      interval, holm = f"[{low:+.4f}, {high:+.4f}]", f"{p_holm:.3f}"
+      side = "within" if p_holm >= 0.05 else "better" if mean < 0 else "worse"
     tally[side].append(f"`{row}`")
-    means.append(mean)
     steps = ", ".join(str(n) for n in sorted({r["steps"] for r in recs.values()}))
     lines.append(
       f"| `{row}` | {rows[row][0]} | {steps} | {len(recs)} | {_pm(list(final.values()))} | "
-      f"{_pm(list(coarse.values()))} | {mean:+.4f} | {interval} |"
+      f"{_pm(list(coarse.values()))} | {mean:+.4f} | {interval} | {holm} |"
     )
-  if not means:  # no row has a coarse head yet
-    return None
   said = {
-    "better": "better than its own coarse depth beyond the interval",
-    "worse": "worse than it beyond the interval",
-    "within": "within the interval of it",
+    "better": "better than its own coarse depth after Holm",
+    "worse": "worse than it after Holm",
+    "within": "not distinguishable from it after Holm",
     "one seed": "run at one seed only",
   }
   parts = [f"{', '.join(v)} {said[k]}" for k, v in tally.items() if v]
+  means = [t[0] for *_, t in found]
   spread = f"mean Δ from {min(means):+.4f} to {max(means):+.4f}"
   return "\n".join(lines) + f"\n\nFinal depth ({spread}): " + "; ".join(parts) + "."
 
@@ -165,6 +170,11 @@ def machines(results):
 
 INTRO = (pathlib.Path(__file__).parent / "report_intro.md").read_text()  # the preface
 SECOND_STAGE = (pathlib.Path(__file__).parent / "report_second_stage.md").read_text().strip()
+FAMILY_TEXT = (
+  "A second family of {planned} claims, declared with its rows before any of them ran, so "
+  "that what the first family's results suggested is tested rather than read into them; its "
+  "p-values are Holm-adjusted over these {planned} alone."
+)
 
 
 def write_report(results, suites, rows, *, out=None, command="python bin/report.py"):
@@ -182,15 +192,21 @@ def write_report(results, suites, rows, *, out=None, command="python bin/report.
     "## The claims",
     "",
   ]
-  body += [claims_table(claims) if claims else "No claim has two seeds of both rows yet.", ""]
-  not_run = [
-    f"`{b}` < `{w}` ({n})"
-    for n, s in suites.items()
-    for b, w in s["claims"]
-    if not any(n in c["suites"] and (c["better"], c["worse"]) == (b, w) for c in claims)
-  ]
-  if not_run:
-    body += ["Not judged yet (fewer than 2 seeds of both rows): " + "; ".join(not_run) + ".", ""]
+  for family in sorted({s.get("family", 1) for s in suites.values()}):
+    mine = [c for c in claims if c["family"] == family]
+    planned = len({c for s in suites.values() if s.get("family", 1) == family for c in s["claims"]})
+    if family > 1:
+      body += [f"## Claims, family {family}", "", FAMILY_TEXT.format(planned=planned), ""]
+    body += [claims_table(mine) if mine else "No claim has two seeds of both rows yet.", ""]
+    not_run = [
+      f"`{b}` < `{w}` ({n})"
+      for n, s in suites.items()
+      if s.get("family", 1) == family
+      for b, w in s["claims"]
+      if not any(n in c["suites"] and (c["better"], c["worse"]) == (b, w) for c in claims)
+    ]
+    if not_run:
+      body += ["Not judged yet (fewer than 2 seeds of both rows): " + "; ".join(not_run) + ".", ""]
   table = second_stage(suites, results, rows)
   if table:
     body += ["## What the second stage adds", "", SECOND_STAGE, "", table, ""]

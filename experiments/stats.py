@@ -63,6 +63,25 @@ def holm(p_values, num_tests=None):
   return out
 
 
+def detectable_difference(sd, n, num_tests, *, alpha=0.05):
+  """The smallest |mean Δ| over `n` seeds, with seed spread `sd` (of the per-seed differences),
+  that the paired t-test passes at Holm's first step over `num_tests` claims (two-sided p <
+  alpha / num_tests): the least a claim needs to hold alone. `sd` is the one measured, so this
+  is an estimate of the test's reach, not a bound."""
+  if n < 2 or math.isnan(sd):
+    return math.nan
+  q = float(scipy_stats.t.ppf(1 - alpha / (2 * num_tests), n - 1))
+  return q * sd / math.sqrt(n)
+
+
+def seeds_needed(sd, target, num_tests, *, alpha=0.05, most=1000):
+  """The fewest seeds at which `detectable_difference` falls below `target` (None above `most`)."""
+  for n in range(2, most + 1):
+    if detectable_difference(sd, n, num_tests, alpha=alpha) < target:
+      return n
+  return None
+
+
 def verdict(mean, p_adjusted, *, alpha=0.05):
   """ "holds" / "fails" / "inconclusive" for a claim "A beats B" (A - B < 0 on Abs Rel)."""
   if math.isnan(p_adjusted) or p_adjusted >= alpha:

@@ -2,7 +2,7 @@
 data: 3D60 / Stanford2D3D at 256x512, full width), the orderings the paper claims on Abs Rel,
 and the seeds it runs. The rows themselves are experiments/ablations.py's."""
 
-from experiments.ablations import STAGES_SEEDS, STEREO_SEEDS
+from experiments.ablations import GT_VIEWS_ROWS, LONG_SEEDS, STAGES_SEEDS, STEREO_SEEDS
 
 
 def _paper(abs_rel, sq_rel, rmse, rmse_log, d1, d2, d3, params=None, label=""):
@@ -164,7 +164,8 @@ SUITES = {
 SUITES |= {
   "views": dict(
     title="Claim 7: three synthesised views beat one, two and four (paper appendix, number "
-    "of synthesised views)",
+    "of synthesised views), here inside the full pipeline (DIBR of the coarse depth); "
+    "[views_gt](#views_gt) runs it the paper's way",
     paper_table="appendix table 'number of synthesised views'",
     seeds=STAGES_SEEDS,
     rows={
@@ -244,7 +245,7 @@ SUITES["long"] = dict(
   "rerun of `long_pretrain` on another machine (Abs Rel 0.1055 and 0.1096, against the "
   "0.1046 and 0.1043 of the runs the joint suite continues)",
   paper_table=None,
-  seeds=STAGES_SEEDS,
+  seeds=LONG_SEEDS,
   rows={"long_pretrain": None, "long_coarse": None, "long_panodepth": None, "long_prior": None},
   claims=[("long_panodepth", "long_coarse"), ("long_prior", "long_coarse")],
 )
@@ -264,4 +265,70 @@ SUITES["joint"] = dict(
     "joint_coarse_time": None,
   },
   claims=[("joint_panodepth", "joint_coarse"), ("joint_panodepth", "joint_coarse_time")],
+)
+
+
+# The second family of claims: declared with its rows, before any of them ran, and
+# Holm-adjusted on its own (the first family's 30 stay as planned).
+SUITES["second_stage"] = dict(
+  title="The second stage at the long budget, controlled: the refiner (a second stage with "
+  "no DIBR and no stereo) and the stereo loss weight that couples the two stages (ω2 = 1 "
+  "against the paper's 0.02), each continued from the long rows' CoordNet for 3000 steps",
+  paper_table=None,
+  family=2,
+  seeds=LONG_SEEDS,
+  rows={
+    "long_pretrain": None,
+    "long_coarse": None,
+    "long_refine": None,
+    "long_panodepth": None,
+    "long_panodepth_w1": None,
+  },
+  claims=[
+    ("long_refine", "long_coarse"),  # a second stage of any kind helps
+    ("long_panodepth", "long_refine"),  # DIBR stereo beats a plain refiner
+    ("long_panodepth_w1", "long_coarse"),  # coupled, the pipeline beats the CoordNet alone
+    ("long_panodepth_w1", "long_panodepth"),  # coupling helps the final depth
+    ("long_panodepth_w1@coarse", "long_coarse"),  # coupling teaches the CoordNet
+  ],
+)
+SUITES["views_gt"] = dict(
+  title="Claim 7 the paper's way: the stereo stage alone on DIBR of the ground-truth depth, "
+  "1 to 4 vertical views at the paper's 0.12 m and 0.24 m baseline sets (paper appendix, "
+  "number of synthesised views and baselines)",
+  paper_table="appendix table 'number of synthesised views'",
+  family=2,
+  seeds=STEREO_SEEDS,
+  rows={
+    row: _paper(*numbers, label=label)
+    for row, (label, numbers) in zip(
+      GT_VIEWS_ROWS,
+      (
+        ("1 View (0.12m)", (0.0849, 0.0373, 0.3180, 0.1332, 0.9267, 0.9860, 0.9961)),
+        ("1 View (0.24m)", (0.0845, 0.0370, 0.3164, 0.1323, 0.9274, 0.9862, 0.9963)),
+        ("2 Views (-0.12m, 0.12m)", (0.0829, 0.0364, 0.3147, 0.1311, 0.9296, 0.9864, 0.9962)),
+        ("2 Views (-0.24m, 0.24m)", (0.0842, 0.0372, 0.3187, 0.1328, 0.9274, 0.9859, 0.9961)),
+        (
+          "3 Views (-0.12m, 0.12m, 0.24m)",
+          (0.0830, 0.0361, 0.3129, 0.1305, 0.9302, 0.9867, 0.9963),
+        ),
+        ("3 Views (-0.24m, 0.24m, 0.4m)", (0.0839, 0.0365, 0.3141, 0.1316, 0.9288, 0.9866, 0.9962)),
+        (
+          "4 Views (-0.24m, -0.12m, 0.12m, 0.24m)",
+          (0.0834, 0.0365, 0.3152, 0.1316, 0.9287, 0.9864, 0.9962),
+        ),
+        (
+          "4 Views (-0.4m, -0.24m, 0.24m, 0.4m)",
+          (0.0840, 0.0372, 0.3175, 0.1322, 0.9281, 0.9862, 0.9961),
+        ),
+      ),
+      strict=True,
+    )
+  },
+  claims=[
+    ("gtdibr_3_b24", "gtdibr_1_b24"),
+    ("gtdibr_3_b24", "gtdibr_2_b24"),
+    ("gtdibr_3_b24", "gtdibr_4_b24"),
+    ("gtdibr_3_b12", "gtdibr_3_b24"),  # the paper's table: the 0.12 m sets do better
+  ],
 )

@@ -155,6 +155,51 @@ def test_paired_t_matches_scipy_and_holm_matches_the_definition():
   assert stats.verdict(-0.01, 0.2) == "inconclusive"
 
 
+def test_the_least_detectable_difference_is_holms_first_step_by_hand():
+  from scipy import stats as scipy_stats
+
+  # 3 seeds, 30 claims: t at 1 - 0.05 / 60 with 2 degrees of freedom, about 24.5.
+  sd = 0.01
+  want = scipy_stats.t.ppf(1 - 0.05 / 60, 2) * sd / np.sqrt(3)
+  np.testing.assert_allclose(stats.detectable_difference(sd, 3, 30), want, rtol=1e-12)
+  assert 24.4 < want / sd * np.sqrt(3) < 24.5
+  n = stats.seeds_needed(sd, 0.03, 30)
+  assert stats.detectable_difference(sd, n, 30) < 0.03 <= stats.detectable_difference(sd, n - 1, 30)
+  for seeds in (1, 2, 3, 5, 8):  # a t-test passing at Holm's first step passes at that Δ
+    if seeds > 1:
+      d = np.array([-1.0, 1.0] * 4)[:seeds]
+      d = d / d.std(ddof=1) * sd - stats.detectable_difference(sd, seeds, 30) * 1.001
+      assert stats.paired_t(d)[3] < 0.05 / 30
+
+
+def test_a_second_family_is_holm_adjusted_on_its_own(tmp_path):
+  from experiments import claims, report
+
+  res = tmp_path / "results"
+  for seed in ablations.STEREO_SEEDS:
+    write_fake(res, "stereo_base", seed, 0.10, noise=0.002)
+    write_fake(res, "swl_1level", seed, 0.15, noise=0.002)
+    write_fake(res, "gtdibr_3_b24", seed, 0.10, noise=0.002)
+    write_fake(res, "gtdibr_1_b24", seed, 0.15, noise=0.002)
+  judged = {
+    (c["better"], c["worse"]): c
+    for c in claims.judge_claims(suites.SUITES, report.load_results(res))
+  }
+  first, second = judged["stereo_base", "swl_1level"], judged["gtdibr_3_b24", "gtdibr_1_b24"]
+  planned = lambda f: {
+    c for s in suites.SUITES.values() if s.get("family", 1) == f for c in s["claims"]
+  }
+  n1, n2 = len(planned(1)), len(planned(2))
+  assert (first["family"], first["planned"], second["family"], second["planned"]) == (1, n1, 2, n2)
+  assert n1 == 30  # the planned family stays as planned
+  np.testing.assert_allclose(first["p_holm"], n1 * first["p"])
+  np.testing.assert_allclose(second["p_holm"], n2 * second["p"])
+  text = (tmp_path / "docs").mkdir() or report.write_report(
+    res, suites.SUITES, ablations.ROWS, out=tmp_path / "docs"
+  )
+  assert "## Claims, family 2" in text.read_text()
+
+
 def test_two_level_bootstrap_matches_a_numpy_reference():
   rng = np.random.default_rng(3)
   diff = rng.normal(-0.01, 0.02, (4, 6))
@@ -259,7 +304,7 @@ def test_report_judges_by_interval_and_is_rebuilt_byte_for_byte(tmp_path):
     in first
   )
   assert "| +0.0100 | [+0.0100, +0.0100] |" in first
-  assert "(mean Δ from +0.0100 to +0.0100): `panodepth` worse than it beyond" in first
+  assert "(mean Δ from +0.0100 to +0.0100): `panodepth` worse than it after Holm" in first
   assert "`panodepth` < `coarse_refine` (stages)" in first  # one row missing: not judged
   assert (
     "| `stereo_base` | two-level SWL (linear), D1=24, D2=12, inverse depth, V ±0.24 m | 12k | 5 | 0.10"
