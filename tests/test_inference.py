@@ -106,6 +106,11 @@ def test_evaluate_workdir_matches_the_predictor_and_writes_its_files(workdir, pr
     lat_abs_rel.append(np.sum(err * cos_lat[valid]) / np.sum(cos_lat[valid]))
   np.testing.assert_allclose(res["metric/abs_rel"], np.mean(abs_rel), rtol=1e-4)
   np.testing.assert_allclose(res["lat/metric/abs_rel"], np.mean(lat_abs_rel), rtol=1e-4)
+  # Any predictor scores the same way, in batches with a short last one.
+  scored = evaluation.predictor_metrics(predictor, val, c.eval, max_images=3, batch_size=2)
+  assert scored["num_images"] == 3
+  for key in ("metric/abs_rel", "median/abs_rel", "median/delta1"):
+    np.testing.assert_allclose(scored[key], res[key], rtol=1e-4)
   assert "latitude-weighted" in res["table"] and np.isfinite(res["lat/median/rmse"])
   saved = json.loads((tmp_path / "eval_val.json").read_text())
   assert saved["metric/abs_rel"] == res["metric/abs_rel"] and "table" in saved

@@ -105,23 +105,38 @@ def constant_prediction(train_source: Sequence[dict], num: int = 64) -> float:
   return float(np.mean([d[d > 0].mean() for d in vals]))
 
 
+def predictor_metrics(
+  predict: Callable[[np.ndarray], np.ndarray],
+  source: Sequence[dict],
+  ev: ml_collections.ConfigDict,
+  max_images: int | None = None,
+  batch_size: int = 8,
+) -> dict:
+  """Both protocols' metrics of any depth predictor over a source's images: `predict` maps
+  rgb [B, H, W, 3] to depth [B, H, W] (metres), e.g. an `inference.Predictor` (which resizes to
+  its model and back, so models of other resolutions score on the same pixels)."""
+  acc = metrics.Accumulator()
+  n = len(source) if max_images is None else min(max_images, len(source))
+  for first in range(0, n, batch_size):
+    examples = [source[i] for i in range(first, min(first + batch_size, n))]
+    preds = predict(np.stack([ex["rgb"] for ex in examples]))
+    for ex, pred in zip(examples, preds, strict=True):
+      for protocol in metrics.PROTOCOLS:
+        m = metrics.image_metrics(
+          pred, ex["depth"], d_min=ev.d_min, d_max=ev.d_max, mask=ex["mask"], protocol=protocol
+        )
+        acc.add({f"{protocol}/{k}": v for k, v in m.items()})
+  return acc.result()
+
+
 def constant_metrics(
   source: Sequence[dict],
   value: float,
   ev: ml_collections.ConfigDict,
   max_images: int | None = None,
 ) -> dict:
-  acc = metrics.Accumulator()
-  n = len(source) if max_images is None else min(max_images, len(source))
-  for i in range(n):
-    ex = source[i]
-    pred = np.full_like(ex["depth"], value)
-    for protocol in metrics.PROTOCOLS:
-      m = metrics.image_metrics(
-        pred, ex["depth"], d_min=ev.d_min, d_max=ev.d_max, mask=ex["mask"], protocol=protocol
-      )
-      acc.add({f"{protocol}/{k}": v for k, v in m.items()})
-  return acc.result()
+  """The metrics of the constant predictor that answers `value` metres everywhere."""
+  return predictor_metrics(lambda rgb: np.full(rgb.shape[:3], value), source, ev, max_images)
 
 
 def _write_predictions(folder, first, inputs, outputs, *, d_max):
