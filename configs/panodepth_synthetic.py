@@ -6,15 +6,13 @@
 128x256 panoramas of the varied world (`data.world = "varied"`: layouts, furniture, five
 texture families, coloured lights) with a camera's imperfections in the augmentation (white
 balance, blur, noise, JPEG). A CoordNet of width 16 and the quickstart's stereo stage, whose
-level 1 searches around the coarse depth; the CoordNet trains alone for most of the run, then
-both stages end to end, as in the quickstart. Long: the run goes in resumable pieces (run the
-command again), and each piece's weights are committed as
-panojax/weights/panodepth-synthetic.safetensors (its metadata holds the step). Where the
-workdir is gone, continue from them with a fresh optimizer state:
-`--config.train.init_from=panojax/weights/panodepth-synthetic.safetensors`, and
-`train.num_steps` and `train.coarse_only_steps` lowered by the step the file holds. The file is
-registered by name (bin/ship_model.py, with its card in docs/models.md) once the run is done:
-until its end-to-end phase, its stereo stage is untrained.
+level 1 searches around the coarse depth. 10500 steps at batch 4: the CoordNet alone for 9000,
+then both stages end to end for 1500, about 2.5 h on 2 CPU cores (docs/models.md has the
+time, what it reaches and the seed spread). The run goes in resumable pieces (run the command
+again). Where the workdir is gone, continue from the committed model file with a fresh
+optimizer state: `--config.train.init_from=panojax/weights/panodepth-synthetic.safetensors`,
+with `train.num_steps` and `train.coarse_only_steps` lowered by the step the file holds (the
+card then says so).
 """
 
 from panojax.configs import quickstart
@@ -36,9 +34,9 @@ def get_config(arg=None):
   a = c.data.augment
   a.white_balance, a.blur, a.noise, a.jpeg = 0.1, 0.3, 0.02, 0.3
   c.train.batch_size = 4
-  c.train.num_steps = 24_000
-  c.train.coarse_only_steps = 22_000
-  c.optim.decay_every = 8_000
+  c.train.num_steps = 10_500
+  c.train.coarse_only_steps = 9_000
+  c.optim.decay_every = 6_000
   c.train.log_every = 100
   c.train.checkpoint_every = 1_000
   c.eval.every = 2_000
