@@ -79,6 +79,17 @@ def recipe_changes(config):
   ]
 
 
+def same_contents(a, b):
+  """Whether two safetensors files hold the same header (tensors, offsets, metadata) and data.
+  The writer orders the metadata's keys at random, so equal models can differ in bytes."""
+  parts = []
+  for path in (a, b):
+    raw = pathlib.Path(path).read_bytes()
+    n = int.from_bytes(raw[:8], "little")
+    parts.append((json.loads(raw[8 : 8 + n]), raw[8 + n :]))
+  return parts[0] == parts[1]
+
+
 def cpu_name():
   try:
     for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
@@ -206,6 +217,11 @@ def card(c):
     f"sha256 `{c['sha']}`; the wheel with it: {c['wheel_mb']:.1f} MiB",
     f"- input: {config['data']['height']}x{2 * config['data']['height']}; any 2:1 panorama is "
     "resized to it, and the depth back to the panorama's size",
+    f"- network: a CoordNet of width {config['model']['coarse']['width']} (ASPP "
+    f"{config['model']['coarse']['aspp_width']}) and the quickstart's stereo stage, "
+    f"{c['weights'] / 1e6:.2f}M weights. The resolution is the least the recipe allows and "
+    "these widths were not swept against transfer at this budget: a wider or larger model may "
+    "transfer better",
     f"- training: step {prior + step} of {prior + t['num_steps']} "
     f"({prior + t['coarse_only_steps']} CoordNet alone, "
     f"then both stages end to end), batch {t['batch_size']}, world `{config['data']['world']}` "
@@ -326,7 +342,12 @@ def main():
   prior = int(model_file.read_header(args.continues)[1]["step"]) if args.continues else 0
   out = ROOT / "panojax" / "weights" / f"{NAME}.safetensors"
   record = wd.eval_record(workdir, step)
-  model_file.write(out, config, variables, step=prior + step, metrics=record)
+  fresh = out.with_suffix(".new.safetensors")
+  model_file.write(fresh, config, variables, step=prior + step, metrics=record)
+  if out.is_file() and same_contents(out, fresh):
+    fresh.unlink()  # keep the committed bytes: git holds one version of an unchanged model
+  else:
+    fresh.replace(out)
   size_mb = out.stat().st_size / 2**20
   if size_mb > LIMIT_MB:
     raise SystemExit(f"{out}: {size_mb:.1f} MiB, above the {LIMIT_MB} MB a packaged model may take")
@@ -371,6 +392,7 @@ def main():
       step=step,
       evals=evals,
       size_mb=size_mb,
+      weights=sum(int(np.size(v)) for v in jax.tree.leaves(variables)),
       sha=sha,
       wheel_mb=wheel_mib(),
       seconds=seconds,

@@ -85,3 +85,31 @@ def test_without_a_registry_the_commands_ask_for_a_checkpoint(monkeypatch, tmp_p
   io.write_image(tmp_path / "pano.png", np.full((64, 128, 3), 120, np.uint8))
   assert predict.main([str(tmp_path / "pano.png"), "--out", str(tmp_path / "o")]) == 1
   assert "no named model ships with this install: give --checkpoint" in capsys.readouterr().err
+
+
+def test_the_shipped_model_is_registered_and_is_its_file():
+  assert pretrained.DEFAULT == "panodepth-synthetic" and "panodepth-synthetic" in pretrained.MODELS
+  file = pretrained.path("panodepth-synthetic")  # raises where the sha256 differs
+  model = pretrained.MODELS["panodepth-synthetic"]
+  assert hashlib.sha256(file.read_bytes()).hexdigest() == model.sha256
+  assert file.stat().st_size < 15 * 2**20
+
+
+@pytest.mark.slow  # compiles the shipped two-stage model at 128x256
+def test_the_shipped_model_beats_the_constant_predictor_on_test_scenes():
+  from panojax.configs import panodepth_synthetic
+  from panojax.data import sources
+  from panojax.training import evaluation
+
+  predictor = inference.load_predictor("panodepth-synthetic")
+  config = panodepth_synthetic.get_config()  # the recipe it was trained by
+  assert json.loads(predictor.config.model.to_json()) == json.loads(config.model.to_json())
+  assert predictor.config.data.world == "varied"
+  assert predictor.step > config.train.coarse_only_steps  # trained end to end, not a stub
+  config.data.num_test = 4  # the first of the card's test scenes
+  test = sources.make_source(config.data, "test")
+  value = evaluation.constant_prediction(sources.make_source(config.data, "train"), num=16)
+  ours = evaluation.predictor_metrics(predictor, test, config.eval, batch_size=4)
+  constant = evaluation.constant_metrics(test, value, config.eval)
+  for protocol in ("median", "metric"):
+    assert ours[f"{protocol}/abs_rel"] < 0.5 * constant[f"{protocol}/abs_rel"], protocol

@@ -35,6 +35,7 @@ COMMANDS = {
   "panojax-train --workdir runs/two_stage --config.train.init_from=runs/qs_coarse "
   "--config.train.coarse_only_steps=0": ["--config.train.num_steps=2"],
   "panojax-evaluate runs/quickstart --split test --baseline constant --lat-weighted": [],
+  "panojax-predict pano.png --out depth_named": [],
   "panojax-predict my_panos/ --checkpoint runs/quickstart --out depth_out "
   "--formats npy png16 exr color ply glb views panel --batch-size 4": [],
   "panojax-export runs/quickstart --step best --out quickstart.safetensors": [],
@@ -105,6 +106,10 @@ def test_every_readme_command_does_what_it_says(tmp_path):
     assert (repo / "runs" / run / "summary.md").is_file(), run
   assert "init_from:" in outputs[next(c for c in COMMANDS if "init_from" in c)]
   assert list((repo / "runs" / "quickstart").glob("eval_test*.json"))
+  assert (
+    "the named model panodepth-synthetic" in outputs["panojax-predict pano.png --out depth_named"]
+  )
+  assert (repo / "depth_named" / "pano_depth.npy").is_file()
   for stem in ("a/x", "b/x"):  # the input tree, mirrored
     assert (repo / "depth_out" / f"{stem}_depth.npy").is_file(), stem
   assert (repo / "up.png").is_file() and (repo / "views.png").is_file()

@@ -95,3 +95,34 @@ def test_the_wheel_installs_and_its_commands_train_export_and_predict(tmp_path):
     tmp_path,
   )
   assert np.load(tmp_path / "out" / "pano_depth.npy").shape == (64, 128)
+
+  # The shipped model, by name, from the wheel, with the network off.
+  assert "panojax/weights/panodepth-synthetic.safetensors" in names
+  assert "panojax/weights/models.json" in names
+  assert wheel.stat().st_size < 16 * 2**20
+  (pathlib.Path(site.strip()) / "_no_network.py").write_text(NO_NETWORK)
+  (pathlib.Path(site.strip()) / "_no_network.pth").write_text("import _no_network\n")
+  probe = "import socket; socket.create_connection(('127.0.0.1', 9))"
+  res = subprocess.run([python, "-c", probe], cwd=tmp_path, capture_output=True, text=True)
+  assert "the network is off in this test" in res.stderr
+  said = run([bin_dir / "panojax-predict", "pano.png", "--out", "named", "--no-progress"], tmp_path)
+  assert "the named model panodepth-synthetic" in said
+  assert np.load(tmp_path / "named" / "pano_depth.npy").shape == (64, 128)
+  load = (
+    "from panojax import inference; p = inference.load_predictor('panodepth-synthetic'); "
+    "print(p.config.model.mode, p.height)"
+  )
+  assert run([python, "-c", load], tmp_path).split() == ["two_stage", "128"]
+
+
+NO_NETWORK = '''"""Imported by a .pth file at start-up: any connection attempt fails."""
+import socket
+
+
+def _refused(*args, **kwargs):
+  raise OSError("the network is off in this test")
+
+
+socket.socket.connect = socket.socket.connect_ex = _refused
+socket.create_connection = _refused
+'''
