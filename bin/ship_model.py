@@ -205,7 +205,7 @@ def card(c):
     "```python",
     "from panojax import inference",
     f'predictor = inference.load_predictor("{NAME}")   # offline: the file ships in the package',
-    'depth = predictor("pano.jpg")                                # [H, W] metres',
+    'depth = predictor("pano.jpg")                                 # [H, W] metres',
     "```",
     "",
     "Two-stage PanoDepth (CoordNet, then DIBR views and the spherical stereo stage, whose "
@@ -219,9 +219,9 @@ def card(c):
     "resized to it, and the depth back to the panorama's size",
     f"- network: a CoordNet of width {config['model']['coarse']['width']} (ASPP "
     f"{config['model']['coarse']['aspp_width']}) and the quickstart's stereo stage, "
-    f"{c['weights'] / 1e6:.2f}M weights. The resolution is the least the recipe allows and "
-    "these widths were not swept against transfer at this budget: a wider or larger model may "
-    "transfer better",
+    f"{c['weights'] / 1e6:.2f}M weights. Neither the resolution (the least a shipped model "
+    "takes) nor these widths were swept against transfer at this budget: a wider or larger "
+    "model may transfer better",
     f"- training: step {prior + step} of {prior + t['num_steps']} "
     f"({prior + t['coarse_only_steps']} CoordNet alone, "
     f"then both stages end to end), batch {t['batch_size']}, world `{config['data']['world']}` "
