@@ -65,11 +65,14 @@ def variable_name(path: tuple) -> str:
 
 
 def write_safetensors(path: str | pathlib.Path, tensors: dict, metadata: dict) -> pathlib.Path:
-  """Writes {name: array} and {str: str} metadata as a safetensors file (atomically)."""
+  """Writes {name: array} and {str: str} metadata as a safetensors file (atomically). The bytes
+  are written by Python, so the file's mode follows the umask like any other (the library's
+  save_file makes it readable by its owner only, which stops a shared model file)."""
   arrays = {name: np.ascontiguousarray(v) for name, v in tensors.items()}
   path = pathlib.Path(path)
+  data = safetensors.numpy.save(arrays, {str(k): str(v) for k, v in metadata.items()})
   with io.atomic_path(path) as tmp:
-    safetensors.numpy.save_file(arrays, str(tmp), {str(k): str(v) for k, v in metadata.items()})
+    tmp.write_bytes(data)
   return path
 
 

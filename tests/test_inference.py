@@ -629,6 +629,19 @@ def test_paths_lists_and_batches(predictor, tmp_path):
     predictor([])
 
 
+def test_a_model_file_is_as_readable_as_any_file_the_user_writes(tmp_path):
+  """safetensors' save_file makes its files owner-only; a model file is meant to be shared."""
+  from panojax import model_file
+
+  previous = os.umask(0o022)
+  try:
+    out = model_file.write_safetensors(tmp_path / "m.safetensors", {"w": np.ones(3)}, {"a": "b"})
+    (tmp_path / "plain").write_bytes(b"")
+  finally:
+    os.umask(previous)
+  assert out.stat().st_mode & 0o777 == (tmp_path / "plain").stat().st_mode & 0o777 == 0o644
+
+
 def test_model_file_round_trip_and_refusals(workdir, predictor, tmp_path):
   import safetensors.numpy
 
