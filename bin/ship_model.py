@@ -42,13 +42,12 @@ SUMMARY = (
   "two-stage PanoDepth trained on panojax's varied synthetic rooms, 128x256; "
   "not a real-world metric depth model"
 )
-# (key, title, config.data overrides) of each split the card reports.
+# (key, title, split, config.data overrides) of each split the card reports.
 SPLITS = (
-  ("test", "varied test (in domain)", {}),
-  ("transfer", "transfer (held-out world)", {}),
-  ("basic", "basic test", {"world": "basic"}),
+  ("test", "varied test (in domain)", "test", {}),
+  ("transfer", "transfer (held-out world)", "transfer", {}),
+  ("basic", "basic test", "test", {"world": "basic"}),
 )
-KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1")
 
 
 def training_seconds(workdir, coarse_only_steps):
@@ -118,8 +117,7 @@ def split_config(config, overrides):
 def evaluate_run(workdir, step, evaluation):
   """{split: evaluate_workdir's record (final, coarse/, constant)} of the shipped run."""
   out = {}
-  for key, _, overrides in SPLITS:
-    split = "test" if key == "basic" else key
+  for key, _, split, overrides in SPLITS:
     out[key] = evaluation.evaluate_workdir(
       workdir,
       split=split,
@@ -133,9 +131,10 @@ def evaluate_run(workdir, step, evaluation):
   return out
 
 
-def float16_difference(predictor, config, inference, sources):
+def float16_difference(predictor, abs_rel32, config, inference, sources):
   """What storing the weights as float16 would change on the test split: the largest and the
-  mean |depth difference| (m) and the median-protocol Abs Rel of each."""
+  mean |depth difference| (m), and the median-protocol Abs Rel (abs_rel32: the float32
+  predictor's, already measured) of each."""
   from panojax.training import evaluation
 
   rounded = jax.tree.map(
@@ -146,11 +145,13 @@ def float16_difference(predictor, config, inference, sources):
   source = sources.make_source(config.data, "test")
   images = np.stack([source[i]["rgb"] for i in range(len(source))])
   diff = np.abs(p16(images, batch_size=8) - predictor(images, batch_size=8))
-  abs_rel = {
-    name: evaluation.predictor_metrics(p, source, config.eval)["median/abs_rel"]
-    for name, p in (("float32", predictor), ("float16", p16))
+  abs_rel16 = evaluation.predictor_metrics(p16, source, config.eval)["median/abs_rel"]
+  return {
+    "max_m": float(diff.max()),
+    "mean_m": float(diff.mean()),
+    "float32": abs_rel32,
+    "float16": abs_rel16,
   }
-  return {"max_m": float(diff.max()), "mean_m": float(diff.mean()), **abs_rel}
 
 
 def level1_evidence():
@@ -244,7 +245,7 @@ def card(c):
     "it is. The constant predictor answers the training set's mean depth everywhere.",
     "",
   ]
-  for key, title, _ in SPLITS:
+  for key, title, _, _ in SPLITS:
     rec = evals[key]
     lines += [f"**{title}**", "", head]
     lines += [f"| {NAME}, final | {metric_cells(rec)} |"]
@@ -254,7 +255,7 @@ def card(c):
     lines += [f"| constant | {metric_cells(rec['constant'])} |", ""]
   ratio = evals["transfer"]["median/abs_rel"] / evals["transfer"]["constant"]["median/abs_rel"]
   gain = max(
-    abs(evals[k]["coarse/median/abs_rel"] - evals[k]["median/abs_rel"]) for k, _, _ in SPLITS
+    abs(evals[k]["coarse/median/abs_rel"] - evals[k]["median/abs_rel"]) for k, *_ in SPLITS
   )
   stages = (
     "at this scale the stereo stage keeps the CoordNet's depth rather than improving it "
@@ -372,12 +373,10 @@ def main():
     compare[name] = {
       key: evaluation.predictor_metrics(
         predictor,
-        sources.make_source(
-          split_config(config, overrides).data, "test" if key == "basic" else key
-        ),
+        sources.make_source(split_config(config, overrides).data, split),
         config.eval,
       )
-      for key, _, overrides in SPLITS
+      for key, _, split, overrides in SPLITS
     }
   seeds = [(config.seed, evals["test"]["median/abs_rel"])]
   for run in args.replicate:
@@ -405,7 +404,7 @@ def main():
       compare=compare,
       compare_sources=compare_sources,
       seeds=seeds if args.replicate else [],
-      float16=float16_difference(shipped, config, inference, sources),
+      float16=float16_difference(shipped, packaged, config, inference, sources),
       level1=level1_evidence(),
     )
   )
